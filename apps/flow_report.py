@@ -50,7 +50,8 @@ def run_flow_eval(out_md: Path, *, duration_s: float = 1.0, repeats: int = 3, se
                                       signal=~sim.is_noise)
         acc[motion] = (sim, rows, runs)
         for r in rows:
-            log(f"  {r.method:13s} coverage {r.vs_normal.coverage:.3f} rel.AEPE {r.vs_normal.rel_aepe:.3f} "
+            log(f"  {r.method:13s} coverage {r.vs_normal.coverage:.3f} rel.mag {r.vs_normal.rel_magnitude:.3f} "
+                f"rel.AEPE {r.vs_normal.rel_aepe:.3f} "
                 f"AAE {r.vs_normal.aae_deg:.2f} deg (normal flow); {r.us_per_event:.3f} us/event")
     summary["accuracy"] = {m: [dataclass_row(r) for r in rows] for m, (_, rows, _) in acc.items()}
 
@@ -82,21 +83,31 @@ def run_flow_eval(out_md: Path, *, duration_s: float = 1.0, repeats: int = 3, se
         "the share of all input events with an estimate. Against **normal flow** (the simulator's "
         "motion field projected on the intensity gradient: what an event-based local method can "
         "observe) and against the **full flow** (the motion field; differs by the aperture "
-        "problem). rel. AEPE = AEPE / mean |u_gt| (± std of |u − u_gt| / mean |u_gt|); the median "
-        "column is the median of the per-event |u − u_gt| / |u_gt| and of the angular error; "
-        "AAE = eq. (15), mean ± std.",
+        "problem). rel. magnitude = mean ||u| − |u_gt|| / mean |u_gt| (± std of ||u| − |u_gt|| / "
+        "mean |u_gt|), the error of the speed alone; rel. AEPE = AEPE / mean |u_gt| (± std of "
+        "|u − u_gt| / mean |u_gt|); the median column gives the medians of the per-event "
+        "||u| − |u_gt|| / |u_gt|, |u − u_gt| / |u_gt| and of the angular error; AAE = eq. (15), "
+        "mean ± std.",
+        "",
+        "We compare the paper's \"Magnitude (rel.)\" with our rel. magnitude, not with the "
+        "relative end-point error: any estimate at angle θ from u_gt has |u − u_gt| ≥ |u_gt| sin θ, "
+        "so the paper's mean AAE of 7.87° (PCA, translation) forces a relative end-point error of "
+        "about 0.13 or more, while its table gives 0.069 (rotation: 11.85° forces ≈ 0.2, the table "
+        "gives 0.081). Its column can only be an error of the magnitude.",
         "",
     ]
     for motion, (sim, rows, runs) in acc.items():
         lines += [f"## Table 2 — {motion}-dominant motion ({len(sim.events):,} events)", "",
-                  "| method | coverage | rel. AEPE (normal) | AAE ° (normal) | median rel./° (normal) | rel. AEPE (full) | AAE ° (full) | lifetime median rel. error | paper rel. AEPE | paper AAE ° |",
-                  "|---|---|---|---|---|---|---|---|---|---|"]
+                  "| method | coverage | rel. magnitude (normal) | rel. AEPE (normal) | AAE ° (normal) | median rel. mag. / rel. EPE / ° (normal) | rel. AEPE (full) | AAE ° (full) | lifetime median rel. error | paper Magnitude (rel.) | paper AAE ° |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in rows:
             p = X.PAPER_TABLE2[motion].get(r.method) or (X.PAPER_TABLE2[motion].get("plane") if r.method == "plane-sg" else None)
             n, f = r.vs_normal, r.vs_full
             lines.append(
-                f"| {r.method} | {n.coverage:.3f} | {_fmt(n.rel_aepe)} ± {_fmt(n.rel_aepe_std)} | "
-                f"{_fmt(n.aae_deg, '.2f')} ± {_fmt(n.aae_std, '.2f')} | {_fmt(n.median_rel_aepe)} / {_fmt(n.median_aae_deg, '.2f')} | "
+                f"| {r.method} | {n.coverage:.3f} | {_fmt(n.rel_magnitude)} ± {_fmt(n.rel_magnitude_std)} | "
+                f"{_fmt(n.rel_aepe)} ± {_fmt(n.rel_aepe_std)} | "
+                f"{_fmt(n.aae_deg, '.2f')} ± {_fmt(n.aae_std, '.2f')} | "
+                f"{_fmt(n.median_rel_magnitude)} / {_fmt(n.median_rel_aepe)} / {_fmt(n.median_aae_deg, '.2f')} | "
                 f"{_fmt(f.rel_aepe)} ± {_fmt(f.rel_aepe_std)} | {_fmt(f.aae_deg, '.2f')} ± {_fmt(f.aae_std, '.2f')} | "
                 f"{_fmt(r.lifetime_rel_error_median)} | "
                 + (f"{p[0]:.3f} ± {p[1]:.3f} | {p[2]:.2f} ± {p[3]:.2f} |" if p else "– | – |"))

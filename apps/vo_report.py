@@ -167,7 +167,9 @@ def run_vo_eval(out_md: Path, data_dir: Path | None, seeds=(0, 1), duration_s: f
                      f"{r['speed_min']:.2f}-{r['speed_max']:.2f} |")
         L.append("")
     L += ["## Lifetime-sharpened event images against fixed windows", "",
-          "PCA flow; count images at 5 query times over the middle of each sequence, bilinear splat, "
+          "PCA flow; count images at 5 query times over the middle of each sequence, nearest splat "
+          "(a bilinear splat spreads warped events over four pixels and lowers their variance even "
+          "with exact flow), "
           "1 px Gaussian before measuring; each cell: mean events drawn / variance / gradient "
           "energy of the event-normalized image (definitions in docs/algorithms.md). "
           "`count_matched` draws the most recent valid-flow events, as many as the lifetime image: "

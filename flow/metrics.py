@@ -16,11 +16,19 @@ import numpy as np
 class FlowErrors:
     """Errors of an estimate against one ground truth (normal or full flow).
 
-    ``aepe_px_s``: eq. (14), mean end-point error; ``rel_aepe``: the paper's "Magnitude (rel.)",
-    taken as AEPE / mean |u_gt| (a ratio of means: a per-event ratio explodes where the true
-    normal flow nearly vanishes, e.g. near the centre of a rotation), with ``rel_aepe_std`` =
-    std(|u - u_gt|) / mean |u_gt|; ``median_rel_aepe``: median of the per-event ratio
-    |u - u_gt| / |u_gt|; ``aae_deg``: eq. (15); each with its standard deviation.
+    ``aepe_px_s``: eq. (14), mean end-point error; ``rel_aepe``: AEPE / mean |u_gt| (a ratio of
+    means: a per-event ratio explodes where the true normal flow nearly vanishes, e.g. near the
+    centre of a rotation), with ``rel_aepe_std`` = std(|u - u_gt|) / mean |u_gt|;
+    ``median_rel_aepe``: median of the per-event ratio |u - u_gt| / |u_gt|; ``aae_deg``: eq.
+    (15); each with its standard deviation.
+
+    ``rel_magnitude``: the error of the speed alone, mean ||u| - |u_gt|| / mean |u_gt| (± std
+    of ||u| - |u_gt|| / mean |u_gt|), and ``median_rel_magnitude`` the median of the per-event
+    ||u| - |u_gt|| / |u_gt|. This is how we read the paper's Table 2 "Magnitude (rel.)": an
+    end-point error cannot be that small beside the paper's angular errors, because
+    |u - u_gt| >= |u_gt| sin(angle) for any estimate (mean AAE 7.87 deg forces a relative
+    end-point error of about 0.13 or more; the table gives 0.069). See docs/algorithms.md.
+
     ``n``: events compared; ``coverage``: share of all input events that were compared.
     """
 
@@ -34,6 +42,9 @@ class FlowErrors:
     aae_std: float
     median_rel_aepe: float
     median_aae_deg: float
+    rel_magnitude: float
+    rel_magnitude_std: float
+    median_rel_magnitude: float
 
 
 def flow_errors(vx, vy, valid, gt_vx, gt_vy, min_gt_speed: float = 1e-9) -> FlowErrors:
@@ -44,7 +55,7 @@ def flow_errors(vx, vy, valid, gt_vx, gt_vy, min_gt_speed: float = 1e-9) -> Flow
     n_all = len(vx)
     if not m.any():
         nan = float("nan")
-        return FlowErrors(0, 0.0, nan, nan, nan, nan, nan, nan, nan, nan)
+        return FlowErrors(0, 0.0, *([nan] * 11))
     ex, ey = vx[m] - gx[m], vy[m] - gy[m]
     epe = np.hypot(ex, ey)
     mean_gt = float(gt_speed[m].mean())
@@ -52,10 +63,13 @@ def flow_errors(vx, vy, valid, gt_vx, gt_vy, min_gt_speed: float = 1e-9) -> Flow
     speed = np.hypot(vx[m], vy[m])
     cosang = (vx[m] * gx[m] + vy[m] * gy[m]) / np.maximum(speed * gt_speed[m], 1e-300)
     ang = np.degrees(np.arccos(np.clip(cosang, -1.0, 1.0)))
+    mag = np.abs(speed - gt_speed[m])
     return FlowErrors(int(m.sum()), float(m.sum()) / max(n_all, 1), float(epe.mean()),
                       float(epe.std()), float(epe.mean()) / mean_gt, float(epe.std()) / mean_gt,
                       float(ang.mean()),
-                      float(ang.std()), float(np.median(rel)), float(np.median(ang)))
+                      float(ang.std()), float(np.median(rel)), float(np.median(ang)),
+                      float(mag.mean()) / mean_gt, float(mag.std()) / mean_gt,
+                      float(np.median(mag / gt_speed[m])))
 
 
 @dataclasses.dataclass(frozen=True)

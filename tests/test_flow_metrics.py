@@ -14,6 +14,17 @@ def test_flow_errors_hand_computed():
     assert e.rel_aepe == pytest.approx((np.sqrt(50) / 2) / 7.5)  # AEPE / mean |gt|
     assert e.median_rel_aepe == pytest.approx(np.sqrt(2) / 2)
     assert e.aae_deg == pytest.approx(45.0)
+    # speeds 10 vs 10 and 5 vs 5: the magnitude is exact although one direction is 90 deg off
+    assert e.rel_magnitude == 0.0 and e.median_rel_magnitude == 0.0
+
+
+def test_relative_magnitude_error_hand_computed():
+    # speeds 12 vs 10 (same direction) and 3 vs 5 (opposite direction): ||u|-|gt|| = 2, 2
+    e = flow_errors([12, -3], [0, 0], [True, True], [10, 5], [0, 0])
+    assert e.rel_magnitude == pytest.approx(2 / 7.5) and e.rel_magnitude_std == pytest.approx(0.0)
+    assert e.median_rel_magnitude == pytest.approx((0.2 + 0.4) / 2)
+    # the end-point error is bounded below by |gt| sin(angle): never below the magnitude error
+    assert e.rel_aepe >= e.rel_magnitude
 
 
 def test_flow_errors_ignore_nan_and_zero_gt():

@@ -224,6 +224,20 @@ def test_lifetime_image_is_sharper_than_a_fixed_window(variant, gradient, smooth
     assert np.array_equal(m["count_matched"]["n_events"], m["lifetime"]["n_events"])
 
 
+def test_warping_with_exact_flow_sharpens_a_window():
+    """With the bar's exact flow every event of an edge warps onto the edge's position at T:
+    the warped window is sharper than the unwarped one. The default (nearest) splat is what makes
+    the two comparable: a bilinear splat blurs warped events only."""
+    ev, vx, vy, life, valid = bar()
+    times = edge_query_times(ev, SPEED, 4, avoid_half_pixel=True)
+    res = compare_sharpness(ev, vx, vy, life, valid, times, int(3e6 / SPEED))
+    assert res["options"]["splat"] == "nearest"
+    m = res["images"]
+    for measure in ("variance", "gradient_energy"):
+        assert np.all(m["window_warped"][measure] > m["window_valid"][measure])
+    assert np.array_equal(m["window_warped"]["n_events"], m["window_valid"]["n_events"])
+
+
 # -- streaming ----------------------------------------------------------------------------------
 @pytest.mark.parametrize("opts", [EventImageOptions(max_lifetime_s=0.02),
                                   EventImageOptions(warp=True, variant="polarity",

@@ -32,6 +32,13 @@ noise of a count image, less after smoothing). Images with fewer events therefor
 as many events as the lifetime image, which has the same bias and isolates the effect of which
 events are drawn.
 
+Splat: :func:`compare_sharpness` draws with ``splat="nearest"`` unless told otherwise. Unwarped
+events sit on pixel centres, where a bilinear splat is a nearest one, but warped events land
+between centres and a bilinear splat spreads each over four pixels, which lowers the variance
+whatever the flow: simulated 6-DoF checkerboard, 10 ms window of valid PCA events, with the
+simulator's exact full flow, variance unwarped 4.70, warped bilinear 4.56, warped nearest 4.96
+(1 px smoothing). Only the nearest splat compares warped with unwarped images fairly.
+
 Pure numpy / scipy: no I/O.
 """
 
@@ -124,7 +131,8 @@ def compare_sharpness(events: EventArray, vx, vy, lifetime_s, valid, query_times
 
     ``vx``, ``vy`` (px/s), ``lifetime_s`` (s), ``valid``: per-event flow of ``events`` (columns of
     a :class:`pcaflow.flow.result.FlowResult`). ``options`` gives ``variant``, ``splat`` and
-    ``max_lifetime_s`` (defaults of :class:`EventImageOptions`); the rest is set per image:
+    ``max_lifetime_s`` (default: :class:`EventImageOptions` with ``splat="nearest"``, see the
+    module notes); the rest is set per image:
 
     * ``lifetime``, ``lifetime_warped``: lifetime mode, without / with warping;
     * ``window``: all events with ``T - window_us <= t_i <= T``, not warped (plain accumulation);
@@ -139,7 +147,7 @@ def compare_sharpness(events: EventArray, vx, vy, lifetime_s, valid, query_times
     float64 (K,), "gradient_energy": float64 (K,)}}}``, the measures of :func:`sharpness` (with
     ``gradient`` and ``smooth_px``) per query time.
     """
-    base = (options if options is not None else EventImageOptions()).validate()
+    base = (options if options is not None else EventImageOptions(splat="nearest")).validate()
     if gradient not in GRADIENTS:
         raise ConfigError(f"gradient {gradient!r} is invalid: expected one of "
                           f"{', '.join(map(repr, GRADIENTS))}")
