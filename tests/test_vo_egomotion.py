@@ -263,11 +263,18 @@ def test_planar_tracker_picks_the_true_plane_and_keeps_one_scale():
     omega, v = np.array([0.4, -0.9, 0.3]), np.array([0.3, 0.05, 1.0])
     tracker = PlanarTracker()
     scale_v, scale_d, normal_err = [], [], []
-    for k, (d, N_c, d_c) in enumerate(_plane_sequence(rng, 10, 0.05, omega, v)):
+    windows, ests = list(_plane_sequence(rng, 10, 0.05, omega, v)), []
+    for k, (d, N_c, d_c) in enumerate(windows):
         est = tracker.update(d.xn, d.yn, d.vx_n, d.vy_n, d.t_us)
         assert est.valid and est.v_units == "scaled"
         if k == 0:
             assert est.ambiguous and not tracker.resolved
+        ests.append(est)
+        for u, e in tracker.take_revisions().items():    # windows given to the loser
+            ests[u] = e
+    last = est
+    for k, ((d, N_c, d_c), est) in enumerate(zip(windows, ests)):
+        if k == 0:
             continue
         u = est.v / np.linalg.norm(est.v)
         scale_v.append((np.linalg.norm(est.v) / np.linalg.norm(v),
@@ -275,7 +282,7 @@ def test_planar_tracker_picks_the_true_plane_and_keeps_one_scale():
         scale_d.append(est.plane_distance / d_c)
         normal_err.append(_angle_deg(est.plane_normal, N_c))
         assert np.linalg.norm(est.omega_rad_s - omega) < 0.02
-    assert tracker.resolved and not est.ambiguous
+    assert tracker.resolved and not last.ambiguous
     assert max(normal_err) < 2.0
     # one global scale: distance units are the initial distance 1 vs the true ~1.19 m;
     # measured spread of the distance scale over 9 windows: 0.1 %; each window's speed is off
@@ -284,6 +291,48 @@ def test_planar_tracker_picks_the_true_plane_and_keeps_one_scale():
     assert np.ptp(scale_d) / scale < 0.01
     z = [(s - scale) / sd for s, sd in scale_v]
     assert np.max(np.abs(z)) < 3.5 and 0.3 < np.std(z) < 2.0, z
+
+
+def test_planar_tracker_revises_the_windows_it_gave_the_dropped_hypothesis():
+    """While both hypotheses of the two-fold ambiguity live, each window returns the better
+    score's estimate; once one is dropped the survivor's estimates of those windows come back
+    as revisions, so every window ends up on the surviving (true) branch."""
+    rng = np.random.default_rng(10)
+    omega, v = np.array([0.4, -0.9, 0.3]), np.array([0.3, 0.05, 1.0])
+    tracker = PlanarTracker()
+    returned, revised, resolved_at = {}, {}, None
+    for k, (d, N_c, d_c) in enumerate(_plane_sequence(rng, 10, 0.05, omega, v)):
+        u = tracker.n_updates
+        returned[u] = tracker.update(d.xn, d.yn, d.vx_n, d.vy_n, d.t_us)
+        if tracker.resolved and resolved_at is None:
+            resolved_at = k
+        revised.update(tracker.take_revisions())
+    revised.update(tracker.finish())
+    assert resolved_at is not None and resolved_at >= 1 and revised   # some were revised
+    assert all(u < resolved_at for u in revised)
+    final = {u: revised.get(u, e) for u, e in returned.items()}
+    for u, e in final.items():
+        assert np.linalg.norm(e.omega_rad_s - omega) < 0.02, u
+    # the first window's two candidates are far apart: the false one is off by far more
+    cands = returned[0].plane_candidates
+    assert len(cands) == 2 and max(np.linalg.norm(c.omega_rad_s - omega) for c in cands) > 0.1
+
+
+def test_planar_tracker_one_window_cannot_settle_the_branch():
+    """``max_step_chi2`` bounds what one window adds to a hypothesis' score: with the bound at
+    4 and ``resolve_chi2`` 9, no single window decides; ``finish`` settles in favour of the
+    better score and returns the revisions."""
+    rng = np.random.default_rng(10)
+    omega, v = np.array([0.4, -0.9, 0.3]), np.array([0.3, 0.05, 1.0])
+    seq = list(_plane_sequence(rng, 3, 0.05, omega, v))
+    tracker = PlanarTracker(max_step_chi2=4.0)
+    for d, _, _ in seq[:2]:
+        tracker.update(d.xn, d.yn, d.vx_n, d.vy_n, d.t_us)
+    assert not tracker.resolved                     # 2 windows: score gap <= 4 < 9
+    tracker.finish()
+    assert tracker.resolved and tracker.take_revisions() == {}
+    with pytest.raises(ConfigError):
+        PlanarTracker(max_step_chi2=0.0)
 
 
 def test_planar_tracker_with_a_known_normal_is_resolved_at_once_and_metric():

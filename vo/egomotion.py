@@ -416,6 +416,7 @@ class _PlaneHypothesis:
     v: np.ndarray
     t_us: float
     score: float = 0.0
+    key: int = 0
 
 
 class PlanarTracker:
@@ -432,23 +433,63 @@ class PlanarTracker:
     hypotheses. Each later window, every hypothesis takes the candidate nearest its predicted
     normal and adds ``angle^2 / (var_normal + normal_noise_rad^2)`` to its score; once the
     scores differ by more than ``resolve_chi2`` the worse hypothesis is dropped (``resolved``).
+    One window adds at most ``max_step_chi2`` (default 4): the per-window normals have outliers
+    (6-DoF simulation, seed 2: single windows with chi2 jumps of 50-100 on the true branch), and
+    without the bound one such window dropped the true hypothesis at the second window.
     The false candidate's normal is the translation direction, which does not turn with the
     camera as a static plane's normal does, so rotation (or a turning velocity) resolves it.
     The relative variance of ``d`` accumulates ``dt^2 N^T Cov(v/d) N`` per window.
+
+    While two hypotheses live, :meth:`update` returns the better one's estimate and remembers
+    both; once one is dropped, the survivor's estimates of those windows become *revisions*
+    (:meth:`take_revisions`, keyed by update index, :attr:`n_updates` - 1 for the last call), so
+    that an offline caller can replace what it took from the loser. A camera whose velocity
+    turns with it gives both hypotheses the same normal prediction, and the choice is only
+    settled when the false candidate disappears (measured on the 6-DoF simulation, seed 2:
+    half a second later). :meth:`finish` settles the hypotheses still open at the end of a run
+    in favour of the better score.
     """
 
     def __init__(self, options: EgoMotionOptions | None = None, *, distance: float = 1.0,
-                 normal=None, resolve_chi2: float = 9.0, normal_noise_rad: float = 0.005):
+                 normal=None, resolve_chi2: float = 9.0, normal_noise_rad: float = 0.005,
+                 max_step_chi2: float = 4.0):
         self.options = dataclasses.replace(options or EgoMotionOptions(), solver="planar")
         self.options.validate()
         if not (isinstance(distance, (int, float)) and 0 < distance < math.inf):
             raise ConfigError(f"plane distance {distance!r} is invalid: expected a number > 0")
+        if not (isinstance(max_step_chi2, (int, float)) and max_step_chi2 > 0):
+            raise ConfigError(f"max_step_chi2 {max_step_chi2!r} is invalid: expected a number > 0")
         self._normal0 = (None if normal is None
                          else np.asarray(normal, float) / np.linalg.norm(normal))
         self._d0 = float(distance)
         self.resolve_chi2 = float(resolve_chi2)
         self.normal_noise_rad = float(normal_noise_rad)
+        self.max_step_chi2 = float(max_step_chi2)
         self._hyps: list[_PlaneHypothesis] = []
+        #: while ambiguous: (update index, key of the hypothesis returned, key -> estimate)
+        self._pending: list[tuple[int, int, dict[int, EgoMotionEstimate]]] = []
+        self._revisions: dict[int, EgoMotionEstimate] = {}
+        self.n_updates = 0      #: calls of :meth:`update` so far
+
+    def take_revisions(self) -> dict[int, EgoMotionEstimate]:
+        """Estimates of earlier updates (update index -> estimate) that the hypothesis chosen
+        since replaces, where it differs from the one returned then; cleared by the call."""
+        out, self._revisions = self._revisions, {}
+        return out
+
+    def finish(self) -> dict[int, EgoMotionEstimate]:
+        """Settle open hypotheses in favour of the better score (dropping the other) and return
+        :meth:`take_revisions`."""
+        if len(self._hyps) > 1:
+            self._settle(self._best())
+        return self.take_revisions()
+
+    def _settle(self, survivor: _PlaneHypothesis) -> None:
+        for k, returned, ests in self._pending:
+            if returned != survivor.key:
+                self._revisions[k] = ests[survivor.key]
+        self._pending.clear()
+        self._hyps = [survivor]
 
     @property
     def resolved(self) -> bool:
@@ -469,6 +510,8 @@ class PlanarTracker:
         """Estimate one window (see :func:`estimate_window`) and update the plane state. The
         returned estimate has ``v`` in ``"scaled"`` units (distance units / s), ``plane_normal``
         and ``plane_distance`` at the window middle, ``ambiguous`` until resolved."""
+        index = self.n_updates
+        self.n_updates += 1
         prior = MotionPrior(plane_normal=self.normal) if self._hyps else None
         est = estimate_window(xn, yn, vx_n, vy_n, t_us, self.options,
                               normal_speed=normal_speed, prior=prior)
@@ -487,7 +530,8 @@ class PlanarTracker:
             if self._normal0 is not None:
                 cands = sorted(cands, key=lambda c: -float(c.normal @ self._normal0))[:1]
             self._hyps = [_PlaneHypothesis(c.normal.copy(), self._d0, 0.0, c.omega_rad_s,
-                                           c.v_over_d * self._d0, t_mid) for c in cands]
+                                           c.v_over_d * self._d0, t_mid, key=k)
+                          for k, c in enumerate(cands)]
             chosen = {id(h): c for h, c in zip(self._hyps, cands)}
         else:
             chosen = {}
@@ -495,7 +539,7 @@ class PlanarTracker:
                 c = max(cands, key=lambda c: float(c.normal @ h.normal))
                 ang = float(np.arccos(np.clip(c.normal @ h.normal, -1.0, 1.0)))
                 var = np.trace(c.normal_covariance) / 2.0 + self.normal_noise_rad ** 2
-                h.score += ang * ang / var
+                h.score += min(ang * ang / var, self.max_step_chi2)
                 chosen[id(h)] = c
         dt = est.dt_s
         for h in self._hyps:
@@ -504,20 +548,26 @@ class PlanarTracker:
             h.omega = c.omega_rad_s.copy()
             h.v = c.v_over_d * h.distance
             h.rel_var_distance += dt * dt * float(c.normal @ c.covariance[3:, 3:] @ c.normal)
-        if len(self._hyps) == 2:
+        ests = {h.key: self._estimate_of(h, chosen[id(h)], est) for h in self._hyps}
+        best = self._best()
+        if len(self._hyps) > 1:
+            self._pending.append((index, best.key, ests))
             a, b = sorted(self._hyps, key=lambda h: h.score)
             if b.score - a.score > self.resolve_chi2:
-                self._hyps = [a]
-        h = self._best()
-        c = chosen[id(h)]
+                self._settle(a)
+        out = ests[best.key]
+        return dataclasses.replace(out, ambiguous=len(self._hyps) > 1)
+
+    @staticmethod
+    def _estimate_of(h: _PlaneHypothesis, c, est: EgoMotionEstimate) -> EgoMotionEstimate:
+        """The window's estimate under hypothesis ``h`` (which took candidate ``c``)."""
         T = np.eye(6)
         T[3:, 3:] *= h.distance
         cov = T @ c.covariance @ T.T
         cov[3:, 3:] += h.rel_var_distance * np.outer(h.v, h.v)
         return dataclasses.replace(
             est, omega_rad_s=h.omega.copy(), v=h.v.copy(), covariance=cov, v_units=V_SCALED,
-            plane_normal=h.normal.copy(), plane_distance=h.distance,
-            ambiguous=len(self._hyps) > 1)
+            plane_normal=h.normal.copy(), plane_distance=h.distance, ambiguous=True)
 
 
 class DepthScaleTracker:

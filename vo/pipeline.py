@@ -26,6 +26,7 @@ from pcaflow.datasets.sequence import Sequence
 from pcaflow.errors import CalibrationError, ConfigError, TrajectoryError
 from pcaflow.flow.run import default_options, iter_flow
 from pcaflow.vo.egomotion import (DepthScaleTracker, EgoMotionEstimate, EgoMotionOptions,
+                                  MotionPrior,
                                   PlanarTracker, estimate_window, relative_pose)
 from pcaflow.vo.fusion import FusionResult, RelativePoseMeasurement, fuse_relative_poses
 from pcaflow.vo.motion_field import se3_exp
@@ -257,18 +258,35 @@ def run_vo(seq: Sequence, config: dict | None = None,
     dt = vo.window_us * 1e-6
     big = np.diag([vo.degenerate_sigma ** 2 * dt * dt] * 6)
 
+    # planar tracker: update index -> (index in measurements, index in records) of the k -> k+1
+    # measurement taken from it, so that a later branch decision can revise it
+    planar_taken: dict[int, tuple[int, int]] = {}
+
+    def revise(revisions: dict) -> None:
+        for u, new in revisions.items():
+            m_i, r_i = planar_taken[u]
+            R, tr, cov = relative_pose(new, dt)
+            cov = 0.5 * (cov + cov.T) + 1e-12 * np.eye(6)
+            old = measurements[m_i]
+            measurements[m_i] = RelativePoseMeasurement(old.i, old.j, R, tr, cov)
+            records[r_i] = dataclasses.replace(
+                records[r_i], omega_rad_s=tuple(float(a) for a in new.omega_rad_s),
+                v_units_s=tuple(float(a) for a in new.v))
+
     def solve(j: int, data) -> None:
         nonlocal last_twist, degenerate, bridged
         t, xn, yn, vxn, vyn = data
         sub = _subsample(data, vo.max_events_per_window)
         if tracker is not None:
             est = tracker.update(sub[1], sub[2], sub[3], sub[4], sub[0].astype(np.int64))
+            if vo.solver == "planar" and est.valid:
+                planar_taken[tracker.n_updates - 1] = (len(measurements), len(records))
         else:
             est = estimate_window(sub[1], sub[2], sub[3], sub[4], sub[0].astype(np.int64), ego_solver)
         if on_window is not None:
             on_window(j, int(wins.t0 + (j + 1) * vo.window_us), est)
         if est.valid:
-            R, tr, cov = relative_pose(est, dt)
+            R, tr, cov = relative_pose(est, dt)   # (planar: its index is in planar_taken)
             if vo.solver == "rotation":
                 cov = cov + np.diag([0, 0, 0] + [vo.degenerate_sigma ** 2 * dt * dt] * 3)
             omega, v = est.omega_rad_s, est.v if vo.solver != "rotation" else np.zeros(3)
@@ -312,11 +330,14 @@ def run_vo(seq: Sequence, config: dict | None = None,
         # longer baselines: one window over the last b windows, scaled like the tracker
         history.append(data)
         for b in vo.baselines[1:]:
-            if len(history) < b or not est.valid or vo.solver == "rotation":
+            # (an open planar branch choice: which candidate of the long window would match it
+            # is not known yet, so the long baselines wait for a resolved tracker)
+            if len(history) < b or not est.valid or vo.solver == "rotation" or est.ambiguous:
                 continue
             joined = tuple(np.concatenate([h[i] for h in list(history)[-b:]]) for i in range(5))
             sub = _subsample(joined, vo.max_events_per_window)
-            long_est = estimate_window(sub[1], sub[2], sub[3], sub[4], sub[0].astype(np.int64), ego_solver)
+            long_est = estimate_window(sub[1], sub[2], sub[3], sub[4], sub[0].astype(np.int64),
+                                       ego_solver, prior=_plane_prior(tracker, vo.solver))
             if not long_est.valid:
                 continue
             scale = _tracker_scale(tracker, vo.solver)
@@ -327,6 +348,8 @@ def run_vo(seq: Sequence, config: dict | None = None,
             R, tr, cov = relative_pose(long_est, b * dt)
             cov = 0.5 * (cov + cov.T) + 1e-12 * np.eye(6)
             measurements.append(RelativePoseMeasurement(j + 1 - b, j + 1, R, tr, cov))
+        if vo.solver == "planar":
+            revise(tracker.take_revisions())
 
     chunking = {} if chunk_events is None else {"chunk_events": int(chunk_events)}
     for events, cols in iter_flow(seq.events, vo.flow_method, options=flow_options, camera=camera,
@@ -359,6 +382,8 @@ def run_vo(seq: Sequence, config: dict | None = None,
             break
         _fill_gaps(j, records, solve, wins)
         solve(j, wins.pop(j))
+    if vo.solver == "planar":
+        revise(tracker.finish())
     if len(measurements) == 0:
         raise ConfigError(f"{seq.path}: no window of {vo.window_us} µs with valid flow: the "
                           f"sequence is too short or has too few events for visual odometry")
@@ -419,7 +444,8 @@ def _bridge(data, history: deque, vo: VoOptions, ego_solver: EgoMotionOptions, t
         parts = past[len(past) - (b - 1):] + [data]
         joined = tuple(np.concatenate([h[i] for h in parts]) for i in range(5))
         sub = _subsample(joined, vo.max_events_per_window)
-        est = estimate_window(sub[1], sub[2], sub[3], sub[4], sub[0].astype(np.int64), ego_solver)
+        est = estimate_window(sub[1], sub[2], sub[3], sub[4], sub[0].astype(np.int64), ego_solver,
+                              prior=_plane_prior(tracker, vo.solver))
         if not est.valid:
             continue
         est = dataclasses.replace(est, v=est.v * scale, covariance=_scale_cov(est.covariance, scale))
@@ -443,6 +469,14 @@ def _tracker_scale(tracker, solver: str) -> float | None:
         return tracker.distance
     if solver == "general":
         return tracker.speed
+    return None
+
+
+def _plane_prior(tracker, solver: str) -> MotionPrior | None:
+    """Planar: the tracker's current normal, so that a multi-window solve takes the candidate
+    of the tracker's branch of the two-fold ambiguity (not merely the first)."""
+    if solver == "planar" and tracker.normal is not None:
+        return MotionPrior(plane_normal=tracker.normal)
     return None
 
 
