@@ -26,7 +26,6 @@ from pcaflow.datasets.sequence import Sequence
 from pcaflow.errors import CalibrationError, ConfigError, TrajectoryError
 from pcaflow.flow.run import default_options, iter_flow
 from pcaflow.vo.egomotion import (DepthScaleTracker, EgoMotionEstimate, EgoMotionOptions,
-                                  MotionPrior,
                                   PlanarTracker, estimate_window, relative_pose)
 from pcaflow.vo.fusion import FusionResult, RelativePoseMeasurement, fuse_relative_poses
 from pcaflow.vo.motion_field import se3_exp
@@ -336,8 +335,7 @@ def run_vo(seq: Sequence, config: dict | None = None,
                 continue
             joined = tuple(np.concatenate([h[i] for h in list(history)[-b:]]) for i in range(5))
             sub = _subsample(joined, vo.max_events_per_window)
-            long_est = estimate_window(sub[1], sub[2], sub[3], sub[4], sub[0].astype(np.int64),
-                                       ego_solver, prior=_plane_prior(tracker, vo.solver))
+            long_est = estimate_window(sub[1], sub[2], sub[3], sub[4], sub[0].astype(np.int64), ego_solver)
             if not long_est.valid:
                 continue
             scale = _tracker_scale(tracker, vo.solver)
@@ -444,8 +442,7 @@ def _bridge(data, history: deque, vo: VoOptions, ego_solver: EgoMotionOptions, t
         parts = past[len(past) - (b - 1):] + [data]
         joined = tuple(np.concatenate([h[i] for h in parts]) for i in range(5))
         sub = _subsample(joined, vo.max_events_per_window)
-        est = estimate_window(sub[1], sub[2], sub[3], sub[4], sub[0].astype(np.int64), ego_solver,
-                              prior=_plane_prior(tracker, vo.solver))
+        est = estimate_window(sub[1], sub[2], sub[3], sub[4], sub[0].astype(np.int64), ego_solver)
         if not est.valid:
             continue
         est = dataclasses.replace(est, v=est.v * scale, covariance=_scale_cov(est.covariance, scale))
@@ -469,14 +466,6 @@ def _tracker_scale(tracker, solver: str) -> float | None:
         return tracker.distance
     if solver == "general":
         return tracker.speed
-    return None
-
-
-def _plane_prior(tracker, solver: str) -> MotionPrior | None:
-    """Planar: the tracker's current normal, so that a multi-window solve takes the candidate
-    of the tracker's branch of the two-fold ambiguity (not merely the first)."""
-    if solver == "planar" and tracker.normal is not None:
-        return MotionPrior(plane_normal=tracker.normal)
     return None
 
 
