@@ -47,7 +47,7 @@ def run_flow_eval(out_md: Path, *, duration_s: float = 1.0, repeats: int = 3, se
         rows, runs = X.accuracy_table(sim.events, sim.normal_flow_px_s, sim.flow_px_s,
                                       sim.lifetime_s, methods=tuple(methods) + tuple(X.VARIANTS),
                                       repeats=repeats,
-                                      signal=~sim.is_noise)
+                                      signal=~sim.is_noise, gt_normal_at=sim.normal_flow_at)
         acc[motion] = (sim, rows, runs)
         for r in rows:
             log(f"  {r.method:13s} coverage {r.vs_normal.coverage:.3f} rel.mag {r.vs_normal.rel_magnitude:.3f} "
@@ -95,11 +95,21 @@ def run_flow_eval(out_md: Path, *, duration_s: float = 1.0, repeats: int = 3, se
         "about 0.13 or more, while its table gives 0.069 (rotation: 11.85° forces ≈ 0.2, the table "
         "gives 0.081). Its column can only be an error of the magnitude.",
         "",
+        "*At t_ref*: the same errors against the normal flow at the estimate's reference time "
+        "`t_ref_us` (the mean time of the plane's support, which lies behind the edge: "
+        "1.6–1.7 lifetimes before the event) instead of at the event's time: the motion field at "
+        "the event's pixel at t_ref, projected on the event's normal. A plane fitted to the last "
+        "few lifetimes describes the edge's average motion over them, so where the motion "
+        "changes fast relative to its speed (the slow image motion near the sinusoidal "
+        "trajectories' reversals) the error at the event's time is mostly this lag, not a "
+        "wrong plane. The baselines report no reference time (–). The main columns stay at the "
+        "event's time, as in the paper.",
+        "",
     ]
     for motion, (sim, rows, runs) in acc.items():
         lines += [f"## Table 2 — {motion}-dominant motion ({len(sim.events):,} events)", "",
-                  "| method | coverage | rel. magnitude (normal) | rel. AEPE (normal) | AAE ° (normal) | median rel. mag. / rel. EPE / ° (normal) | rel. AEPE (full) | AAE ° (full) | lifetime median rel. error | paper Magnitude (rel.) | paper AAE ° |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|"]
+                  "| method | coverage | rel. magnitude (normal) | rel. AEPE (normal) | AAE ° (normal) | median rel. mag. / rel. EPE / ° (normal) | rel. magnitude / rel. AEPE (normal at t_ref) | rel. AEPE (full) | AAE ° (full) | lifetime median rel. error | paper Magnitude (rel.) | paper AAE ° |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in rows:
             p = X.PAPER_TABLE2[motion].get(r.method) or (X.PAPER_TABLE2[motion].get("plane") if r.method == "plane-sg" else None)
             n, f = r.vs_normal, r.vs_full
@@ -108,7 +118,8 @@ def run_flow_eval(out_md: Path, *, duration_s: float = 1.0, repeats: int = 3, se
                 f"{_fmt(n.rel_aepe)} ± {_fmt(n.rel_aepe_std)} | "
                 f"{_fmt(n.aae_deg, '.2f')} ± {_fmt(n.aae_std, '.2f')} | "
                 f"{_fmt(n.median_rel_magnitude)} / {_fmt(n.median_rel_aepe)} / {_fmt(n.median_aae_deg, '.2f')} | "
-                f"{_fmt(f.rel_aepe)} ± {_fmt(f.rel_aepe_std)} | {_fmt(f.aae_deg, '.2f')} ± {_fmt(f.aae_std, '.2f')} | "
+                + (f"{_fmt(q.rel_magnitude)} / {_fmt(q.rel_aepe)} | " if (q := r.vs_normal_at_ref) else "– | ")
+                + f"{_fmt(f.rel_aepe)} ± {_fmt(f.rel_aepe_std)} | {_fmt(f.aae_deg, '.2f')} ± {_fmt(f.aae_std, '.2f')} | "
                 f"{_fmt(r.lifetime_rel_error_median)} | "
                 + (f"{p[0]:.3f} ± {p[1]:.3f} | {p[2]:.2f} ± {p[3]:.2f} |" if p else "– | – |"))
         lines += ["", "The paper's \"Local Plane\" row is listed beside both our plane variants. "

@@ -189,6 +189,29 @@ class SimulationResult:
     sample_max_displacement_px: np.ndarray
     scene_info: dict[str, Any]
 
+    def normal_flow_at(self, t_us, index=None) -> np.ndarray:
+        """Normal flow (N, 2) px/s of events at other times: the motion field at each event's
+        pixel at ``t_us`` (int64 µs, one per event, same time base as the events), projected on
+        the event's own normal direction (that of ``normal_flow_px_s``, the intensity gradient
+        at the event's time: the edge that made it). ``index``: the events (default all), in
+        the order of ``t_us``. Used to score a flow estimate at the time it describes
+        (``FlowResult.t_ref_us``); ``t_us = events.t`` gives ``normal_flow_px_s`` back.
+        """
+        idx = np.arange(len(self.events)) if index is None else np.asarray(index)
+        t_us = np.asarray(t_us, np.int64)
+        if t_us.shape != idx.shape:
+            raise ValueError(f"normal_flow_at: {t_us.shape[0] if t_us.ndim else 1} times for "
+                             f"{idx.shape[0]} events")
+        renderer, _, _ = _scene(self.options, _rngs(self.options.seed))
+        flow = renderer.flow_and_gradient(self.events.x[idx], self.events.y[idx],
+                                          (t_us - self.options.t0_us) * 1e-6)
+        if flow is None:
+            raise _no_ray(self.options, float("nan"))
+        n = self.normal_flow_px_s[idx]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            unit = n / np.hypot(n[:, 0], n[:, 1])[:, None]
+        return np.einsum("ni,ni->n", flow[0], unit)[:, None] * unit
+
 
 # -- simulation ------------------------------------------------------------------------------
 def _rngs(seed: int) -> dict[str, np.random.Generator]:

@@ -99,15 +99,22 @@ class AccuracyRow:
     vs_full: FlowErrors
     us_per_event: float
     lifetime_rel_error_median: float
+    #: against the normal flow at the estimate's reference time ``t_ref_us`` (None: the method
+    #: reports no reference time, or no ``gt_normal_at`` was given)
+    vs_normal_at_ref: FlowErrors | None = None
 
 
 def accuracy_table(events: EventArray, gt_normal: np.ndarray, gt_full: np.ndarray,
                    gt_lifetime_s: np.ndarray, methods=ALL_METHODS, repeats: int = 3,
-                   signal: np.ndarray | None = None) -> tuple[list[AccuracyRow], dict[str, MethodRun]]:
+                   signal: np.ndarray | None = None,
+                   gt_normal_at=None) -> tuple[list[AccuracyRow], dict[str, MethodRun]]:
     """Errors of every method against the simulator's normal and full flow (px/s).
 
     ``signal``: mask of events that are not background noise; noise events have no ground
     truth and are excluded from the error statistics (but count in the coverage denominator).
+    ``gt_normal_at(t_us, index)``: the normal flow (len(index), 2) of the events ``index`` at the
+    times ``t_us`` (e.g. :meth:`SimulationResult.normal_flow_at`); with it, methods that report a
+    reference time (``t_ref_us``, the PCA family) are also scored at that time.
     """
     rows, runs = [], {}
     m = np.ones(len(events), bool) if signal is None else np.asarray(signal, bool)
@@ -124,8 +131,14 @@ def accuracy_table(events: EventArray, gt_normal: np.ndarray, gt_full: np.ndarra
         vf = flow_errors(r.vx, r.vy, ok, gt_full[:, 0], gt_full[:, 1])
         lt_ok = ok & np.isfinite(r.lifetime_s) & np.isfinite(gt_lifetime_s) & (gt_lifetime_s > 0)
         rel = np.abs(r.lifetime_s[lt_ok] - gt_lifetime_s[lt_ok]) / gt_lifetime_s[lt_ok]
+        vr = None
+        if gt_normal_at is not None and r.t_ref_us is not None:
+            idx = np.flatnonzero(ok)
+            at_ref = np.full((len(events), 2), np.nan)
+            at_ref[idx] = gt_normal_at(r.t_ref_us[idx], idx)
+            vr = flow_errors(r.vx, r.vy, ok, at_ref[:, 0], at_ref[:, 1])
         rows.append(AccuracyRow(method, vn, vf, run.us_per_event,
-                                float(np.median(rel)) if rel.size else float("nan")))
+                                float(np.median(rel)) if rel.size else float("nan"), vr))
         runs[method] = run
     return rows, runs
 

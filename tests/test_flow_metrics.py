@@ -42,3 +42,37 @@ def test_lifetime_stats_max_bin_and_share():
 def test_lifetime_errors():
     r = lifetime_errors([0.01, 0.02, np.nan], [True, True, True], [0.01, 0.01, 0.01])
     assert r["n"] == 2 and r["mean_rel"] == pytest.approx(0.5) and r["median_rel"] == pytest.approx(0.5)
+
+
+def test_accuracy_table_scores_pca_also_at_its_reference_time():
+    """With ``gt_normal_at``, the PCA family is scored against the ground truth at ``t_ref_us``
+    too; a ground truth that does not change in time gives the same errors at both times, and a
+    method without a reference time (lk) gets none."""
+    from pcaflow.datasets.simulator import SimulatorOptions, simulate
+    from pcaflow.flow.experiments import accuracy_table
+    sim = simulate(SimulatorOptions(scene="checkerboard", motion="translation", duration_s=0.15,
+                                    seed=0, width=120, height=90))
+    seen = []
+
+    def constant(t_us, index):
+        seen.append((np.asarray(t_us).copy(), np.asarray(index).copy()))
+        return sim.normal_flow_px_s[index]
+
+    rows, runs = accuracy_table(sim.events, sim.normal_flow_px_s, sim.flow_px_s, sim.lifetime_s,
+                                methods=("pca", "lk"), repeats=1, signal=~sim.is_noise,
+                                gt_normal_at=constant)
+    pca, lk = rows
+    assert lk.vs_normal_at_ref is None and pca.vs_normal_at_ref is not None
+    assert pca.vs_normal.n > 1000
+    assert pca.vs_normal_at_ref == pca.vs_normal
+    t_us, index = seen[0]
+    r = runs["pca"].result
+    np.testing.assert_array_equal(index, np.flatnonzero(r.valid & ~sim.is_noise))
+    np.testing.assert_array_equal(t_us, r.t_ref_us[index])
+    assert np.all(t_us < sim.events.t[index])       # the support lies behind the edge
+    # against the true motion at t_ref the speed error is smaller: the plane describes the edge
+    # over its support, behind the event (measured here 0.114 at the event's time, 0.098 at t_ref)
+    rows, _ = accuracy_table(sim.events, sim.normal_flow_px_s, sim.flow_px_s, sim.lifetime_s,
+                             methods=("pca",), repeats=1, signal=~sim.is_noise,
+                             gt_normal_at=sim.normal_flow_at)
+    assert rows[0].vs_normal_at_ref.rel_magnitude < rows[0].vs_normal.rel_magnitude

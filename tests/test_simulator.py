@@ -264,6 +264,29 @@ def test_flow_is_the_displacement_of_the_seen_plane_point(sim_6dof):
     assert 5.0 < np.median(speed) < 200.0  # fx = 40 px here: a fifth of the full-size speeds
 
 
+def test_normal_flow_at_other_times(sim_6dof):
+    """``normal_flow_at``: the motion field at the event's pixel at another time (checked by
+    projecting the seen plane point, as above), along the event's own normal direction."""
+    opt, ev = sim_6dof.options, sim_6dof.events
+    sig = np.flatnonzero(~sim_6dof.is_noise & (np.hypot(*sim_6dof.normal_flow_px_s.T) > 1e-6))
+    idx = sig[_pick(len(sig), 100, seed=3)]
+    np.testing.assert_allclose(sim_6dof.normal_flow_at(ev.t[idx], idx),
+                               sim_6dof.normal_flow_px_s[idx], rtol=1e-12, atol=1e-12)
+    t_ref = ev.t[idx] - 7_000
+    got = sim_6dof.normal_flow_at(t_ref, idx)
+    h = 1e-5
+    for k, i in enumerate(idx):
+        t = (int(t_ref[k]) - opt.t0_us) * 1e-6
+        point, _ = plane_point(*pose_P(sim_6dof.motion, t), (float(ev.x[i]), float(ev.y[i])), *_cam(opt))
+        u = (project(*pose_P(sim_6dof.motion, t + h), point, *_cam(opt))
+             - project(*pose_P(sim_6dof.motion, t - h), point, *_cam(opt))) / (2 * h)
+        n = sim_6dof.normal_flow_px_s[i] / np.hypot(*sim_6dof.normal_flow_px_s[i])
+        np.testing.assert_allclose(got[k], (u @ n) * n, rtol=1e-5, atol=1e-4)
+    assert not np.allclose(got, sim_6dof.normal_flow_px_s[idx])    # the motion does change
+    with pytest.raises(ValueError, match="2 times for 100 events"):
+        sim_6dof.normal_flow_at(t_ref[:2], idx)
+
+
 def test_normal_flow_and_lifetime_from_the_rendered_gradient(sim_6dof):
     opt, ev = sim_6dof.options, sim_6dof.events
     texture = sim_scene.make_texture(opt.scene, simulator._rngs(opt.seed)["texture"])
