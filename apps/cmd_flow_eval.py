@@ -15,7 +15,7 @@ def add_parser(sub) -> None:
                        description="Simulate checkerboard sequences with translation- and "
                        "rotation-dominant motion and the stripes scene, run every flow method, "
                        "and measure AEPE, relative AEPE, relative magnitude error, AAE (against "
-                       "normal and full flow), "
+                       "normal and full flow; the PCA family also at its reference time t_ref), "
                        "coverage, lifetime statistics (Table 1, also on the real stripes.mat) and "
                        "time per event. Writes Markdown tables laid out like the paper's with its "
                        "numbers beside ours, and figures beside the report.")

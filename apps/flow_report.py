@@ -52,7 +52,9 @@ def run_flow_eval(out_md: Path, *, duration_s: float = 1.0, repeats: int = 3, se
         for r in rows:
             log(f"  {r.method:13s} coverage {r.vs_normal.coverage:.3f} rel.mag {r.vs_normal.rel_magnitude:.3f} "
                 f"rel.AEPE {r.vs_normal.rel_aepe:.3f} "
-                f"AAE {r.vs_normal.aae_deg:.2f} deg (normal flow); {r.us_per_event:.3f} us/event")
+                f"AAE {r.vs_normal.aae_deg:.2f} deg (normal flow)"
+                + (f", rel.mag {r.vs_normal_at_ref.rel_magnitude:.3f} at t_ref" if r.vs_normal_at_ref else "")
+                + f"; {r.us_per_event:.3f} us/event")
     summary["accuracy"] = {m: [dataclass_row(r) for r in rows] for m, (_, rows, _) in acc.items()}
 
     # -- Table 1: lifetimes ------------------------------------------------------------------
