@@ -128,7 +128,11 @@ def run_flow_eval(out_md: Path, *, duration_s: float = 1.0, repeats: int = 3, se
                   "`+planar`: the same method with the planarity test (λmin/λmid ≤ 0.05), a refit on "
                   "the consensus inliers and the refresh-free surface (`--pca-max-eigen-ratio 0.05 "
                   "--pca-refit-inliers --pca-surface-refresh-us 40000`), off by default because they "
-                  "move the 12 ms lifetime mode of the real stripes.mat by 5 %.", ""]
+                  "move the 12 ms lifetime mode of the real stripes.mat by 5 %. `pca-weighted+orient`: "
+                  "the weighted regularization with each stored flow's weight also multiplied by "
+                  "max(cos θ, 0)^64, θ the angle to the event's own PCA flow "
+                  "(`--weighted-orientation-power 64`; the paper weights by time only): "
+                  "neighbours of another orientation no longer pull the mean.", ""]
 
     def life_rows(rows, title, note):
         out = [f"## Table 1 — lifetimes, {title}", "", note, "",

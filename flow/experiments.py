@@ -25,22 +25,26 @@ from pcaflow.flow.result import FlowResult
 
 ALL_METHODS = ("pca", "pca-weighted", "pca-levels", "plane", "plane-sg", "lk")
 
-#: Variants reported beside the paper's methods: label -> (method, option overrides). The
-#: planarity test, inlier refit and refresh-free surface (see PcaFlowOptions) cut the error
-#: tails on the checkerboard; they move the real stripes.mat 12 ms lifetime mode by 5 %, so
-#: they are not the defaults.
-PLANAR_PCA = {"planarity": 0.05, "refit": True, "refresh_us": 40_000}
-VARIANTS = {"pca+planar": ("pca", PLANAR_PCA), "pca-levels+planar": ("pca-levels", PLANAR_PCA)}
+#: Variants reported beside the paper's methods: label -> (method, option overrides per
+#: component). ``+planar``: the planarity test, inlier refit and refresh-free surface (see
+#: PcaFlowOptions) cut the error tails on the checkerboard; they move the real stripes.mat 12 ms
+#: lifetime mode by 5 %, so they are not the defaults. ``+orient``: the weighted regularization
+#: with the orientation weight ``cos^64`` (WeightedOptions.orientation_power; the paper weights
+#: by time only).
+PLANAR_PCA = {"pca": {"max_eigen_ratio": 0.05, "refit_inliers": True, "surface_refresh_us": 40_000}}
+ORIENTED_WEIGHTS = {"weighted": {"orientation_power": 64.0}}
+VARIANTS = {"pca+planar": ("pca", PLANAR_PCA), "pca-levels+planar": ("pca-levels", PLANAR_PCA),
+            "pca-weighted+orient": ("pca-weighted", ORIENTED_WEIGHTS)}
 
 
 def variant_options(method: str, overrides: dict) -> dict:
-    """Option dataclasses of ``method`` with the planarity test / refit switched on."""
+    """Option dataclasses of ``method`` (its defaults) with ``overrides``:
+    component name -> {field: value}."""
     import dataclasses as _dc
     from pcaflow.flow.run import default_options
     opts = default_options(method)
-    opts["pca"] = _dc.replace(opts["pca"], max_eigen_ratio=overrides["planarity"],
-                              refit_inliers=overrides["refit"],
-                              surface_refresh_us=overrides["refresh_us"])
+    for component, fields in overrides.items():
+        opts[component] = _dc.replace(opts[component], **fields)
     return opts
 
 #: The paper's Table 2: (relative AEPE, its std, AAE deg, its std) per sequence and method.

@@ -210,10 +210,12 @@ class WeightedOptions:
     min_dt_us: int = 1_000            #: µs, lower bound of the time difference in the weights
     max_age_us: int = 50_000          #: µs, older stored flows are ignored
     fill_invalid: bool = False
-    #: k of an orientation weight ``max(cos, 0)^k`` (angle between a stored flow and the event's
-    #: own PCA flow; 0 = off, the paper). Measured k = 16 with the planarity test on: rel. AEPE
-    #: 0.0928 -> 0.0907 (checkerboard), 0.1336 -> 0.1317 (shapes): negligible, so off.
-    orientation_power: float = 0.0
+    #: The orientation weight ``max(cos, 0)^k`` (the angle between a stored flow and the event's
+    #: own PCA flow) multiplies the time weight; 0 = off, the paper. Measured (checkerboard, 1 s,
+    #: seed 0, against normal flow), translation / rotation AAE: k = 0: 6.71 / 6.32 deg; 16:
+    #: 5.84 / -; 32: 5.70 / 5.50; 64: 5.65 / 5.43; 128: 5.67 / 5.42 (pca: 5.87 / 5.52); stripes
+    #: lifetimes unchanged. Off by default to keep the paper's eq. (13); flow-eval reports k = 64.
+    orientation_power: float = 0.0    #: k of an orientation weight max(cos, 0)^k (0 = off, paper)
 
     def validate(self) -> "WeightedOptions":
         n = self.neighbourhood
