@@ -335,6 +335,33 @@ def test_planar_tracker_one_window_cannot_settle_the_branch():
         PlanarTracker(max_step_chi2=0.0)
 
 
+def test_planar_tracker_tracked_normal():
+    """``normal_gain``: the tracked normal averages the windows' noisy normals (measured here:
+    mean error 0.51 -> 0.22 deg over 17 windows) and the twist refitted with it stays as good
+    (direction of v 0.405 -> 0.405 deg, omega unchanged); the gain is validated."""
+    omega, v = np.array([0.4, -0.9, 0.3]), np.array([0.3, 0.05, 1.0])
+    errors = {}
+    for g in (0.0, 0.1):
+        windows = list(_plane_sequence(np.random.default_rng(10), 20, 0.05, omega, v))
+        tracker, ests = PlanarTracker(normal_gain=g), []
+        for d, _, _ in windows:
+            ests.append(tracker.update(d.xn, d.yn, d.vx_n, d.vy_n, d.t_us))
+            for u, e in tracker.take_revisions().items():
+                ests[u] = e
+        assert tracker.resolved and all(e.valid for e in ests)
+        after = list(zip(ests, windows))[3:]
+        errors[g] = (np.mean([_angle_deg(e.plane_normal, N) for e, (_, N, _) in after]),
+                     np.mean([_angle_deg(e.v, v) for e, _ in after]))
+        assert max(np.linalg.norm(e.omega_rad_s - omega) for e, _ in after) < 0.02
+        for e, _ in after:     # a covariance for every refitted window
+            assert np.all(np.isfinite(e.covariance)) and np.all(np.linalg.eigvalsh(e.covariance) > 0)
+    assert errors[0.1][0] < 0.6 * errors[0.0][0]
+    assert errors[0.1][1] < 1.05 * errors[0.0][1]
+    for bad in (-0.1, 1.0, "x"):
+        with pytest.raises(ConfigError, match="normal_gain"):
+            PlanarTracker(normal_gain=bad)
+
+
 def test_planar_tracker_with_a_known_normal_is_resolved_at_once_and_metric():
     rng = np.random.default_rng(11)
     omega, v = np.array([0.4, -0.9, 0.3]), np.array([0.3, 0.05, 1.0])

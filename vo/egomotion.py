@@ -448,11 +448,18 @@ class PlanarTracker:
     settled when the false candidate disappears (measured on the 6-DoF simulation, seed 2:
     half a second later). :meth:`finish` settles the hypotheses still open at the end of a run
     in favour of the better score.
+
+    Tracked normal (``normal_gain`` g > 0, once resolved): the window's own normal is noisy
+    (6-DoF simulation: median 6.8 deg off the true one), so the tracker keeps
+    ``N = normalize((1 - g) N_pred + g N_window)`` and refits the window's ``(omega, v/d)`` with
+    that normal known (6 unknowns, robust as the other fits; the covariance adds the normal's,
+    taken as the window normal's own, through ``d theta / d N``). With g = 0 the window's
+    8-parameter candidate is used as it is.
     """
 
     def __init__(self, options: EgoMotionOptions | None = None, *, distance: float = 1.0,
                  normal=None, resolve_chi2: float = 9.0, normal_noise_rad: float = 0.005,
-                 max_step_chi2: float = 4.0):
+                 max_step_chi2: float = 4.0, normal_gain: float = 0.0):
         self.options = dataclasses.replace(options or EgoMotionOptions(), solver="planar")
         self.options.validate()
         if not (isinstance(distance, (int, float)) and 0 < distance < math.inf):
@@ -465,6 +472,9 @@ class PlanarTracker:
         self.resolve_chi2 = float(resolve_chi2)
         self.normal_noise_rad = float(normal_noise_rad)
         self.max_step_chi2 = float(max_step_chi2)
+        if not (isinstance(normal_gain, (int, float)) and 0.0 <= normal_gain < 1.0):
+            raise ConfigError(f"normal_gain {normal_gain!r} is invalid: expected a number in [0, 1)")
+        self.normal_gain = float(normal_gain)
         self._hyps: list[_PlaneHypothesis] = []
         #: while ambiguous: (update index, key of the hypothesis returned, key -> estimate)
         self._pending: list[tuple[int, int, dict[int, EgoMotionEstimate]]] = []
@@ -541,6 +551,10 @@ class PlanarTracker:
                 var = np.trace(c.normal_covariance) / 2.0 + self.normal_noise_rad ** 2
                 h.score += min(ang * ang / var, self.max_step_chi2)
                 chosen[id(h)] = c
+        if len(self._hyps) == 1 and self.normal_gain > 0.0:
+            h = self._hyps[0]
+            chosen[id(h)] = self._known_normal_candidate(h.normal, chosen[id(h)], xn, yn, vx_n,
+                                                         vy_n, t_us, normal_speed)
         dt = est.dt_s
         for h in self._hyps:
             c = chosen[id(h)]
@@ -557,6 +571,38 @@ class PlanarTracker:
                 self._settle(a)
         out = ests[best.key]
         return dataclasses.replace(out, ambiguous=len(self._hyps) > 1)
+
+    def _known_normal_candidate(self, normal_pred, c: PlaneCandidate, xn, yn, vx_n, vy_n,
+                                t_us, normal_speed) -> PlaneCandidate:
+        """The window's twist with the plane normal known: the tracked normal ``normal_pred``
+        (propagated to the window) moved towards the window's own ``c.normal`` by
+        ``normal_gain``, and ``(omega, v/d)`` refitted robustly with it, 6 unknowns instead of
+        the 8 of the planar flow. ``c`` itself if that fit fails."""
+        g = self.normal_gain
+        N = (1.0 - g) * normal_pred + g * c.normal
+        N /= np.linalg.norm(N)
+        x, y, nx, ny, m, _, ok = _arrays(xn, yn, vx_n, vy_n, t_us, normal_speed)
+        x, y, nx, ny, m = x[ok], y[ok], nx[ok], ny[ok], m[ok]
+        rho = x * N[0] + y * N[1] + N[2]            # inverse depth times the distance
+        cr, br = normal_flow_rows(x, y, nx, ny)
+        J = np.concatenate([br, rho[:, None] * cr], axis=1)
+        Jt = None
+        if self.options.direction_sigma_rad > 0:
+            ct, bt = normal_flow_rows(x, y, -ny, nx)
+            Jt = np.concatenate([bt, rho[:, None] * ct], axis=1)
+        fit = S.robust_linear(J, m, self.options, Jt)
+        if fit.status.reason != EgoReason.OK:
+            return c
+        # the normal is not exact: first-order propagation of its covariance into the twist,
+        # d theta / d N = -(J^T W J)^-1 J^T W D with rows D_i = (c_i . w) xbar_i
+        xbar = np.stack([x, y, np.ones_like(x)], axis=1)
+        D = (cr @ fit.theta[3:])[:, None] * xbar
+        WJ = fit.weights[:, None] * J
+        G = -np.linalg.solve(J.T @ WJ, WJ.T @ D)
+        cov_n = c.normal_covariance
+        cov = fit.cov + G @ cov_n @ G.T
+        return PlaneCandidate(fit.theta[:3].copy(), fit.theta[3:].copy(), N, 0.5 * (cov + cov.T),
+                              cov_n, float(np.mean(rho > 0)))
 
     @staticmethod
     def _estimate_of(h: _PlaneHypothesis, c, est: EgoMotionEstimate) -> EgoMotionEstimate:

@@ -57,6 +57,10 @@ class VoOptions:
     ``t - min(k lifetime, max)``. Measured with the estimate on the 6-DoF simulation (seed 0):
     per-window angular-velocity error 15.3 % without the delay, 10.7 % with k = 1, 8.6 % with
     k = 1.5, 12.2 % with k = 2. The delay is capped at ``max_flow_delay_us`` either way.
+    ``plane_normal_gain``: planar solver, the tracker's ``normal_gain`` (the k -> k+1 twist is
+    refitted with the tracked plane normal moved by this fraction towards the window's own; 0:
+    the window's own 8-parameter fit). Measured on the 6-DoF simulation (2 s, seeds 0 / 1 / 2):
+    see ``docs/algorithms.md``, "Tracked plane normal".
     """
 
     flow_method: str = "pca"
@@ -74,6 +78,7 @@ class VoOptions:
     flow_delay_lifetimes: float = 1.5
     max_flow_delay_us: int = 50_000
     bridge_windows: int = 3
+    plane_normal_gain: float = 0.1
 
     def validate(self) -> "VoOptions":
         def bad(name, expected):
@@ -106,6 +111,8 @@ class VoOptions:
             bad("max_flow_delay_us", "an integer >= 0")
         if not (isinstance(self.bridge_windows, int) and 1 <= self.bridge_windows <= 8):
             bad("bridge_windows", "an integer in [1, 8]")
+        if not (isinstance(self.plane_normal_gain, (int, float)) and 0 <= self.plane_normal_gain < 1):
+            bad("plane_normal_gain", "a number in [0, 1)")
         return self
 
 
@@ -238,7 +245,7 @@ def run_vo(seq: Sequence, config: dict | None = None,
                                "or a calibration file); this sequence has none")
     camera = seq.camera
     if vo.solver == "planar":
-        tracker = PlanarTracker(ego, distance=vo.initial_scale)
+        tracker = PlanarTracker(ego, distance=vo.initial_scale, normal_gain=vo.plane_normal_gain)
     elif vo.solver == "general":
         tracker = DepthScaleTracker(ego, initial_speed=vo.initial_scale)
     else:
