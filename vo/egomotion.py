@@ -590,7 +590,8 @@ class PlanarTracker:
         if self.options.direction_sigma_rad > 0:
             ct, bt = normal_flow_rows(x, y, -ny, nx)
             Jt = np.concatenate([bt, rho[:, None] * ct], axis=1)
-        fit = S.robust_linear(J, m, self.options, Jt)
+        fit = S.robust_linear(J, m, self.options, Jt,
+                              theta0=np.concatenate([c.omega_rad_s, c.v_over_d]))
         if fit.status.reason != EgoReason.OK:
             return c
         # the normal is not exact: first-order propagation of its covariance into the twist,

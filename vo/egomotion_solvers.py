@@ -202,9 +202,10 @@ def event_scales(Jt: np.ndarray | None, theta: np.ndarray, s0: float, sigma_dir:
     return np.sqrt(1.0 + (sigma_dir * ut / s0) ** 2)
 
 
-def robust_linear(J: np.ndarray, m: np.ndarray, opts, Jt: np.ndarray | None = None
-                  ) -> LinearFit:
-    """IRLS (from LMedS unless ``robust_init == "none"``) for ``J theta = m``; see module doc.
+def robust_linear(J: np.ndarray, m: np.ndarray, opts, Jt: np.ndarray | None = None,
+                  theta0: np.ndarray | None = None) -> LinearFit:
+    """IRLS (from LMedS unless ``robust_init == "none"``, or from ``theta0`` when given, e.g.
+    a robust estimate of a bigger model) for ``J theta = m``; see module doc.
 
     ``Jt``: rows of the tangential flow (see :func:`event_scales`); with it and
     ``opts.direction_sigma_rad > 0`` the residuals are heteroscedastic, event ``i`` having the
@@ -223,7 +224,9 @@ def robust_linear(J: np.ndarray, m: np.ndarray, opts, Jt: np.ndarray | None = No
         return _failed_linear(n, p, cond0, EgoReason.ILL_CONDITIONED,
                               f"equilibrated normal matrix has condition {cond0:.3g} > "
                               f"max_condition={opts.max_condition:.3g}")
-    if loss != "none" and opts.robust_init == "lmeds":
+    if theta0 is not None:
+        theta = np.array(theta0, dtype=float)
+    elif loss != "none" and opts.robust_init == "lmeds":
         theta = _lmeds(J, m, opts.lmeds_iterations, np.random.default_rng(opts.seed))
     else:
         theta = _solve_sym(J.T @ J, J.T @ m)
