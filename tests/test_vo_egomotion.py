@@ -491,6 +491,18 @@ def test_relative_pose_is_the_se3_exponential_with_propagated_covariance():
         deltas.append(np.concatenate(mf.se3_log(R.T @ Rs, R.T @ (ts - t))))
     emp = np.cov(np.array(deltas).T)
     assert np.allclose(np.diag(emp), np.diag(cov), rtol=0.1)
+    # the analytic Jacobian against central differences of Log(T_hat^-1 Exp(dt xi))
+    xi0, h, J = np.concatenate([est.omega_rad_s, est.v]), 1e-6, np.empty((6, 6))
+    for j in range(6):
+        logs = []
+        for sgn in (1.0, -1.0):
+            p = xi0.copy()
+            p[j] += sgn * h
+            Rp, tp = mf.se3_exp(p[:3], p[3:], dt)
+            logs.append(np.concatenate(mf.se3_log(R.T @ Rp, R.T @ (tp - t))))
+        J[:, j] = (logs[0] - logs[1]) / (2 * h)
+    np.testing.assert_allclose(cov, J @ est.covariance @ J.T, rtol=1e-6,
+                               atol=1e-9 * np.abs(cov).max())
     # the naive dt^2 Sigma misses the rotation-translation coupling at this size
     naive = est.covariance * dt * dt
     assert not np.allclose(np.diag(emp), np.diag(naive), rtol=0.1)

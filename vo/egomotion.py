@@ -26,12 +26,13 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import gtsam
 import numpy as np
 
 from pcaflow.errors import ConfigError
 from pcaflow.vo import egomotion_solvers as S
 from pcaflow.vo.egomotion_solvers import EgoReason, PlaneCandidate
-from pcaflow.vo.motion_field import normal_flow_from_vectors, normal_flow_rows, se3_exp, se3_log
+from pcaflow.vo.motion_field import normal_flow_from_vectors, normal_flow_rows, se3_exp
 
 __all__ = ["EgoMotionOptions", "EgoMotionEstimate", "EgoReason", "PlaneCandidate",
            "CellDepths", "MotionPrior", "estimate_window", "relative_pose", "grid_cell_keys",
@@ -371,7 +372,8 @@ def relative_pose(estimate: EgoMotionEstimate, dt_s: float | None = None
     The covariance is that of the right perturbation ``T = T_hat Exp(delta)``, ``delta``
     ordered (rotation, translation) as GTSAM's ``Pose3``: ``J Sigma_xi J^T`` with
     ``J = d Log(T_hat^-1 Exp(dt xi)) / d xi = dt J_r(dt xi)`` (``J_r`` the right Jacobian of
-    SE(3)), by central differences. The rotation solver's
+    SE(3), GTSAM's ``Pose3.ExpmapDerivative``; the tests check it against central differences).
+    The rotation solver's
     translation is zero by assumption and gets zero covariance: inflate it if the camera may
     translate. Raises ValueError for an invalid estimate.
     """
@@ -384,17 +386,7 @@ def relative_pose(estimate: EgoMotionEstimate, dt_s: float | None = None
     k = estimate.covariance.shape[0]
     cov_xi[:k, :k] = estimate.covariance
     R, t = se3_exp(xi[:3], xi[3:], dt)
-    J = np.empty((6, 6))
-    h = 1e-6 * max(1.0, float(np.linalg.norm(xi)))
-    for j in range(6):
-        d = np.zeros(6)
-        d[j] = h
-        logs = []
-        for sgn in (1.0, -1.0):
-            Rp, tp = se3_exp(xi[:3] + sgn * d[:3], xi[3:] + sgn * d[3:], dt)
-            phi, rho = se3_log(R.T @ Rp, R.T @ (tp - t))
-            logs.append(np.concatenate([phi, rho]))
-        J[:, j] = (logs[0] - logs[1]) / (2.0 * h)
+    J = dt * gtsam.Pose3.ExpmapDerivative(dt * xi)
     cov = J @ cov_xi @ J.T
     return R, t, (cov + cov.T) / 2.0
 
