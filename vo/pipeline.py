@@ -156,8 +156,10 @@ class VoResult:
 #: Ego-motion settings of the VO pipeline: fewer LMedS draws and IRLS iterations than the
 #: solver's defaults keep the pipeline near real time. Measured on the 6-DoF simulation (2 s,
 #: seeds 0 and 1): per-window angular-velocity error unchanged (9.3 % / 6.9 %), ATE within noise
-#: (2.38 % / 1.53 % against 2.38 % / 1.44 %), ego-motion time down by a third.
-VO_EGOMOTION = EgoMotionOptions(lmeds_iterations=50, irls_max_iterations=10, irls_tolerance=1e-6)
+#: (2.38 % / 1.53 % against 2.38 % / 1.44 %), ego-motion time down by a third. IRLS tolerance
+#: 1e-4 instead of 1e-6: the same visual and visual-inertial ATE and rotation to 0.01 on six
+#: 6-DoF seeds, the pipeline ~5 % faster (1e-3 changes rotations by up to 0.02 deg).
+VO_EGOMOTION = EgoMotionOptions(lmeds_iterations=50, irls_max_iterations=10, irls_tolerance=1e-4)
 
 
 def default_vo_options(flow_method: str = "pca") -> dict:
