@@ -98,7 +98,7 @@ def test_recovers_metric_scale_and_gravity():
     assert isinstance(r, ImuFusionResult)
     true_scale = 1.0 / VISUAL_SCALE
     assert abs(r.scale / true_scale - 1.0) < 0.05
-    # the profile-curvature standard deviation describes the actual error
+    # the marginal standard deviation of the scale describes the actual error
     assert abs(r.scale - true_scale) < 4 * r.scale_std
     assert r.scale_std < 0.02 * true_scale
     assert angle_deg(r.gravity_w, G_W) < 1.5
@@ -115,7 +115,50 @@ def test_recovers_metric_scale_and_gravity():
     np.testing.assert_allclose(r.T_g_w[:3, :3] @ r.gravity_w, [0, 0, -1], atol=1e-9)
     assert r.covariances.shape == (N_KEYFRAMES, 6, 6)
     assert np.all(np.linalg.eigvalsh(r.covariances) > 0)
-    assert r.scale_evaluations >= 3 and r.iterations >= r.scale_evaluations
+    assert r.iterations >= 1
+
+
+def test_joint_scale_is_the_minimum_of_the_profile(monkeypatch):
+    """The scale as a graph variable (one solve, CustomFactor visual factors) against the
+    profile: the fixed-scale graph solved at s e^{+-h} has a larger error than the joint
+    optimum, by the amount the joint marginal of log s predicts (error = chi^2 / 2)."""
+    import gtsam
+    from pcaflow.vo import imu_fusion as F
+    seen = {}
+
+    class Recorded(F._ScaledGraph):
+        def __init__(self, *a):
+            super().__init__(*a)
+            seen["model"] = self
+
+    solve = F.levenberg_marquardt
+
+    def recording_solve(graph, initial, options):
+        values, n = solve(graph, initial, options)
+        seen["values"], seen["options"] = values, options
+        return values, n
+
+    monkeypatch.setattr(F, "_ScaledGraph", Recorded)
+    monkeypatch.setattr(F, "levenberg_marquardt", recording_solve)
+    t, T_b, _, ms, imu = rig(seed=3)
+    r = fuse_with_imu(t, ms, imu, prior_pose=T_b[0])
+    model, joint = seen["model"], seen["values"]
+    u = float(np.log(r.scale))
+    assert joint.atVector(F.SCALE_KEY)[0] == pytest.approx(u)
+    rest = gtsam.Values(joint)
+    rest.erase(F.SCALE_KEY)
+    sigma_u = r.scale_std / r.scale
+    h = 2.0 * sigma_u
+    profile = {}
+    for du in (-h, 0.0, h):
+        g = model.graph(float(np.exp(u + du)))
+        values, _ = solve(g, rest, seen["options"])
+        profile[du] = g.error(values)
+    assert profile[0.0] == pytest.approx(r.final_error, rel=1e-6)
+    assert profile[-h] > profile[0.0] and profile[h] > profile[0.0]
+    # a quadratic profile rises by (du / sigma)^2 / 2 = 2 at two sigma
+    rise = 0.5 * (profile[-h] + profile[h]) - profile[0.0]
+    assert rise == pytest.approx(2.0, rel=0.15)
 
 
 def test_extrinsic_and_outliers():
@@ -169,8 +212,6 @@ def test_bad_arguments():
         fuse_with_imu(t, ms, imu, T_imu_cam=np.eye(3))
     with pytest.raises(ConfigError, match="accel_noise_density"):
         ImuFusionOptions(accel_noise_density=0.0)
-    with pytest.raises(ConfigError, match="scale_search_ratio"):
-        ImuFusionOptions(scale_search_ratio=1.0)
     with pytest.raises(TypeError):
         fuse_with_imu(t, ms, np.zeros((10, 7)))
 
