@@ -161,6 +161,19 @@ def test_joint_scale_is_the_minimum_of_the_profile(monkeypatch):
     assert rise == pytest.approx(2.0, rel=0.15)
 
 
+def test_a_given_visual_solution_is_used_as_is():
+    from pcaflow.vo.fusion import fuse_relative_poses
+    t, T_b, _, ms, imu = rig(seed=4)
+    visual = fuse_relative_poses(t, ms, prior_pose=T_b[0], robust="huber")
+    a = fuse_with_imu(t, ms, imu, prior_pose=T_b[0])
+    b = fuse_with_imu(t, ms, imu, prior_pose=T_b[0], visual=visual)
+    assert b.visual is visual
+    np.testing.assert_allclose(a.T_w_c, b.T_w_c, atol=1e-9)
+    assert a.scale == pytest.approx(b.scale, rel=1e-9)
+    with pytest.raises(ConfigError, match="other keyframes"):
+        fuse_with_imu(t[:-1], [m for m in ms if m.j < len(t) - 1], imu, visual=visual)
+
+
 def test_extrinsic_and_outliers():
     """Camera rotated and offset from the IMU, 5 % gross visual outliers, Huber kernel."""
     T_b_c = np.eye(4)

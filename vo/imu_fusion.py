@@ -66,7 +66,9 @@ class ImuFusionOptions:
     and ``gauge_sigma_yaw_rad`` / ``gauge_sigma_pos_m`` 1e-6 on the first pose.
     Scale: ``u = log s`` is a variable of the graph (one Levenberg-Marquardt solve, from the
     closed-form ``s0``; ``scale_std`` from its marginal). Levenberg-Marquardt:
-    ``max_iterations`` 100, ``relative_error_tol`` 1e-10, ``absolute_error_tol`` 1e-12.
+    ``max_iterations`` 100, ``relative_error_tol`` 1e-6, ``absolute_error_tol`` 1e-12 (1e-6
+    instead of 1e-10: 8-11 instead of 14-19 iterations on six 6-DoF simulations, the same
+    scale to 1e-5 and the same trajectory errors to 0.01).
     ``init_interval_s`` 0.25: the closed-form initialisation uses keyframes about this far
     apart (at least 4), so that visual displacement noise does not bias the scale to zero.
     Observability (see :func:`_check_observable`; independent of the scale's marginal, which
@@ -90,7 +92,7 @@ class ImuFusionOptions:
     gauge_sigma_pos_m: float = 1e-6
     max_iterations: int = 100
     init_interval_s: float = 0.25
-    relative_error_tol: float = 1e-10
+    relative_error_tol: float = 1e-6
     absolute_error_tol: float = 1e-12
     min_translation_snr: float = 1.0
     max_half_scale_ratio: float = 1.5
@@ -401,7 +403,8 @@ def fuse_with_imu(times_us, measurements: Iterable[RelativePoseMeasurement], imu
                   T_imu_cam=None, prior_pose=None, robust: str | None = "huber",
                   robust_k: float | None = None, scale: float | None = None,
                   covariances: bool = False,
-                  options: ImuFusionOptions | None = None) -> ImuFusionResult:
+                  options: ImuFusionOptions | None = None,
+                  visual: FusionResult | None = None) -> ImuFusionResult:
     """Fuse visual relative poses with IMU samples; estimate the metric scale and gravity.
 
     ``times_us`` int64 (K >= 3,) keyframe times, in the IMU's time base, covered by ``imu``;
@@ -411,8 +414,11 @@ def fuse_with_imu(times_us, measurements: Iterable[RelativePoseMeasurement], imu
     ``prior_pose``: ``T_w_c`` of keyframe 0 (translation in metres; identity); ``robust``,
     ``robust_k``: kernel of the visual factors; ``scale``: None to estimate the metres per
     visual unit, or a known value (1.0 for metric visual translations); ``covariances``:
-    marginal pose covariances too. TrajectoryError for bad input (measurement, keyframe or IMU
-    sample named) or a degenerate initialisation, ConfigError for bad options.
+    marginal pose covariances too; ``visual``: the batch visual-only solution of these
+    measurements (``fuse_relative_poses(..., method="batch")`` with the same ``prior_pose``,
+    ``robust`` and ``robust_k``) when the caller has it, else it is solved here.
+    TrajectoryError for bad input (measurement, keyframe or IMU sample named) or a degenerate
+    initialisation, ConfigError for bad options.
     """
     o = options or ImuFusionOptions()
     if scale is not None and not (np.isfinite(scale) and scale > 0):
@@ -430,7 +436,10 @@ def fuse_with_imu(times_us, measurements: Iterable[RelativePoseMeasurement], imu
             np.abs(T_b_c[:3, :3].T @ T_b_c[:3, :3] - np.eye(3)).max() > 1e-6:
         raise ConfigError("T_imu_cam must be a finite (4, 4) rigid transform")
     T_c_b = np.linalg.inv(T_b_c)
-    visual = vis_graph.optimize()
+    if visual is None:
+        visual = vis_graph.optimize()
+    elif len(visual.t_us) != len(t_us) or not np.array_equal(visual.t_us, t_us):
+        raise ConfigError("visual: a solution for other keyframes than times_us")
     path = imu.info.get("path")
 
     # closed-form initialisation in the visual world frame

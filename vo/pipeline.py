@@ -408,7 +408,8 @@ def run_vo(seq: Sequence, config: dict | None = None,
     if imu_note is None:
         from pcaflow.vo.imu_fusion import fuse_with_imu
         try:
-            imu_result = fuse_with_imu(times, measurements, seq.imu, prior_pose=prior, robust=robust)
+            imu_result = fuse_with_imu(times, measurements, seq.imu, prior_pose=prior, robust=robust,
+                                       visual=visual if vo.fusion == "batch" else None)
         except TrajectoryError as exc:
             # keep the visual result; the reason is reported (VoResult.imu_status, CLI stderr)
             imu_note = f"visual-inertial fusion failed, visual-only result kept: {exc}"
