@@ -360,7 +360,9 @@ def _scaled_between(m: RelativePoseMeasurement, T_b_c: np.ndarray, noise) -> gts
 
     return gtsam.CustomFactor(noise, [i, j, SCALE_KEY], error)
 class _ScaledGraph:
-    """The IMU factors and priors (fixed), plus the visual factors for a given scale."""
+    """The IMU factors and priors (fixed), plus the visual factors: for a given scale
+    (:meth:`graph`, a known scale and the tests' profile) or with the log scale as a variable
+    (:meth:`joint_graph`, the estimate)."""
 
     def __init__(self, pims, measurements, T_b_c, s0, X0, bias0, robust, robust_k, o):
         self.measurements, self.T_b_c, self.T_c_b = measurements, T_b_c, np.linalg.inv(T_b_c)

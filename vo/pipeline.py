@@ -274,9 +274,8 @@ def run_vo(seq: Sequence, config: dict | None = None,
         for u, new in revisions.items():
             m_i, r_i = planar_taken[u]
             R, tr, cov = relative_pose(new, dt)
-            cov = 0.5 * (cov + cov.T) + 1e-12 * np.eye(6)
             old = measurements[m_i]
-            measurements[m_i] = RelativePoseMeasurement(old.i, old.j, R, tr, cov)
+            measurements[m_i] = RelativePoseMeasurement(old.i, old.j, R, tr, _graph_cov(cov))
             records[r_i] = dataclasses.replace(
                 records[r_i], omega_rad_s=tuple(float(a) for a in new.omega_rad_s),
                 v_units_s=tuple(float(a) for a in new.v))
@@ -329,8 +328,7 @@ def run_vo(seq: Sequence, config: dict | None = None,
                     omega = last_twist[0]
             v = last_twist[1]
             R, tr = se3_exp(omega, v, dt)
-        cov = 0.5 * (cov + cov.T) + 1e-12 * np.eye(6)
-        measurements.append(RelativePoseMeasurement(j, j + 1, R, tr, cov))
+        measurements.append(RelativePoseMeasurement(j, j + 1, R, tr, _graph_cov(cov)))
         records.append(WindowRecord(j, int(wins.t0 + j * vo.window_us), int(wins.t0 + (j + 1) * vo.window_us),
                                     int(len(t)), bool(est.valid), est.reason.name,
                                     tuple(float(a) for a in omega), tuple(float(a) for a in v),
@@ -342,19 +340,12 @@ def run_vo(seq: Sequence, config: dict | None = None,
             # is not known yet, so the long baselines wait for a resolved tracker)
             if len(history) < b or not est.valid or vo.solver == "rotation" or est.ambiguous:
                 continue
-            joined = tuple(np.concatenate([h[i] for h in list(history)[-b:]]) for i in range(5))
-            sub = _subsample(joined, vo.max_events_per_window)
-            long_est = estimate_window(sub[1], sub[2], sub[3], sub[4], sub[0].astype(np.int64), ego_solver)
-            if not long_est.valid:
-                continue
             scale = _tracker_scale(tracker, vo.solver)
-            if scale is None:
-                continue
-            long_est = dataclasses.replace(long_est, v=long_est.v * scale,
-                                           covariance=_scale_cov(long_est.covariance, scale))
-            R, tr, cov = relative_pose(long_est, b * dt)
-            cov = 0.5 * (cov + cov.T) + 1e-12 * np.eye(6)
-            measurements.append(RelativePoseMeasurement(j + 1 - b, j + 1, R, tr, cov))
+            span = None if scale is None else _span_pose(list(history)[-b:], scale, vo,
+                                                           ego_solver, dt)
+            if span is not None:
+                _, R, tr, cov = span
+                measurements.append(RelativePoseMeasurement(j + 1 - b, j + 1, R, tr, cov))
         if vo.solver == "planar":
             revise(tracker.take_revisions())
 
@@ -449,17 +440,30 @@ def _bridge(data, history: deque, vo: VoOptions, ego_solver: EgoMotionOptions, t
     for b in range(2, vo.bridge_windows + 1):
         if len(past) < b - 1:
             break
-        parts = past[len(past) - (b - 1):] + [data]
-        joined = tuple(np.concatenate([h[i] for h in parts]) for i in range(5))
-        sub = _subsample(joined, vo.max_events_per_window)
-        est = estimate_window(sub[1], sub[2], sub[3], sub[4], sub[0].astype(np.int64), ego_solver)
-        if not est.valid:
-            continue
-        est = dataclasses.replace(est, v=est.v * scale, covariance=_scale_cov(est.covariance, scale))
-        R, tr, cov = relative_pose(est, b * dt)
-        cov = 0.5 * (cov + cov.T) + 1e-12 * np.eye(6)
-        return b, R, tr, cov, (est.omega_rad_s.copy(), est.v.copy())
+        span = _span_pose(past[len(past) - (b - 1):] + [data], scale, vo, ego_solver, dt)
+        if span is not None:
+            est, R, tr, cov = span
+            return b, R, tr, cov, (est.omega_rad_s.copy(), est.v.copy())
     return None
+
+
+def _span_pose(parts, scale: float, vo: VoOptions, ego_solver, dt: float):
+    """One estimate over the consecutive windows ``parts`` (each ``(t, xn, yn, vxn, vyn)``),
+    its translation scaled by ``scale`` like the tracker's: ``(estimate, R, t, cov)`` of the
+    ``len(parts)``-window relative pose, or None when the estimate is not valid."""
+    joined = tuple(np.concatenate([h[i] for h in parts]) for i in range(5))
+    sub = _subsample(joined, vo.max_events_per_window)
+    est = estimate_window(sub[1], sub[2], sub[3], sub[4], sub[0].astype(np.int64), ego_solver)
+    if not est.valid:
+        return None
+    est = dataclasses.replace(est, v=est.v * scale, covariance=_scale_cov(est.covariance, scale))
+    R, tr, cov = relative_pose(est, len(parts) * dt)
+    return est, R, tr, _graph_cov(cov)
+
+
+def _graph_cov(cov: np.ndarray) -> np.ndarray:
+    """A measurement covariance as the pose graph takes it: symmetric, with a 1e-12 floor."""
+    return 0.5 * (cov + cov.T) + 1e-12 * np.eye(6)
 
 
 def _rotation_cov(cov_omega: np.ndarray, dt: float, cap: np.ndarray) -> np.ndarray:
