@@ -594,3 +594,28 @@ def test_fast_medians_equal_numpy(n):
     np.testing.assert_array_equal(X, X0)  # the caller's array is not modified
     x[0] = np.nan
     assert np.isnan(S._median(x))
+
+
+@pytest.mark.parametrize("loss", ["none", "cauchy", "huber"])
+@pytest.mark.parametrize("p, hetero", [(3, False), (8, False), (6, True), (8, True)])
+@pytest.mark.parametrize("iterations, tol", [(1, 0.0), (4, 0.0), (30, 1e-9)])
+def test_irls_kernel_matches_reference(loss, p, hetero, iterations, tol):
+    from naive_irls import naive_irls
+    rng = np.random.default_rng(100 * p + iterations + hetero)
+    n = 1501
+    J = rng.normal(size=(n, p)) * rng.uniform(0.1, 10.0, size=p)
+    theta_true = rng.normal(size=p)
+    m = J @ theta_true + 0.05 * rng.standard_normal(n)
+    out = rng.random(n) < 0.15
+    m[out] += rng.normal(scale=5.0, size=int(out.sum()))
+    Jt = rng.normal(size=(n, p)) if hetero else None
+    sigma_dir = 0.05 if hetero else 0.0
+    theta0 = theta_true + 0.3 * rng.normal(size=p)
+    k = S.DEFAULT_K[loss] if loss != "none" else np.inf
+    floor = 1e-12
+    ref = naive_irls(J, m, Jt, sigma_dir, theta0, loss, k, floor, iterations, tol)
+    got = S._irls_kernel(J, m, S._NO_ROWS if Jt is None else Jt, sigma_dir, theta0,
+                         S._LOSS_CODE[loss], k, floor, iterations, tol)
+    np.testing.assert_allclose(got, ref, rtol=1e-9, atol=1e-12)
+    if iterations == 30 and loss != "none":
+        assert np.linalg.norm(got - theta_true) < 0.05 * np.linalg.norm(theta_true)

@@ -28,6 +28,7 @@ import enum
 import numpy as np
 from scipy import stats
 
+from pcaflow._jit import njit
 from pcaflow.vo.motion_field import normal_flow_rows, planar_flow_rows
 
 #: Tuning constants (in units of the robust residual scale) for 95 % Gaussian efficiency.
@@ -202,6 +203,72 @@ def event_scales(Jt: np.ndarray | None, theta: np.ndarray, s0: float, sigma_dir:
     return np.sqrt(1.0 + (sigma_dir * ut / s0) ** 2)
 
 
+_LOSS_CODE = {"none": 0, "cauchy": 1, "huber": 2}
+_NO_ROWS = np.zeros((0, 0))
+
+
+@njit
+def _scale_kernel(r, q, floor):
+    """``max(1.4826 median|r / q|, floor)`` (:func:`robust_scale` of ``r / q``)."""
+    a = np.empty(r.size)
+    for i in range(r.size):
+        a[i] = abs(r[i] / q[i])
+    return max(1.4826 * np.median(a), floor)
+
+
+@njit
+def _irls_kernel(J, m, Jt, sigma_dir, theta, loss, k, floor, iterations, tol):
+    """The IRLS loop of :func:`robust_linear`, compiled: from ``theta``, at most ``iterations``
+    reweighted solves, until the step is ``<= tol (|theta| + floor)``. ``Jt`` with 0 rows:
+    homoscedastic (``q = 1``); else the scales ``q_i`` of :func:`event_scales` with the residual
+    scale from 3 fixed-point rounds, as in :func:`robust_linear`. ``loss``: 0 none, 1 Cauchy,
+    2 Huber. The test suite has the numpy reference."""
+    n, p = J.shape
+    hetero = Jt.shape[0] == n and sigma_dir > 0
+    theta = theta.copy()
+    q = np.ones(n)
+    wJ = np.empty((n, p))
+    JT = np.ascontiguousarray(J.T)
+    for _ in range(iterations):
+        r = J @ theta - m
+        if hetero:
+            ut = Jt @ theta
+            q[:] = 1.0
+            s0 = _scale_kernel(r, q, floor)
+            for _round in range(4):     # 3 fixed-point rounds, then the final scales
+                for i in range(n):
+                    e = sigma_dir * ut[i] / s0
+                    q[i] = np.sqrt(1.0 + e * e)
+                if _round < 3:
+                    s0 = _scale_kernel(r, q, floor)
+        else:
+            s0 = _scale_kernel(r, q, floor)
+        w = np.empty(n)
+        for i in range(n):
+            u = abs(r[i] / (s0 * q[i])) / k
+            if loss == 0:
+                wi = 1.0
+            elif loss == 1:
+                wi = 1.0 / (1.0 + u * u)
+            else:
+                wi = 1.0 if u <= 1.0 else 1.0 / max(u, 1e-300)
+            w[i] = wi / (q[i] * q[i])
+            for a in range(p):
+                wJ[i, a] = w[i] * J[i, a]
+        H = JT @ wJ
+        g = JT @ (w * m)
+        D = np.empty(p)
+        for a in range(p):
+            D[a] = 1.0 / np.sqrt(max(H[a, a], 1e-300))
+        Hs = H * np.outer(D, D)
+        new = D * np.linalg.solve(Hs, D * g)
+        step = np.sqrt(np.sum((new - theta) ** 2))
+        theta = new
+        if step <= tol * (np.sqrt(np.sum(theta * theta)) + floor):
+            break
+    return theta
+
+
 def robust_linear(J: np.ndarray, m: np.ndarray, opts, Jt: np.ndarray | None = None,
                   theta0: np.ndarray | None = None) -> LinearFit:
     """IRLS (from LMedS unless ``robust_init == "none"``, or from ``theta0`` when given, e.g.
@@ -243,19 +310,11 @@ def robust_linear(J: np.ndarray, m: np.ndarray, opts, Jt: np.ndarray | None = No
             s0 = robust_scale(r / qi, floor)
         return r, s0, event_scales(Jt, theta, s0, sigma_dir)
 
-    wJ = np.empty_like(J, dtype=float)     # reused buffer of the weighted rows
-    for _ in range(iterations):
-        r, s0, q = scales(theta)
-        if Jt is None:      # q = 1: r / (s0 q) = r / s0 and w / q^2 = w exactly
-            w = _irls_weights(r / s0, loss, k)
-        else:
-            w = _irls_weights(r / (s0 * q), loss, k) / (q * q)
-        np.multiply(w[:, None], J, out=wJ)
-        new = _solve_sym(J.T @ wJ, J.T @ (w * m))
-        step = float(np.linalg.norm(new - theta))
-        theta = new
-        if step <= opts.irls_tolerance * (float(np.linalg.norm(theta)) + floor):
-            break
+    if iterations > 0:
+        theta = _irls_kernel(np.ascontiguousarray(J, dtype=float), np.ascontiguousarray(m, float),
+                             _NO_ROWS if Jt is None else np.ascontiguousarray(Jt, dtype=float),
+                             sigma_dir, theta, _LOSS_CODE[loss], float(k), floor, iterations,
+                             float(opts.irls_tolerance))
     r, sigma, q = scales(theta)
     w, dpsi = robust_weights(r / (sigma * q), loss, k)
     inliers = np.abs(r) <= opts.inlier_sigma * sigma * q
