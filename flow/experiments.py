@@ -20,18 +20,16 @@ import numpy as np
 
 from pcaflow.datasets.events import EventArray
 from pcaflow.flow.estimator import make_estimator
+from pcaflow.flow.options import PLANAR_PCA
 from pcaflow.flow.metrics import FlowErrors, LifetimeStats, flow_errors, lifetime_stats
 from pcaflow.flow.result import FlowResult
 
 ALL_METHODS = ("pca", "pca-weighted", "pca-levels", "plane", "plane-sg", "lk")
 
 #: Variants reported beside the paper's methods: label -> (method, option overrides per
-#: component). ``+planar``: the planarity test, inlier refit and refresh-free surface (see
-#: PcaFlowOptions) cut the error tails on the checkerboard; they move the real stripes.mat 12 ms
-#: lifetime mode by 5 %, so they are not the defaults. ``+orient``: the weighted regularization
-#: with the orientation weight ``cos^64`` (WeightedOptions.orientation_power; the paper weights
-#: by time only).
-PLANAR_PCA = {"pca": {"max_eigen_ratio": 0.05, "refit_inliers": True, "surface_refresh_us": 40_000}}
+#: component). ``+planar``: :data:`pcaflow.flow.options.PLANAR_PCA`. ``+orient``: the weighted
+#: regularization with the orientation weight ``cos^64`` (WeightedOptions.orientation_power; the
+#: paper weights by time only).
 ORIENTED_WEIGHTS = {"weighted": {"orientation_power": 64.0}}
 VARIANTS = {"pca+planar": ("pca", PLANAR_PCA), "pca-levels+planar": ("pca-levels", PLANAR_PCA),
             "pca-weighted+orient": ("pca-weighted", ORIENTED_WEIGHTS)}

@@ -193,6 +193,13 @@ class PcaFlowOptions:
         return self
 
 
+#: The ``+planar`` variant of the PCA options: the planarity test, the refit on the consensus
+#: inliers and the refresh-free surface together. On the checkerboard they cut the error tails
+#: (corners); they move the real stripes.mat 12 ms lifetime mode by 5 %, so they are not the
+#: flow defaults. The VO front-end uses them (vo/pipeline.py ``default_vo_options``).
+PLANAR_PCA = {"pca": {"max_eigen_ratio": 0.05, "refit_inliers": True, "surface_refresh_us": 40_000}}
+
+
 @dataclasses.dataclass(frozen=True)
 class WeightedOptions:
     """Weighted regularization, "active flow" (§4.3, eq. (13), Algorithm 2).

@@ -4,6 +4,7 @@ Carlo), the planar and depth-scale trackers over sequences, and the window's rel
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 
 import numpy as np
@@ -619,3 +620,99 @@ def test_irls_kernel_matches_reference(loss, p, hetero, iterations, tol):
     np.testing.assert_allclose(got, ref, rtol=1e-9, atol=1e-12)
     if iterations == 30 and loss != "none":
         assert np.linalg.norm(got - theta_true) < 0.05 * np.linalg.norm(theta_true)
+
+
+def _resolved_tracker(omega, v, n_windows=8, gain=0.1, seed=10):
+    windows = list(_plane_sequence(np.random.default_rng(seed), n_windows, 0.05, omega, v))
+    tracker = PlanarTracker(normal_gain=gain)
+    for d, _, _ in windows:
+        tracker.update(d.xn, d.yn, d.vx_n, d.vy_n, d.t_us)
+    return tracker, windows
+
+
+def test_planar_tracker_span_estimate_uses_the_tracked_plane():
+    """``span_estimate``: the twist over two windows with the tracked plane (propagated to the
+    span's middle), in the tracker's scale, without changing the tracker; None while the plane
+    is not known."""
+    omega, v = np.array([0.4, -0.9, 0.3]), np.array([0.3, 0.05, 1.0])
+    tracker, windows = _resolved_tracker(omega, v)
+    assert tracker.resolved
+    (a, _, _), (b, N_b, d_b) = windows[-2], windows[-1]
+    join = [np.concatenate([getattr(a, k), getattr(b, k)]) for k in ("xn", "yn", "vx_n", "vy_n", "t_us")]
+    state = (tracker.normal, tracker.distance, tracker.n_updates)
+    est = tracker.span_estimate(*join)
+    assert (tracker.normal == state[0]).all() and (tracker.distance, tracker.n_updates) == state[1:]
+    assert est.valid and est.v_units == "scaled" and not est.ambiguous
+    assert abs(est.dt_s - 0.1) < 0.002
+    assert np.linalg.norm(est.omega_rad_s - omega) < 0.02
+    # the span's middle is the boundary of the two windows: plane half a window before b's
+    R, p = mf.se3_exp(omega, v, -0.025)
+    N_mid, d_mid = R.T @ N_b, d_b - N_b @ p
+    assert _angle_deg(est.plane_normal, N_mid) < 2.0
+    scale = tracker.distance / d_b                      # tracker units per metre
+    assert abs(est.plane_distance / (d_mid * scale) - 1) < 0.01
+    assert np.linalg.norm(est.v / scale - v) < 0.03 * np.linalg.norm(v)
+    assert np.all(np.linalg.eigvalsh(est.covariance) > 0)
+    # not known: one window (two hypotheses), or no tracked normal
+    fresh = PlanarTracker(normal_gain=0.1)
+    fresh.update(a.xn, a.yn, a.vx_n, a.vy_n, a.t_us)
+    assert not fresh.resolved and fresh.span_estimate(*join) is None
+    assert _resolved_tracker(omega, v, gain=0.0)[0].span_estimate(*join) is None
+
+
+def test_planar_tracker_measures_a_parallel_direction_window_with_the_known_plane():
+    """A window whose flow directions are all within +-12 deg (aperture problem over the whole
+    window: PARALLEL_DIRECTIONS for the 8-parameter planar flow) still measures the twist once
+    the plane is known; the covariance says which part is poorly observed."""
+    omega, v = np.array([0.4, -0.9, 0.3]), np.array([0.3, 0.05, 1.0])
+    tracker, windows = _resolved_tracker(omega, v, n_windows=9)
+    extra = list(_plane_sequence(np.random.default_rng(99), 10, 0.05, omega, v))[9][0]
+    n = np.hypot(extra.vx_n, extra.vy_n)
+    keep = np.abs(extra.vy_n) <= np.sin(np.radians(12)) * n
+    args = [getattr(extra, k)[keep] for k in ("xn", "yn", "vx_n", "vy_n", "t_us")]
+    alone = estimate_window(*args, EgoMotionOptions(solver="planar"))
+    assert alone.reason == EgoReason.PARALLEL_DIRECTIONS
+    full = PlanarTracker(normal_gain=0.1)
+    for d, _, _ in windows:
+        full.update(d.xn, d.yn, d.vx_n, d.vy_n, d.t_us)
+    ref = full.update(extra.xn, extra.yn, extra.vx_n, extra.vy_n, extra.t_us)
+    control = copy.deepcopy(tracker)     # as many events, all directions
+    pick = np.sort(np.random.default_rng(1).choice(len(n), int(keep.sum()), replace=False))
+    same_n = control.update(*[getattr(extra, k)[pick] for k in ("xn", "yn", "vx_n", "vy_n", "t_us")])
+    est = tracker.update(*args)
+    assert est.valid and est.reason == EgoReason.OK and "PARALLEL_DIRECTIONS" in est.detail
+    scale = np.linalg.norm(ref.v) / np.linalg.norm(v)
+    err = np.concatenate([est.omega_rad_s - omega, est.v - scale * v])
+    z2 = float(err @ np.linalg.solve(est.covariance, err))
+    assert z2 < 25.0, z2                            # chi2(6) 99.99 %: 27.9
+    # the covariance is honest about the aperture problem: larger than that of as many events
+    # in all directions (measured 3.5x), and far larger than the full window's (39x)
+    assert same_n.valid and np.trace(est.covariance) > 2 * np.trace(same_n.covariance)
+    assert np.trace(est.covariance) > 10 * np.trace(ref.covariance)
+
+
+def test_planar_tracker_merges_hypotheses_that_take_the_same_single_candidate(monkeypatch):
+    """A window with one physical candidate gives both hypotheses the same state: they are
+    merged at once (the better score survives) instead of living on as two identical copies."""
+    from pcaflow.vo import egomotion as E
+    omega, v = np.array([0.4, -0.9, 0.3]), np.array([0.3, 0.05, 1.0])
+    windows = list(_plane_sequence(np.random.default_rng(10), 3, 0.05, omega, v))
+    tracker = PlanarTracker(max_step_chi2=4.0)
+    d0 = windows[0][0]
+    first = tracker.update(d0.xn, d0.yn, d0.vx_n, d0.vy_n, d0.t_us)
+    assert len(first.plane_candidates) == 2 and not tracker.resolved
+    real = E.estimate_window
+
+    d1, N1, _ = windows[1]
+
+    def one_candidate(*a, **kw):   # as if the false candidate had failed the positive-depth test
+        est = real(*a, **kw)
+        return dataclasses.replace(est, plane_candidates=(_nearest_candidate(est, N1),),
+                                   ambiguous=False)
+
+    monkeypatch.setattr(E, "estimate_window", one_candidate)
+    est = tracker.update(d1.xn, d1.yn, d1.vx_n, d1.vy_n, d1.t_us)
+    assert tracker.resolved and not est.ambiguous
+    assert _angle_deg(est.plane_normal, N1) < 2.0
+    revised = tracker.take_revisions()
+    assert set(revised) <= {0}                 # only the first window can change branch

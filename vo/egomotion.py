@@ -409,6 +409,11 @@ class _PlaneHypothesis:
     t_us: float
     score: float = 0.0
     key: int = 0
+    normal_cov: np.ndarray | None = None
+
+
+#: failures of a window's planar fit that a known plane may overcome (see PlanarTracker)
+_KNOWN_PLANE_REASONS = (EgoReason.PARALLEL_DIRECTIONS, EgoReason.NO_PLANE)
 
 
 class PlanarTracker:
@@ -438,7 +443,10 @@ class PlanarTracker:
     that an offline caller can replace what it took from the loser. A camera whose velocity
     turns with it gives both hypotheses the same normal prediction, and the choice is only
     settled when the false candidate disappears (measured on the 6-DoF simulation, seed 2:
-    half a second later). :meth:`finish` settles the hypotheses still open at the end of a run
+    half a second later). A window with one physical candidate only (the other fails the
+    positive-depth test) gives both hypotheses the same state: they are merged at once, the
+    better score surviving (6-DoF seeds 3 and 5: before this, two identical hypotheses lived to
+    the end, and the tracked normal and long baselines never started). :meth:`finish` settles the hypotheses still open at the end of a run
     in favour of the better score.
 
     Tracked normal (``normal_gain`` g > 0, once resolved): the window's own normal is noisy
@@ -522,6 +530,19 @@ class PlanarTracker:
             dt = (t_mid - h.t_us) * 1e-6
             h.normal, h.distance = _propagate_plane(h.normal, h.distance, h.omega, h.v, dt)
             h.t_us = t_mid
+        if not est.valid and est.reason in _KNOWN_PLANE_REASONS and self._known_plane_ready:
+            # too few flow directions (or no plane candidate) for the 8 parameters of the
+            # planar flow, but the plane is known: the 6 of the twist may still be measured
+            h = self._hyps[0]
+            fit = self._fit_known_normal(h.normal, np.concatenate([h.omega, h.v / h.distance]),
+                                         h.normal_cov, xn, yn, vx_n, vy_n, t_us, normal_speed)
+            if fit is not None:
+                c = fit[0]
+                h.omega = c.omega_rad_s.copy()
+                h.v = c.v_over_d * h.distance
+                h.rel_var_distance += est.dt_s ** 2 * float(c.normal @ c.covariance[3:, 3:] @ c.normal)
+                return self._known_plane_estimate(fit, h.distance, h.rel_var_distance, est,
+                                                  f"plane known ({est.reason.name}: {est.detail})")
         if not est.valid:
             if est.omega_valid:
                 for h in self._hyps:        # translation insignificant: keep v, take omega
@@ -554,12 +575,15 @@ class PlanarTracker:
             h.omega = c.omega_rad_s.copy()
             h.v = c.v_over_d * h.distance
             h.rel_var_distance += dt * dt * float(c.normal @ c.covariance[3:, 3:] @ c.normal)
+            h.normal_cov = c.normal_covariance
         ests = {h.key: self._estimate_of(h, chosen[id(h)], est) for h in self._hyps}
         best = self._best()
         if len(self._hyps) > 1:
             self._pending.append((index, best.key, ests))
             a, b = sorted(self._hyps, key=lambda h: h.score)
-            if b.score - a.score > self.resolve_chi2:
+            # one candidate taken by both: from here on they are the same state
+            merged = len({id(c) for c in chosen.values()}) < len(self._hyps)
+            if merged or b.score - a.score > self.resolve_chi2:
                 self._settle(a)
         out = ests[best.key]
         return dataclasses.replace(out, ambiguous=len(self._hyps) > 1)
@@ -573,7 +597,71 @@ class PlanarTracker:
         g = self.normal_gain
         N = (1.0 - g) * normal_pred + g * c.normal
         N /= np.linalg.norm(N)
+        out = self._fit_known_normal(N, np.concatenate([c.omega_rad_s, c.v_over_d]),
+                                     c.normal_covariance, xn, yn, vx_n, vy_n, t_us, normal_speed)
+        return c if out is None else out[0]
+
+    @property
+    def _known_plane_ready(self) -> bool:
+        return len(self._hyps) == 1 and self.normal_gain > 0.0 and self._hyps[0].normal_cov is not None
+
+    def span_estimate(self, xn, yn, vx_n, vy_n, t_us, *, normal_speed=None
+                      ) -> EgoMotionEstimate | None:
+        """The twist over any span of events (e.g. several windows: a long baseline) with the
+        tracked plane known: ``N`` and ``d`` propagated from the last window to the span's
+        middle with the last twist, ``(omega, v/d)`` fitted robustly from that twist (6
+        unknowns, as a window's refit), ``v`` in the tracker's scale. Does not change the
+        tracker. None while the plane is not known (ambiguous, ``normal_gain`` 0, no window
+        yet) or when the fit fails.
+
+        A span's own 8-parameter planar fit would give its own noisy normal, and a normal off
+        by ``delta`` moves the fitted rotation rate by about ``|v/d| delta`` (the antisymmetric
+        part of ``(v/d) N^T``): on the 6-DoF simulation such two-window fits were biased by
+        0.022 rad/s, the tracked-normal ones by 0.003."""
+        if not self._known_plane_ready:
+            return None
+        x, _, _, _, _, t, ok = _arrays(xn, yn, vx_n, vy_n, t_us, normal_speed)
+        if not ok.any():
+            return None
+        t0, t1 = _bounds(t[ok])
+        h = self._hyps[0]
+        N, d = _propagate_plane(h.normal, h.distance, h.omega, h.v, ((t0 + t1) / 2.0 - h.t_us) * 1e-6)
+        if not d > 0:
+            return None
+        fit = self._fit_known_normal(N, np.concatenate([h.omega, h.v / d]), h.normal_cov,
+                                     xn, yn, vx_n, vy_n, t_us, normal_speed)
+        if fit is None:
+            return None
+        dt = (t1 - t0) * 1e-6
+        rel_var = h.rel_var_distance + dt * dt * float(N @ fit[0].covariance[3:, 3:] @ N)
+        base = _failed(self.options, EgoReason.OK, "", t[ok], len(x), int(ok.sum()), V_SCALED)
+        return self._known_plane_estimate(fit, d, rel_var, base, "plane known (span)")
+
+    def _known_plane_estimate(self, fit, distance, rel_var_distance, est, detail):
+        """A valid estimate from a known-plane fit ``(candidate, LinearFit, used)``, ``v`` and
+        its covariance in the tracker's scale (``distance`` at the estimate's middle)."""
+        c, lin, used = fit
+        v = c.v_over_d * distance
+        T = np.eye(6)
+        T[3:, 3:] *= distance
+        cov = T @ c.covariance @ T.T
+        cov[3:, 3:] += rel_var_distance * np.outer(v, v)
+        inliers = np.zeros(len(used), bool)
+        inliers[np.flatnonzero(used)[lin.inliers]] = True
+        return dataclasses.replace(
+            est, omega_rad_s=c.omega_rad_s.copy(), v=v, covariance=cov, valid=True,
+            reason=EgoReason.OK, detail=detail, v_units=V_SCALED, n_inliers=int(lin.inliers.sum()),
+            inliers=inliers, residual_std=lin.sigma, condition=lin.condition,
+            plane_candidates=(c,), plane_normal=c.normal.copy(), plane_distance=distance,
+            ambiguous=False)
+
+    def _fit_known_normal(self, N, theta0, cov_n, xn, yn, vx_n, vy_n, t_us, normal_speed):
+        """Robust fit of ``(omega, v/d)`` with the unit plane normal ``N`` known, from
+        ``theta0``; the covariance adds ``cov_n`` (the normal's, 3x3) through
+        ``d theta / d N``. ``(PlaneCandidate, LinearFit, used events mask)`` or None."""
         x, y, nx, ny, m, _, ok = _arrays(xn, yn, vx_n, vy_n, t_us, normal_speed)
+        if ok.sum() < max(self.options.min_events, 18):
+            return None
         x, y, nx, ny, m = x[ok], y[ok], nx[ok], ny[ok], m[ok]
         rho = x * N[0] + y * N[1] + N[2]            # inverse depth times the distance
         cr, br = normal_flow_rows(x, y, nx, ny)
@@ -582,20 +670,18 @@ class PlanarTracker:
         if self.options.direction_sigma_rad > 0:
             ct, bt = normal_flow_rows(x, y, -ny, nx)
             Jt = np.concatenate([bt, rho[:, None] * ct], axis=1)
-        fit = S.robust_linear(J, m, self.options, Jt,
-                              theta0=np.concatenate([c.omega_rad_s, c.v_over_d]))
+        fit = S.robust_linear(J, m, self.options, Jt, theta0=theta0)
         if fit.status.reason != EgoReason.OK:
-            return c
+            return None
         # the normal is not exact: first-order propagation of its covariance into the twist,
         # d theta / d N = -(J^T W J)^-1 J^T W D with rows D_i = (c_i . w) xbar_i
         xbar = np.stack([x, y, np.ones_like(x)], axis=1)
         D = (cr @ fit.theta[3:])[:, None] * xbar
         WJ = fit.weights[:, None] * J
         G = -np.linalg.solve(J.T @ WJ, WJ.T @ D)
-        cov_n = c.normal_covariance
         cov = fit.cov + G @ cov_n @ G.T
         return PlaneCandidate(fit.theta[:3].copy(), fit.theta[3:].copy(), N, 0.5 * (cov + cov.T),
-                              cov_n, float(np.mean(rho > 0)))
+                              cov_n, float(np.mean(rho > 0))), fit, ok
 
     @staticmethod
     def _estimate_of(h: _PlaneHypothesis, c, est: EgoMotionEstimate) -> EgoMotionEstimate:

@@ -24,6 +24,7 @@ import numpy as np
 
 from pcaflow.datasets.sequence import Sequence
 from pcaflow.errors import CalibrationError, ConfigError, TrajectoryError
+from pcaflow.flow.options import PLANAR_PCA
 from pcaflow.flow.run import default_options, iter_flow
 from pcaflow.vo.egomotion import (DepthScaleTracker, EgoMotionEstimate, EgoMotionOptions,
                                   PlanarTracker, estimate_window, relative_pose)
@@ -159,14 +160,27 @@ class VoResult:
 #: (2.38 % / 1.53 % against 2.38 % / 1.44 %), ego-motion time down by a third. IRLS tolerance
 #: 1e-4 instead of 1e-6: the same visual and visual-inertial ATE and rotation to 0.01 on six
 #: 6-DoF seeds, the pipeline ~5 % faster (1e-3 changes rotations by up to 0.02 deg).
+#: The rotation-only fit of a window whose own model failed: no direction-spread gate (the
+#: rotational flow varies over the image, so omega stays observable when all normal directions
+#: are parallel; the fit's condition and covariance say how well) and 30 events for its 3
+#: unknowns. Rotation preset, seed 1 (a near-stop with 1-100 flow events per window for 0.1 s):
+#: anchored rotation 4.10 -> 1.79 deg.
+ROTATION_FALLBACK = dict(min_direction_spread=0.0, min_events=30)
 VO_EGOMOTION = EgoMotionOptions(lmeds_iterations=50, irls_max_iterations=10, irls_tolerance=1e-4)
 
 
 def default_vo_options(flow_method: str = "pca") -> dict:
     """The full configuration of a VO run with its defaults: ``vo``, ``egomotion``
-    (:data:`VO_EGOMOTION`) and the flow method's components."""
-    return {"vo": VoOptions(flow_method=flow_method), "egomotion": VO_EGOMOTION,
-            **default_options(flow_method)}
+    (:data:`VO_EGOMOTION`) and the flow method's components; the PCA methods with the
+    ``+planar`` options (:data:`pcaflow.flow.options.PLANAR_PCA`: corner and burst estimates
+    rejected, each plane refitted on its inliers). On the 6-DoF simulation they halve the
+    robust rms of the normal-flow equations the ego-motion solves (pca 6.9 -> 3.1 px/s) and
+    the visual ATE (docs/algorithms.md)."""
+    flow = default_options(flow_method)
+    for component, fields in PLANAR_PCA.items():
+        if component in flow:
+            flow[component] = dataclasses.replace(flow[component], **fields)
+    return {"vo": VoOptions(flow_method=flow_method), "egomotion": VO_EGOMOTION, **flow}
 
 
 class _Windows:
@@ -253,7 +267,7 @@ def run_vo(seq: Sequence, config: dict | None = None,
     else:
         tracker = None
     ego_solver = dataclasses.replace(ego, solver=vo.solver)
-    rotation_solver = dataclasses.replace(ego, solver="rotation")
+    rotation_solver = dataclasses.replace(ego, solver="rotation", **ROTATION_FALLBACK)
     wins = _Windows(vo.window_us, vo.max_flow_delay_us if vo.flow_delay_lifetimes > 0 else 0)
     history: deque = deque(maxlen=max(max(vo.baselines), vo.bridge_windows))
     measurements: list[RelativePoseMeasurement] = []
@@ -340,9 +354,7 @@ def run_vo(seq: Sequence, config: dict | None = None,
             # is not known yet, so the long baselines wait for a resolved tracker)
             if len(history) < b or not est.valid or vo.solver == "rotation" or est.ambiguous:
                 continue
-            scale = _tracker_scale(tracker, vo.solver)
-            span = None if scale is None else _span_pose(list(history)[-b:], scale, vo,
-                                                           ego_solver, dt)
+            span = _span_pose(list(history)[-b:], tracker, vo, ego_solver, dt)
             if span is not None:
                 _, R, tr, cov = span
                 measurements.append(RelativePoseMeasurement(j + 1 - b, j + 1, R, tr, cov))
@@ -433,30 +445,35 @@ def _bridge(data, history: deque, vo: VoOptions, ego_solver: EgoMotionOptions, t
     covariance, scaled like the tracker, as ``(b, R, t, cov)``, and the twist ``(omega rad/s,
     v units/s)``; None when
     no span works (or the solver has no scale to carry: rotation-only)."""
-    scale = _tracker_scale(tracker, vo.solver)
-    if scale is None:
-        return None
     past = list(history)
     for b in range(2, vo.bridge_windows + 1):
         if len(past) < b - 1:
             break
-        span = _span_pose(past[len(past) - (b - 1):] + [data], scale, vo, ego_solver, dt)
+        span = _span_pose(past[len(past) - (b - 1):] + [data], tracker, vo, ego_solver, dt)
         if span is not None:
             est, R, tr, cov = span
             return b, R, tr, cov, (est.omega_rad_s.copy(), est.v.copy())
     return None
 
 
-def _span_pose(parts, scale: float, vo: VoOptions, ego_solver, dt: float):
-    """One estimate over the consecutive windows ``parts`` (each ``(t, xn, yn, vxn, vyn)``),
-    its translation scaled by ``scale`` like the tracker's: ``(estimate, R, t, cov)`` of the
-    ``len(parts)``-window relative pose, or None when the estimate is not valid."""
+def _span_pose(parts, tracker, vo: VoOptions, ego_solver, dt: float):
+    """One estimate over the consecutive windows ``parts`` (each ``(t, xn, yn, vxn, vyn)``):
+    with the planar tracker's plane when it is known (:meth:`PlanarTracker.span_estimate`),
+    else the solver's own fit with its translation scaled like the tracker's. Returns
+    ``(estimate, R, t, cov)`` of the ``len(parts)``-window relative pose, or None when there is
+    no valid estimate (or no scale to carry: rotation-only)."""
     joined = tuple(np.concatenate([h[i] for h in parts]) for i in range(5))
     sub = _subsample(joined, vo.max_events_per_window)
-    est = estimate_window(sub[1], sub[2], sub[3], sub[4], sub[0].astype(np.int64), ego_solver)
-    if not est.valid:
-        return None
-    est = dataclasses.replace(est, v=est.v * scale, covariance=_scale_cov(est.covariance, scale))
+    args = (sub[1], sub[2], sub[3], sub[4], sub[0].astype(np.int64))
+    est = tracker.span_estimate(*args) if vo.solver == "planar" else None
+    if est is None:
+        scale = _tracker_scale(tracker, vo.solver)
+        if scale is None:
+            return None
+        est = estimate_window(*args, ego_solver)
+        if not est.valid:
+            return None
+        est = dataclasses.replace(est, v=est.v * scale, covariance=_scale_cov(est.covariance, scale))
     R, tr, cov = relative_pose(est, len(parts) * dt)
     return est, R, tr, _graph_cov(cov)
 
