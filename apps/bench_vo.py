@@ -2,11 +2,14 @@
 
 A simulated 6-DoF checkerboard sequence (about 1.2 M events/s at 240x180) is written as an ECD
 directory; :func:`pcaflow.vo.pipeline.run_vo` is timed end to end on it (read the text file,
-filter, flow, ego-motion, pose-graph fusion), ``repeats`` times after a warm-up, one thread.
+filter, flow, ego-motion, pose-graph fusion), ``repeats`` times after a warm-up, with the
+process pinned to one CPU (``os.sched_setaffinity``, where the OS has it): numba kernels run on
+one thread anyway, and the pin keeps BLAS and GTSAM threads on that core too.
 """
 
 from __future__ import annotations
 
+import os
 import statistics
 import tempfile
 import time
@@ -20,6 +23,19 @@ from pcaflow.vo.pipeline import default_vo_options, run_vo
 
 def bench_vo(duration_s: float = 2.0, repeats: int = 3, workdir: str | None = None, log=print) -> dict:
     out = {"environment": environment_line()}
+    pinned = hasattr(os, "sched_setaffinity")
+    if pinned:
+        before = os.sched_getaffinity(0)
+        os.sched_setaffinity(0, {min(before)})
+    try:
+        return _bench(out, duration_s, repeats, workdir, log,
+                      f"pinned to CPU {min(before)}" if pinned else "not pinned (no sched_setaffinity)")
+    finally:
+        if pinned:
+            os.sched_setaffinity(0, before)
+
+
+def _bench(out, duration_s, repeats, workdir, log, cpu_note) -> dict:
     with tempfile.TemporaryDirectory(dir=workdir) as d:
         seq_dir = Path(d) / "seq"
         run_simulation(seq_dir, scene="checkerboard", motion="6dof", duration_s=duration_s, seed=0)
@@ -41,5 +57,5 @@ def bench_vo(duration_s: float = 2.0, repeats: int = 3, workdir: str | None = No
             log(f"{'visual-inertial' if use_imu else 'visual'} VO on {duration_s} s of simulated "
                 f"6-DoF checkerboard ({n:,} events, {rate / 1e6:.2f} M events/s, ECD text): median "
                 f"of {repeats} {med:.2f} s = {duration_s / med:.2f}x real time "
-                f"({len(res.windows)} windows, IMU: {res.imu_status.split(':')[0]})")
+                f"({len(res.windows)} windows, IMU: {res.imu_status.split(':')[0]}; {cpu_note})")
     return out
