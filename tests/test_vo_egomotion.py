@@ -716,3 +716,28 @@ def test_planar_tracker_merges_hypotheses_that_take_the_same_single_candidate(mo
     assert _angle_deg(est.plane_normal, N1) < 2.0
     revised = tracker.take_revisions()
     assert set(revised) <= {0}                 # only the first window can change branch
+
+
+def test_planar_tracker_normal_gain_follows_the_normals_uncertainty():
+    """Started on a poor window (few, noisy events: a normal several degrees off with a large
+    covariance), the tracked normal takes the next, good windows' normals with a gain near 1
+    (their variance is much smaller than its own) instead of the floor ``normal_gain``."""
+    omega, v = np.array([0.4, -0.9, 0.3]), np.array([0.3, 0.05, 1.0])
+    rng = np.random.default_rng(12)
+    good = list(_plane_sequence(rng, 6, 0.05, omega, v))
+    d0, N0, d_c0 = good[0]
+    x, y = d0.xn[:400], d0.yn[:400]
+    rho = mf.plane_inverse_depth(x, y, N0, d_c0)
+    poor = mf.synthetic_normal_flow(rng, x, y, rho, v, omega, t0_us=10_000_000, duration_us=50_000,
+                                    magnitude_noise=0.1, direction_noise_rad=0.1)
+    tracker = PlanarTracker(normal=N0, normal_gain=0.1)     # (picks the branch only)
+    first = tracker.update(poor.xn, poor.yn, poor.vx_n, poor.vy_n, poor.t_us)
+    assert first.valid and tracker.resolved
+    err0 = _angle_deg(tracker.normal, N0)
+    errs = []
+    for d, N_c, _ in good[1:]:
+        tracker.update(d.xn, d.yn, d.vx_n, d.vy_n, d.t_us)
+        errs.append(_angle_deg(tracker.normal, N_c))
+    # measured: 2.51 deg, then 0.55, 0.32, 0.22, 0.09, 0.08 (with the fixed gain 0.1: 2.32,
+    # 2.12, 1.90, 1.67, 1.50)
+    assert err0 > 2.0 and errs[0] < 0.3 * err0 and errs[-1] < 1.0, (err0, errs)

@@ -410,6 +410,7 @@ class _PlaneHypothesis:
     score: float = 0.0
     key: int = 0
     normal_cov: np.ndarray | None = None
+    normal_var: float = 0.0
 
 
 #: failures of a window's planar fit that a known plane may overcome (see PlanarTracker)
@@ -449,12 +450,20 @@ class PlanarTracker:
     the end, and the tracked normal and long baselines never started). :meth:`finish` settles the hypotheses still open at the end of a run
     in favour of the better score.
 
-    Tracked normal (``normal_gain`` g > 0, once resolved): the window's own normal is noisy
+    Tracked normal (``normal_gain`` > 0, once resolved): the window's own normal is noisy
     (6-DoF simulation: median 6.8 deg off the true one), so the tracker keeps
     ``N = normalize((1 - g) N_pred + g N_window)`` and refits the window's ``(omega, v/d)`` with
     that normal known (6 unknowns, robust as the other fits; the covariance adds the normal's,
-    taken as the window normal's own, through ``d theta / d N``). With g = 0 the window's
-    8-parameter candidate is used as it is.
+    taken as the window normal's own, through ``d theta / d N``). The gain is that of a scalar
+    Kalman filter on the normal's direction, ``g = P / (P + R)`` (``R``: the window normal's
+    variance per tangent axis plus ``normal_noise_rad^2``; ``P``: the tracked normal's, the
+    first window's ``R`` and then ``(1 - g) P``), but at least ``normal_gain``: a tracker
+    started on a poor window (6-DoF seed 3: 21 deg off, claimed 7 deg) takes the next, better
+    windows' normals at once instead of converging over 15 windows, and the floor lets the
+    normal follow what the propagation with the estimated rotation gets wrong. With
+    ``normal_gain`` 0 the window's 8-parameter candidate is used as it is.
+    The plane, once known, also serves spans of several windows (:meth:`span_estimate`) and
+    windows whose own planar fit failed for parallel flow directions or no plane candidate.
     """
 
     def __init__(self, options: EgoMotionOptions | None = None, *, distance: float = 1.0,
@@ -549,7 +558,8 @@ class PlanarTracker:
                     h.omega = est.omega_rad_s.copy()
             return est
         cands = est.plane_candidates
-        if not self._hyps:
+        created = not self._hyps        # this window starts the hypotheses: nothing to fuse yet
+        if created:
             if self._normal0 is not None:
                 cands = sorted(cands, key=lambda c: -float(c.normal @ self._normal0))[:1]
             self._hyps = [_PlaneHypothesis(c.normal.copy(), self._d0, 0.0, c.omega_rad_s,
@@ -564,13 +574,21 @@ class PlanarTracker:
                 var = np.trace(c.normal_covariance) / 2.0 + self.normal_noise_rad ** 2
                 h.score += min(ang * ang / var, self.max_step_chi2)
                 chosen[id(h)] = c
-        if len(self._hyps) == 1 and self.normal_gain > 0.0:
+        fused_var = {}
+        if len(self._hyps) == 1 and self.normal_gain > 0.0 and not created:
             h = self._hyps[0]
-            chosen[id(h)] = self._known_normal_candidate(h.normal, chosen[id(h)], xn, yn, vx_n,
-                                                         vy_n, t_us, normal_speed)
+            c = chosen[id(h)]
+            var_w = self._normal_var(c)
+            # the gain of a scalar Kalman filter on the normal's direction, at least normal_gain
+            g = max(self.normal_gain, h.normal_var / (h.normal_var + var_w))
+            k = self._known_normal_candidate(h.normal, c, xn, yn, vx_n, vy_n, t_us, normal_speed, g)
+            if k is not c:
+                chosen[id(h)] = k
+                fused_var[id(h)] = (1.0 - g) * h.normal_var
         dt = est.dt_s
         for h in self._hyps:
             c = chosen[id(h)]
+            h.normal_var = fused_var.get(id(h), self._normal_var(c))
             h.normal = c.normal.copy()
             h.omega = c.omega_rad_s.copy()
             h.v = c.v_over_d * h.distance
@@ -588,13 +606,16 @@ class PlanarTracker:
         out = ests[best.key]
         return dataclasses.replace(out, ambiguous=len(self._hyps) > 1)
 
+    def _normal_var(self, c: PlaneCandidate) -> float:
+        """Variance (rad^2, per tangent axis) of a window candidate's normal direction."""
+        return float(np.trace(c.normal_covariance)) / 2.0 + self.normal_noise_rad ** 2
+
     def _known_normal_candidate(self, normal_pred, c: PlaneCandidate, xn, yn, vx_n, vy_n,
-                                t_us, normal_speed) -> PlaneCandidate:
+                                t_us, normal_speed, g: float) -> PlaneCandidate:
         """The window's twist with the plane normal known: the tracked normal ``normal_pred``
         (propagated to the window) moved towards the window's own ``c.normal`` by
         ``normal_gain``, and ``(omega, v/d)`` refitted robustly with it, 6 unknowns instead of
         the 8 of the planar flow. ``c`` itself if that fit fails."""
-        g = self.normal_gain
         N = (1.0 - g) * normal_pred + g * c.normal
         N /= np.linalg.norm(N)
         out = self._fit_known_normal(N, np.concatenate([c.omega_rad_s, c.v_over_d]),
