@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+#: Simulator seeds of the report: six, so that one lucky or unlucky sequence does not decide.
+DEFAULT_SEEDS = (0, 1, 2, 3, 4, 5)
 DEFAULT_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "ecd_windows"
 
 
@@ -15,7 +17,8 @@ def add_parser(sub) -> None:
                        "poses (ATE, rotation, angular velocity, metric scale), then estimate "
                        "angular velocities on the real ECD windows, and write a Markdown report.")
     p.add_argument("--out", default="docs/results/vo.md", help="report path (default: %(default)s)")
-    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1], help="simulator seeds (default: 0 1)")
+    p.add_argument("--seeds", type=int, nargs="+", default=list(DEFAULT_SEEDS),
+                   help=f"simulator seeds (default: {' '.join(map(str, DEFAULT_SEEDS))})")
     p.add_argument("--duration", type=float, default=2.0, help="seconds per sequence (default: %(default)s)")
     p.add_argument("--ecd", default=str(DEFAULT_DATA), help="folder of ECD windows (default: %(default)s)")
     p.set_defaults(run=run)

@@ -4,7 +4,6 @@ Carlo), the planar and depth-scale trackers over sequences, and the window's rel
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 
 import numpy as np
@@ -658,37 +657,6 @@ def test_planar_tracker_span_estimate_uses_the_tracked_plane():
     fresh.update(a.xn, a.yn, a.vx_n, a.vy_n, a.t_us)
     assert not fresh.resolved and fresh.span_estimate(*join) is None
     assert _resolved_tracker(omega, v, gain=0.0)[0].span_estimate(*join) is None
-
-
-def test_planar_tracker_measures_a_parallel_direction_window_with_the_known_plane():
-    """A window whose flow directions are all within +-12 deg (aperture problem over the whole
-    window: PARALLEL_DIRECTIONS for the 8-parameter planar flow) still measures the twist once
-    the plane is known; the covariance says which part is poorly observed."""
-    omega, v = np.array([0.4, -0.9, 0.3]), np.array([0.3, 0.05, 1.0])
-    tracker, windows = _resolved_tracker(omega, v, n_windows=9)
-    extra = list(_plane_sequence(np.random.default_rng(99), 10, 0.05, omega, v))[9][0]
-    n = np.hypot(extra.vx_n, extra.vy_n)
-    keep = np.abs(extra.vy_n) <= np.sin(np.radians(12)) * n
-    args = [getattr(extra, k)[keep] for k in ("xn", "yn", "vx_n", "vy_n", "t_us")]
-    alone = estimate_window(*args, EgoMotionOptions(solver="planar"))
-    assert alone.reason == EgoReason.PARALLEL_DIRECTIONS
-    full = PlanarTracker(normal_gain=0.1)
-    for d, _, _ in windows:
-        full.update(d.xn, d.yn, d.vx_n, d.vy_n, d.t_us)
-    ref = full.update(extra.xn, extra.yn, extra.vx_n, extra.vy_n, extra.t_us)
-    control = copy.deepcopy(tracker)     # as many events, all directions
-    pick = np.sort(np.random.default_rng(1).choice(len(n), int(keep.sum()), replace=False))
-    same_n = control.update(*[getattr(extra, k)[pick] for k in ("xn", "yn", "vx_n", "vy_n", "t_us")])
-    est = tracker.update(*args)
-    assert est.valid and est.reason == EgoReason.OK and "PARALLEL_DIRECTIONS" in est.detail
-    scale = np.linalg.norm(ref.v) / np.linalg.norm(v)
-    err = np.concatenate([est.omega_rad_s - omega, est.v - scale * v])
-    z2 = float(err @ np.linalg.solve(est.covariance, err))
-    assert z2 < 25.0, z2                            # chi2(6) 99.99 %: 27.9
-    # the covariance is honest about the aperture problem: larger than that of as many events
-    # in all directions (measured 3.5x), and far larger than the full window's (39x)
-    assert same_n.valid and np.trace(est.covariance) > 2 * np.trace(same_n.covariance)
-    assert np.trace(est.covariance) > 10 * np.trace(ref.covariance)
 
 
 def test_planar_tracker_merges_hypotheses_that_take_the_same_single_candidate(monkeypatch):

@@ -413,10 +413,6 @@ class _PlaneHypothesis:
     normal_var: float = 0.0
 
 
-#: failures of a window's planar fit that a known plane may overcome (see PlanarTracker)
-_KNOWN_PLANE_REASONS = (EgoReason.PARALLEL_DIRECTIONS, EgoReason.NO_PLANE)
-
-
 class PlanarTracker:
     """Planar ego-motion over a sequence of windows, with one scale: the plane distance.
 
@@ -462,8 +458,7 @@ class PlanarTracker:
     windows' normals at once instead of converging over 15 windows, and the floor lets the
     normal follow what the propagation with the estimated rotation gets wrong. With
     ``normal_gain`` 0 the window's 8-parameter candidate is used as it is.
-    The plane, once known, also serves spans of several windows (:meth:`span_estimate`) and
-    windows whose own planar fit failed for parallel flow directions or no plane candidate.
+    The plane, once known, also serves spans of several windows (:meth:`span_estimate`).
     """
 
     def __init__(self, options: EgoMotionOptions | None = None, *, distance: float = 1.0,
@@ -539,19 +534,6 @@ class PlanarTracker:
             dt = (t_mid - h.t_us) * 1e-6
             h.normal, h.distance = _propagate_plane(h.normal, h.distance, h.omega, h.v, dt)
             h.t_us = t_mid
-        if not est.valid and est.reason in _KNOWN_PLANE_REASONS and self._known_plane_ready:
-            # too few flow directions (or no plane candidate) for the 8 parameters of the
-            # planar flow, but the plane is known: the 6 of the twist may still be measured
-            h = self._hyps[0]
-            fit = self._fit_known_normal(h.normal, np.concatenate([h.omega, h.v / h.distance]),
-                                         h.normal_cov, xn, yn, vx_n, vy_n, t_us, normal_speed)
-            if fit is not None:
-                c = fit[0]
-                h.omega = c.omega_rad_s.copy()
-                h.v = c.v_over_d * h.distance
-                h.rel_var_distance += est.dt_s ** 2 * float(c.normal @ c.covariance[3:, 3:] @ c.normal)
-                return self._known_plane_estimate(fit, h.distance, h.rel_var_distance, est,
-                                                  f"plane known ({est.reason.name}: {est.detail})")
         if not est.valid:
             if est.omega_valid:
                 for h in self._hyps:        # translation insignificant: keep v, take omega

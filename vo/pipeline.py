@@ -58,10 +58,12 @@ class VoOptions:
     ``t - min(k lifetime, max)``. Measured with the estimate on the 6-DoF simulation (seed 0):
     per-window angular-velocity error 15.3 % without the delay, 10.7 % with k = 1, 8.6 % with
     k = 1.5, 12.2 % with k = 2. The delay is capped at ``max_flow_delay_us`` either way.
-    ``plane_normal_gain``: planar solver, the tracker's ``normal_gain`` (the k -> k+1 twist is
-    refitted with the tracked plane normal moved by this fraction towards the window's own; 0:
-    the window's own 8-parameter fit). Measured on the 6-DoF simulation (2 s, seeds 0 / 1 / 2):
-    see ``docs/algorithms.md``, "Tracked plane normal".
+    ``plane_normal_gain``: planar solver, the tracker's ``normal_gain``: the smallest gain with
+    which the tracked plane normal moves towards each window's own (a Kalman gain from the two
+    normals' variances when larger); the k -> k+1 twist, the long baselines and the bridges are
+    fitted with the tracked plane. 0: each window's own 8-parameter fit, no tracked plane.
+    Measured on the 6-DoF simulation: ``docs/algorithms.md``, "Tracked plane normal" and "The
+    plane, once known, everywhere".
     """
 
     flow_method: str = "pca"
@@ -174,7 +176,7 @@ def default_vo_options(flow_method: str = "pca") -> dict:
     (:data:`VO_EGOMOTION`) and the flow method's components; the PCA methods with the
     ``+planar`` options (:data:`pcaflow.flow.options.PLANAR_PCA`: corner and burst estimates
     rejected, each plane refitted on its inliers). On the 6-DoF simulation they halve the
-    robust rms of the normal-flow equations the ego-motion solves (pca 6.9 -> 3.1 px/s) and
+    robust rms of the normal-flow equations the ego-motion solves (pca 6.9 -> 3.2 px/s) and
     the visual ATE (docs/algorithms.md)."""
     flow = default_options(flow_method)
     for component, fields in PLANAR_PCA.items():
