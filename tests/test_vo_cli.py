@@ -42,7 +42,10 @@ def test_vo_writes_trajectory_config_windows_and_recording(sim_dir, tmp_path):
     assert cfg["vo"]["window_us"] == 20000 and "egomotion" in cfg and "pca" in cfg
     with open(str(out) + ".windows.csv") as f:
         rows = list(csv.DictReader(f))
-    assert len(rows) == len(traj) - 1
+    # every window is listed; the trajectory starts at the first one with a valid estimate
+    k0 = next(i for i, r in enumerate(rows) if r["valid"] == "1")
+    assert int(rows[k0]["t_start_us"]) == traj.t_us[0] and len(rows) - k0 == len(traj) - 1
+    assert all(int(b["t_start_us"]) == int(a["t_end_us"]) for a, b in zip(rows, rows[1:]))
     ok = [r for r in rows if r["valid"] == "1"]
     assert len(ok) >= len(rows) // 2
     ent = read_entities(tmp_path / "vo.rrd")

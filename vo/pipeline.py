@@ -139,7 +139,9 @@ class VoResult:
     """``trajectory``: the final estimate (visual-inertial when an IMU was fused, else visual);
     ``visual``: the visual-only pose graph; ``imu``: the visual-inertial result or None;
     ``windows``: per-window ego-motion; ``degenerate``: windows replaced by constant velocity;
-    ``measurements``: the relative poses that went into the graph; ``n_events``: events read;
+    ``measurements``: the relative poses that went into the graph; ``keyframes_us``: keyframe
+    times, from the start of the first window with a valid estimate (``windows`` lists all);
+    ``n_events``: events read;
     ``options``: the configuration used (component name -> options); ``imu_status``: "fused"
     or why the IMU was not used."""
 
@@ -162,12 +164,13 @@ class VoResult:
 #: (2.38 % / 1.53 % against 2.38 % / 1.44 %), ego-motion time down by a third. IRLS tolerance
 #: 1e-4 instead of 1e-6: the same visual and visual-inertial ATE and rotation to 0.01 on six
 #: 6-DoF seeds, the pipeline ~5 % faster (1e-3 changes rotations by up to 0.02 deg).
-#: The rotation-only fit of a window whose own model failed: no direction-spread gate (the
-#: rotational flow varies over the image, so omega stays observable when all normal directions
-#: are parallel; the fit's condition and covariance say how well) and 30 events for its 3
-#: unknowns. Rotation preset, seed 1 (a near-stop with 1-100 flow events per window for 0.1 s):
-#: anchored rotation 4.10 -> 1.79 deg.
-ROTATION_FALLBACK = dict(min_direction_spread=0.0, min_events=30)
+#: The rotation-only fit of a window whose own model failed and that no bridge spans: 30 events
+#: for its 3 unknowns (the solver's default is 100). The direction-spread gate stays: without
+#: it, parallel normal directions let the rotation-only fit take translational flow for
+#: rotation (translation preset, seed 3: 3.1 deg in the first 8 windows, against 0.5 deg).
+#: Measured over six seeds of each preset (rotation error, sum of 18 runs): 14.5 deg, against
+#: 14.7 with 100 events and 15.9 without the gate.
+ROTATION_FALLBACK = dict(min_events=30)
 VO_EGOMOTION = EgoMotionOptions(lmeds_iterations=50, irls_max_iterations=10, irls_tolerance=1e-4)
 
 
@@ -399,7 +402,14 @@ def run_vo(seq: Sequence, config: dict | None = None,
     if len(measurements) == 0:
         raise ConfigError(f"{seq.path}: no window of {vo.window_us} µs with valid flow: the "
                           f"sequence is too short or has too few events for visual odometry")
-    times = wins.t0 + vo.window_us * np.arange(len(records) + 1, dtype=np.int64)
+    # the trajectory starts at the first window with a valid estimate: before it the flow is
+    # still filling its surfaces (6-DoF seed 3: 30-84 flow events in each of the first four
+    # windows) and its keyframes would carry stand-ins only
+    k0 = next((r.k for r in records if r.valid), 0)
+    if k0 > 0:
+        measurements = [dataclasses.replace(m, i=m.i - k0, j=m.j - k0) for m in measurements
+                        if m.i >= k0]
+    times = wins.t0 + vo.window_us * np.arange(k0, len(records) + 1, dtype=np.int64)
     prior = _anchor(seq, vo, int(times[0]))
     robust = None if vo.robust == "none" else vo.robust
     visual = fuse_relative_poses(times, measurements, prior_pose=prior, robust=robust, method=vo.fusion)
