@@ -164,13 +164,6 @@ class VoResult:
 #: (2.38 % / 1.53 % against 2.38 % / 1.44 %), ego-motion time down by a third. IRLS tolerance
 #: 1e-4 instead of 1e-6: the same visual and visual-inertial ATE and rotation to 0.01 on six
 #: 6-DoF seeds, the pipeline ~5 % faster (1e-3 changes rotations by up to 0.02 deg).
-#: The rotation-only fit of a window whose own model failed and that no bridge spans: 30 events
-#: for its 3 unknowns (the solver's default is 100). The direction-spread gate stays: without
-#: it, parallel normal directions let the rotation-only fit take translational flow for
-#: rotation (translation preset, seed 3: 3.1 deg in the first 8 windows, against 0.5 deg).
-#: Measured over six seeds of each preset (rotation error, sum of 18 runs): 14.5 deg, against
-#: 14.7 with 100 events and 15.9 without the gate.
-ROTATION_FALLBACK = dict(min_events=30)
 VO_EGOMOTION = EgoMotionOptions(lmeds_iterations=50, irls_max_iterations=10, irls_tolerance=1e-4)
 
 
@@ -272,7 +265,7 @@ def run_vo(seq: Sequence, config: dict | None = None,
     else:
         tracker = None
     ego_solver = dataclasses.replace(ego, solver=vo.solver)
-    rotation_solver = dataclasses.replace(ego, solver="rotation", **ROTATION_FALLBACK)
+    rotation_solver = dataclasses.replace(ego, solver="rotation")
     wins = _Windows(vo.window_us, vo.max_flow_delay_us if vo.flow_delay_lifetimes > 0 else 0)
     history: deque = deque(maxlen=max(max(vo.baselines), vo.bridge_windows))
     measurements: list[RelativePoseMeasurement] = []
