@@ -595,18 +595,15 @@ class PlanarTracker:
     def _known_normal_candidate(self, normal_pred, c: PlaneCandidate, xn, yn, vx_n, vy_n,
                                 t_us, normal_speed, g: float) -> PlaneCandidate:
         """The window's twist with the plane normal known: the tracked normal ``normal_pred``
-        (propagated to the window) moved towards the window's own ``c.normal`` by
-        ``normal_gain``, and ``(omega, v/d)`` refitted robustly with it, 6 unknowns instead of
-        the 8 of the planar flow. ``c`` itself if that fit fails."""
+        (propagated to the window) moved towards the window's own ``c.normal`` by the gain
+        ``g``, and ``(omega, v/d)`` refitted robustly with it, 6 unknowns instead of the 8 of
+        the planar flow. ``c`` itself if that fit fails."""
         N = (1.0 - g) * normal_pred + g * c.normal
         N /= np.linalg.norm(N)
         out = self._fit_known_normal(N, np.concatenate([c.omega_rad_s, c.v_over_d]),
-                                     c.normal_covariance, xn, yn, vx_n, vy_n, t_us, normal_speed)
+                                     c.normal_covariance,
+                                     _arrays(xn, yn, vx_n, vy_n, t_us, normal_speed))
         return c if out is None else out[0]
-
-    @property
-    def _known_plane_ready(self) -> bool:
-        return len(self._hyps) == 1 and self.normal_gain > 0.0 and self._hyps[0].normal_cov is not None
 
     def span_estimate(self, xn, yn, vx_n, vy_n, t_us, *, normal_speed=None
                       ) -> EgoMotionEstimate | None:
@@ -621,9 +618,10 @@ class PlanarTracker:
         by ``delta`` moves the fitted rotation rate by about ``|v/d| delta`` (the antisymmetric
         part of ``(v/d) N^T``): on the 6-DoF simulation such two-window fits were biased by
         0.022 rad/s, the tracked-normal ones by 0.003."""
-        if not self._known_plane_ready:
+        if not (len(self._hyps) == 1 and self.normal_gain > 0.0):
             return None
-        x, _, _, _, _, t, ok = _arrays(xn, yn, vx_n, vy_n, t_us, normal_speed)
+        arrays = _arrays(xn, yn, vx_n, vy_n, t_us, normal_speed)
+        t, ok = arrays[5], arrays[6]
         if not ok.any():
             return None
         t0, t1 = _bounds(t[ok])
@@ -631,38 +629,31 @@ class PlanarTracker:
         N, d = _propagate_plane(h.normal, h.distance, h.omega, h.v, ((t0 + t1) / 2.0 - h.t_us) * 1e-6)
         if not d > 0:
             return None
-        fit = self._fit_known_normal(N, np.concatenate([h.omega, h.v / d]), h.normal_cov,
-                                     xn, yn, vx_n, vy_n, t_us, normal_speed)
+        fit = self._fit_known_normal(N, np.concatenate([h.omega, h.v / d]), h.normal_cov, arrays)
         if fit is None:
             return None
+        c, lin, _ = fit
         dt = (t1 - t0) * 1e-6
-        rel_var = h.rel_var_distance + dt * dt * float(N @ fit[0].covariance[3:, 3:] @ N)
-        base = _failed(self.options, EgoReason.OK, "", t[ok], len(x), int(ok.sum()), V_SCALED)
-        return self._known_plane_estimate(fit, d, rel_var, base, "plane known (span)")
-
-    def _known_plane_estimate(self, fit, distance, rel_var_distance, est, detail):
-        """A valid estimate from a known-plane fit ``(candidate, LinearFit, used)``, ``v`` and
-        its covariance in the tracker's scale (``distance`` at the estimate's middle)."""
-        c, lin, used = fit
-        v = c.v_over_d * distance
+        rel_var = h.rel_var_distance + dt * dt * float(N @ c.covariance[3:, 3:] @ N)
+        v = c.v_over_d * d
         T = np.eye(6)
-        T[3:, 3:] *= distance
+        T[3:, 3:] *= d
         cov = T @ c.covariance @ T.T
-        cov[3:, 3:] += rel_var_distance * np.outer(v, v)
-        inliers = np.zeros(len(used), bool)
-        inliers[np.flatnonzero(used)[lin.inliers]] = True
-        return dataclasses.replace(
-            est, omega_rad_s=c.omega_rad_s.copy(), v=v, covariance=cov, valid=True,
-            reason=EgoReason.OK, detail=detail, v_units=V_SCALED, n_inliers=int(lin.inliers.sum()),
-            inliers=inliers, residual_std=lin.sigma, condition=lin.condition,
-            plane_candidates=(c,), plane_normal=c.normal.copy(), plane_distance=distance,
-            ambiguous=False)
+        cov[3:, 3:] += rel_var * np.outer(v, v)
+        inliers = np.zeros(len(ok), bool)
+        inliers[np.flatnonzero(ok)[lin.inliers]] = True
+        return EgoMotionEstimate(
+            c.omega_rad_s.copy(), v, cov, True, EgoReason.OK, "plane known (span)", "planar",
+            V_SCALED, t0, t1, int(ok.sum()), int(lin.inliers.sum()), inliers,
+            residual_std=lin.sigma, condition=lin.condition, plane_candidates=(c,),
+            plane_normal=c.normal.copy(), plane_distance=d)
 
-    def _fit_known_normal(self, N, theta0, cov_n, xn, yn, vx_n, vy_n, t_us, normal_speed):
+    def _fit_known_normal(self, N, theta0, cov_n, arrays):
         """Robust fit of ``(omega, v/d)`` with the unit plane normal ``N`` known, from
-        ``theta0``; the covariance adds ``cov_n`` (the normal's, 3x3) through
-        ``d theta / d N``. ``(PlaneCandidate, LinearFit, used events mask)`` or None."""
-        x, y, nx, ny, m, _, ok = _arrays(xn, yn, vx_n, vy_n, t_us, normal_speed)
+        ``theta0``, on the events ``arrays`` (as :func:`_arrays` returns them); the covariance
+        adds ``cov_n`` (the normal's, 3x3) through ``d theta / d N``. ``(PlaneCandidate,
+        LinearFit, used events mask)`` or None."""
+        x, y, nx, ny, m, _, ok = arrays
         if ok.sum() < max(self.options.min_events, 18):
             return None
         x, y, nx, ny, m = x[ok], y[ok], nx[ok], ny[ok], m[ok]

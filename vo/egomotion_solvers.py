@@ -82,19 +82,6 @@ def _median(a: np.ndarray) -> float:
     return float((a[:h].max() + a[h]) / 2.0)
 
 
-def _irls_weights(u: np.ndarray, loss: str, k: float) -> np.ndarray:
-    """The weight ``w(u)`` of :func:`robust_weights` alone (same values)."""
-    if loss == "none":
-        return np.ones_like(u)
-    a = np.abs(u)
-    a /= k
-    if loss == "cauchy":    # 1 / (1 + a^2), in place
-        np.multiply(a, a, out=a)
-        a += 1.0
-        return np.divide(1.0, a, out=a)
-    return np.where(a <= 1.0, 1.0, 1.0 / np.maximum(a, 1e-300))
-
-
 def _column_medians(X: np.ndarray) -> np.ndarray:
     """``np.median(X, axis=0)`` of a 2-D float array (same values), by one partition per
     column of a contiguous transposed copy."""

@@ -446,10 +446,10 @@ def _bridge(data, history: deque, vo: VoOptions, ego_solver: EgoMotionOptions, t
     The events of windows ``j+1-b .. j`` (``history`` holds the windows before ``j``), for
     ``b = 2 .. bridge_windows``, the shortest that gives a valid estimate: over a longer window
     the flow directions spread more (a checkerboard moving along one of its axes fires one edge
-    orientation at a time). Returns the measurement ``j+1-b -> j+1`` with the estimate's own
-    covariance, scaled like the tracker, as ``(b, R, t, cov)``, and the twist ``(omega rad/s,
-    v units/s)``; None when
-    no span works (or the solver has no scale to carry: rotation-only)."""
+    orientation at a time). Returns the measurement ``j+1-b -> j+1`` (:func:`_span_pose`: with
+    the tracked plane when it is known) with the estimate's own covariance in the tracker's
+    scale, as ``(b, R, t, cov)``, and the twist ``(omega rad/s, v units/s)``; None when no span
+    works (or the solver has no scale to carry: rotation-only)."""
     past = list(history)
     for b in range(2, vo.bridge_windows + 1):
         if len(past) < b - 1:
