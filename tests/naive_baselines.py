@@ -132,8 +132,10 @@ def lucas_kanade_reference(ev: EventArray, reason_in, o):
     """Benosman et al. 2012 event-based Lucas-Kanade with :class:`LucasKanadeOptions` ``o``.
 
     Also returns ``lam2``, the smaller eigenvalue of the normal matrix per event (NaN if not
-    computed): where it equals ``o.min_eigenvalue`` up to rounding, the choice between full and
-    normal flow is a tie that rounding decides.
+    computed). An eigenvalue within 1e-9 of ``o.min_eigenvalue`` counts as equal to it: the
+    matrix entries are quarter-integers (central) or ``m g g^T`` with ``g`` from integer sums
+    (SG), so such an eigenvalue is ``min_eigenvalue`` in exact arithmetic, which the kernel
+    decides without rounding, while ``eigh`` may return it 1e-16 below.
     """
     out = _outputs(len(ev), reason_in)
     out["lam2"] = np.full(len(ev), np.nan)
@@ -176,6 +178,7 @@ def lucas_kanade_reference(ev: EventArray, reason_in, o):
         b = np.array(rhs, dtype=float)
         m = a.T @ a
         lam, vec = np.linalg.eigh(m)              # ascending
+        lam = np.where(np.abs(lam - o.min_eigenvalue) < 1e-9, o.min_eigenvalue, lam)
         out["lam2"][i] = lam[0]
         if not lam[1] >= o.min_eigenvalue:
             out["reason"][i] = Reason.DEGENERATE

@@ -113,11 +113,9 @@ def test_lk_kernel_matches_reference(o):
     reason = _reason_in(len(ev), seed=2)
     k = _run_kernel("lk", ev, o, reason)
     ref = lucas_kanade_reference(ev, reason, o)
-    # lam2 == min_eigenvalue exactly (the matrix entries are quarter-integers): full or normal
-    # flow is decided by rounding in the reference, exactly in the kernel; leave those out
-    tie = np.abs(ref["lam2"] - o.min_eigenvalue) < 1e-9
-    assert tie.mean() < 0.02
-    _assert_agree(k, ref, ~tie)
+    # every event, the ties of an eigenvalue with min_eigenvalue included (the reference snaps
+    # them to equality, as exact arithmetic has them)
+    _assert_agree(k, ref)
     assert (k[3] == Reason.OK).mean() > 0.4
 
 
