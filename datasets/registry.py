@@ -1,13 +1,15 @@
 """Which reader opens which path.
 
-Every format module (``ecd``, ``prophesee``, ``aedat4``, ``hdf5``, ``rosbag``, ``matlab``)
+Every format module (``ecd``, ``prophesee``, ``aedat2``, ``aedat3``, ``aedat4``, ``hdf5``,
+``rosbag``, ``matlab``)
 exposes the same two functions::
 
     open_events(path, *, width=None, height=None, sort=False, drop_off_sensor=False) -> EventSource
     open_sequence(path, *, width=None, height=None, sort=False, drop_off_sensor=False) -> Sequence
 
 ``width`` / ``height`` override (or, for formats that do not store it, give) the sensor size.
-This module only picks the module from the path.
+This module only picks the module from the path (for ``.aedat``, from the file's first line:
+``#!AER-DAT2.0`` jAER, ``#!AER-DAT3.1`` cAER).
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ _BY_SUFFIX = {
     ".dat": "prophesee",
     ".raw": "prophesee",
     ".aedat4": "aedat4",
+    ".aedat": "aedat",
     ".h5": "hdf5",
     ".hdf5": "hdf5",
     ".bag": "rosbag",
@@ -36,8 +39,9 @@ _BY_SUFFIX = {
 
 #: Human-readable list of what can be opened, for help texts.
 SUPPORTED = ("ECD directory (events.txt / events.zip) or events.txt / .zip; Prophesee .dat and "
-             ".raw (EVT 2.0, EVT 3.0); AEDAT4 .aedat4; HDF5 .h5 (DSEC layout); ROS 1 .bag and "
-             "ROS 2 bag directories / .db3 / .mcap; MATLAB .mat (lifetime layout)")
+             ".raw (EVT 2.0, EVT 3.0); jAER AEDAT 2.0 and cAER AEDAT 3.1 .aedat; AEDAT4 "
+             ".aedat4; HDF5 .h5 (DSEC layout); ROS 1 .bag and ROS 2 bag directories / .db3 / "
+             ".mcap; MATLAB .mat (lifetime layout)")
 
 
 def format_module(path: str | os.PathLike):
@@ -57,7 +61,29 @@ def format_module(path: str | os.PathLike):
         name = _BY_SUFFIX.get(p.suffix.lower())
         if name is None:
             raise EventFileError(p, f"unknown event file type {p.suffix!r}; readable: {SUPPORTED}")
+        if name == "aedat":
+            name = _aedat_version(p)
     return importlib.import_module(f"pcaflow.datasets.{name}")
+
+
+_AEDAT_VERSIONS = {b"#!AER-DAT2.0": "aedat2", b"#!AER-DAT3.1": "aedat3", b"#!AER-DAT4.0": "aedat4"}
+
+
+def _aedat_version(p: Path) -> str:
+    """The reader of a ``.aedat`` file, from its first line (``#!AER-DATx.y``)."""
+    try:
+        with open(p, "rb") as f:
+            head = f.read(12)
+    except OSError as e:
+        raise EventFileError(p, f"cannot open: {e.strerror or e}") from None
+    name = _AEDAT_VERSIONS.get(head)
+    if name is None:
+        what = f"AEDAT version {head[9:].decode('ascii', 'replace')!r}" if head.startswith(b"#!AER-DAT") \
+            else f"first bytes {head!r}"
+        raise EventFileError(p, f"{what} is not readable: a .aedat file must start with "
+                             "#!AER-DAT2.0 (jAER) or #!AER-DAT3.1 (cAER); AEDAT 4 files are .aedat4",
+                             position="byte 0")
+    return name
 
 
 def open_events(path: str | os.PathLike, **options) -> EventSource:
