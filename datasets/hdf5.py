@@ -16,6 +16,9 @@ it as attributes ``width`` / ``height`` of the ``events`` group; when reading, e
 
 The reader streams by slices of the four datasets (bounded memory). It also accepts signed
 polarities -1/+1 and int64 ``t``; ``t_offset`` and ``ms_to_idx`` are optional when reading.
+Every ``t + t_offset`` must lie in 0 .. 2**63-1 us (computed in Python integers, so an
+overflowing offset is an error, never a wrapped time). Corrupt metadata (bad object headers,
+symbol tables or attributes, soft-link loops) is an EventFileError naming the HDF5 object.
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ import numpy as np
 from pcaflow.atomic import atomic_path
 from pcaflow.datasets.events import DEFAULT_CHUNK_EVENTS, ArraySource, EventArray, EventSource
 from pcaflow.datasets.sequence import Sequence
-from pcaflow.errors import ConfigError, EventFileError
+from pcaflow.errors import ConfigError, EventFileError, PcaflowError, relayed
 
 #: Sensor size of DSEC's Prophesee Gen3.1 cameras, used when neither arguments nor attributes say.
 DSEC_WIDTH, DSEC_HEIGHT = 640, 480
@@ -41,6 +44,19 @@ H5_CHUNK_EVENTS = 1 << 16
 
 _FIELDS = ("x", "y", "t", "p")
 _UINT32_MAX = np.iinfo(np.uint32).max
+INT64_MAX = np.iinfo(np.int64).max
+
+
+#: Exceptions h5py raises on corrupt metadata or data (bad object headers and symbol tables,
+#: soft-link loops, attributes that run off the end of their buffer, failed filters).
+H5PY_ERRORS = (KeyError, RuntimeError, OSError, ValueError, TypeError, IndexError,
+               AttributeError, OverflowError, MemoryError, RecursionError)
+
+
+def h5_error(path: str, where: str, err: BaseException) -> EventFileError:
+    """An h5py exception as an EventFileError at HDF5 object ``where`` (a dataset path)."""
+    return EventFileError(path, f"corrupt or unreadable HDF5 metadata or data ({relayed(err)})",
+                          position=f"HDF5 object {where}")
 
 
 def _open(path: str) -> h5py.File:
@@ -48,10 +64,12 @@ def _open(path: str) -> h5py.File:
         return h5py.File(path, "r")
     except FileNotFoundError as err:
         raise EventFileError(path, "no such file") from err
-    except OSError as err:
+    except H5PY_ERRORS as err:
         size = os.path.getsize(path) if os.path.exists(path) else None
-        what = "file is empty (0 bytes)" if size == 0 else "not a readable HDF5 file"
-        raise EventFileError(path, f"{what}: {err}", position="byte 0" if size == 0 else None) from err
+        if size == 0:
+            raise EventFileError(path, "file is empty (0 bytes)", position="byte 0") from err
+        raise EventFileError(path, f"not a readable HDF5 file ({relayed(err)})",
+                             position="byte 0 (HDF5 superblock)") from err
 
 
 def _filter_names(ds: h5py.Dataset) -> list[str]:
@@ -60,10 +78,26 @@ def _filter_names(ds: h5py.Dataset) -> list[str]:
     return [plist.get_filter(i)[3].decode("ascii", "replace") for i in range(plist.get_nfilters())]
 
 
+def _size_attr(path: str, attrs, name: str, default: int) -> int:
+    """Attribute ``events.attrs[name]`` as a sensor dimension (an integer 1..65535)."""
+    if name not in attrs:
+        return default
+    raw = np.asarray(attrs[name])
+    if raw.size != 1 or raw.dtype.kind not in "iuf":
+        raise EventFileError(path, f"attribute {name} is {raw.dtype} {raw.shape}, expected one "
+                             f"integer", position=f"HDF5 attribute /events@{name}")
+    value = raw.reshape(-1)[0]
+    if not np.isfinite(value) or value != np.round(value) or not 1 <= value <= 65535:
+        raise EventFileError(path, f"attribute {name} = {value!r} is not a sensor size "
+                             f"(an integer 1..65535)", position=f"HDF5 attribute /events@{name}")
+    return int(value)
+
+
 class Hdf5Source(EventSource):
     """Events of a DSEC-layout HDF5 file, read ``chunk_events`` events at a time.
 
-    Positions in errors are ``events[i]`` (index into the four datasets).
+    Positions in errors are ``events[i]`` (index into the four datasets) or the HDF5 object
+    path (``HDF5 object /events/t``) for corrupt metadata.
     """
 
     def __init__(self, path: str | os.PathLike, *, width: int | None = None,
@@ -73,49 +107,82 @@ class Hdf5Source(EventSource):
         if chunk_events <= 0:
             raise ConfigError(f"chunk size must be positive, got {chunk_events}")
         with _open(path) as f:
-            group = f.get("events")
-            if not isinstance(group, h5py.Group):
-                raise EventFileError(path, f"no 'events' group (top-level names: {sorted(f)}); "
-                                     f"expected the DSEC layout events/x, y, t, p")
-            shapes = {}
-            for name in _FIELDS:
-                ds = group.get(name)
-                if not isinstance(ds, h5py.Dataset):
-                    raise EventFileError(path, f"dataset events/{name} is missing")
-                if ds.ndim != 1 or ds.dtype.kind not in "iu":
-                    raise EventFileError(path, f"dataset events/{name} is {ds.dtype} {ds.shape}, "
-                                         f"expected a 1-D integer array")
-                shapes[name] = ds.shape[0]
-            if len(set(shapes.values())) != 1:
-                raise EventFileError(path, f"events datasets differ in length: {shapes}")
-            self.n_events = shapes["t"]
-            self.t_offset = 0
-            if "t_offset" in f:
-                try:
-                    self.t_offset = int(np.asarray(f["t_offset"][()]).reshape(-1)[0])
-                except (IndexError, TypeError, ValueError, OSError) as err:
-                    raise EventFileError(path, f"t_offset is not an integer scalar: {err}") from err
-            self.has_ms_to_idx = "ms_to_idx" in f
-            self.dtypes = {name: str(group[name].dtype) for name in _FIELDS}
-            self.filters = _filter_names(group["t"])
-            attrs = group.attrs
-            if width is None:
-                width = int(attrs["width"]) if "width" in attrs else DSEC_WIDTH
-            if height is None:
-                height = int(attrs["height"]) if "height" in attrs else DSEC_HEIGHT
+            where = "/"
+            try:
+                where = "/events"
+                group = f.get("events")
+                if not isinstance(group, h5py.Group):
+                    where = "/"
+                    raise EventFileError(path, f"no 'events' group (top-level names: "
+                                         f"{sorted(f)}); expected the DSEC layout events/x, y, "
+                                         f"t, p", position="HDF5 object /")
+                shapes = {}
+                for name in _FIELDS:
+                    where = f"/events/{name}"
+                    ds = group.get(name)
+                    if not isinstance(ds, h5py.Dataset):
+                        raise EventFileError(path, f"dataset events/{name} is missing",
+                                             position="HDF5 object /events")
+                    if ds.ndim != 1 or ds.dtype.kind not in "iu":
+                        raise EventFileError(path, f"dataset events/{name} is {ds.dtype} "
+                                             f"{ds.shape}, expected a 1-D integer array",
+                                             position=f"HDF5 object {where}")
+                    shapes[name] = ds.shape[0]
+                if len(set(shapes.values())) != 1:
+                    raise EventFileError(path, f"events datasets differ in length: {shapes}",
+                                         position="HDF5 object /events")
+                self.n_events = shapes["t"]
+                self.t_offset = 0
+                where = "/t_offset"
+                if "t_offset" in f:
+                    raw = np.asarray(f["t_offset"][()])
+                    if raw.size != 1 or raw.dtype.kind not in "iu":
+                        raise EventFileError(path, f"t_offset is {raw.dtype} {raw.shape}, expected "
+                                             f"an integer scalar (microseconds)",
+                                             position="HDF5 object /t_offset")
+                    self.t_offset = int(raw.reshape(-1)[0])
+                    if self.t_offset > INT64_MAX:
+                        raise EventFileError(path, f"t_offset {self.t_offset} us does not fit "
+                                             f"int64", position="HDF5 object /t_offset")
+                where = "/ms_to_idx"
+                self.has_ms_to_idx = "ms_to_idx" in f
+                where = "/events/t"
+                self.dtypes = {name: str(group[name].dtype) for name in _FIELDS}
+                self.filters = _filter_names(group["t"])
+                where = "/events (attributes)"
+                attrs = group.attrs
+                if width is None:
+                    width = _size_attr(path, attrs, "width", DSEC_WIDTH)
+                if height is None:
+                    height = _size_attr(path, attrs, "height", DSEC_HEIGHT)
+            except PcaflowError:
+                raise
+            except H5PY_ERRORS as err:
+                raise h5_error(path, where, err) from err
         super().__init__(path, width, height, sort=sort, drop_off_sensor=drop_off_sensor)
         self.chunk_events = int(chunk_events)
 
     def _raw_chunks(self) -> Iterator[EventArray]:
         with _open(self.path) as f:
-            g = f["events"]
+            try:
+                g = f["events"]
+                datasets = {name: g[name] for name in _FIELDS}
+            except H5PY_ERRORS as err:
+                raise h5_error(self.path, "/events", err) from err
             for start in range(0, self.n_events, self.chunk_events):
                 stop = min(start + self.chunk_events, self.n_events)
-                try:
-                    cols = {name: g[name][start:stop] for name in _FIELDS}
-                except OSError as err:  # a corrupt compressed chunk, a cut file
-                    raise EventFileError(self.path, f"cannot read events: {err}",
-                                         position=f"events[{start}:{stop}]") from err
+                cols = {}
+                for name in _FIELDS:
+                    try:
+                        cols[name] = datasets[name][start:stop]
+                    except H5PY_ERRORS as err:  # a corrupt compressed chunk, a cut file
+                        raise EventFileError(self.path, f"cannot read dataset /events/{name} "
+                                             f"({relayed(err)})",
+                                             position=f"events[{start}:{stop}]") from err
+                    if len(cols[name]) != stop - start:
+                        raise EventFileError(self.path, f"dataset /events/{name} returned "
+                                             f"{len(cols[name])} values, expected {stop - start}",
+                                             position=f"events[{start}:{stop}]")
                 yield self._convert(cols, start)
 
     def _convert(self, cols: dict[str, np.ndarray], start: int) -> EventArray:
@@ -133,10 +200,17 @@ class Hdf5Source(EventSource):
             raise EventFileError(self.path, f"polarity {p[i]} is neither 0/1 nor -1/+1",
                                  position=self.position_of(start + i))
         t = cols["t"]
-        limit = np.iinfo(np.int64).max - abs(self.t_offset)
-        if t.dtype == np.uint64 and len(t) and int(t.max()) > limit:
-            raise EventFileError(self.path, "timestamp does not fit int64 microseconds",
-                                 position=self.position_of(start + int(np.argmax(t))))
+        if len(t):
+            # in Python integers: t + t_offset must be a time in 0 .. 2**63-1 us
+            i_lo, i_hi = int(np.argmin(t)), int(np.argmax(t))
+            lo, hi = int(t[i_lo]) + self.t_offset, int(t[i_hi]) + self.t_offset
+            if lo < 0:
+                raise EventFileError(self.path, f"timestamp t + t_offset = {lo} us is negative "
+                                     f"(event times must be >= 0)",
+                                     position=self.position_of(start + i_lo))
+            if hi > INT64_MAX:
+                raise EventFileError(self.path, f"timestamp t + t_offset = {hi} us does not fit "
+                                     f"int64 microseconds", position=self.position_of(start + i_hi))
         return EventArray(t.astype(np.int64) + np.int64(self.t_offset),
                           cols["x"].astype(np.uint16), cols["y"].astype(np.uint16),
                           np.where(p > 0, 1, -1).astype(np.int8), self.width, self.height)

@@ -15,7 +15,8 @@ compressed variable can only be decompressed whole, so the array is held in memo
 event as int32) and handed out in chunks. v7.3 files are HDF5: read with ``h5py``, in slices of
 the dataset (bounded memory). MATLAB stores arrays column-major, so an (N, 4) variable is an
 HDF5 dataset of shape (4, N); a (N, 4) dataset (written by other tools) is accepted too.
-Positions in errors are MATLAB's 1-based ``events(row,column)``.
+Positions in errors are MATLAB's 1-based ``events(row,column)`` (or the HDF5 object of a v7.3
+file's corrupt metadata). Times must be >= 0 us.
 """
 
 from __future__ import annotations
@@ -30,8 +31,9 @@ import scipy.io
 from scipy.io.matlab import matfile_version
 
 from pcaflow.datasets.events import DEFAULT_CHUNK_EVENTS, EventArray, EventSource
+from pcaflow.datasets.hdf5 import H5PY_ERRORS, h5_error
 from pcaflow.datasets.sequence import Sequence
-from pcaflow.errors import ConfigError, EventFileError
+from pcaflow.errors import ConfigError, EventFileError, PcaflowError, relayed
 
 #: DVS128 sensor size, the default.
 DVS128_WIDTH, DVS128_HEIGHT = 128, 128
@@ -80,48 +82,63 @@ class MatSource(EventSource):
 
     # -- v5 / v7 ----------------------------------------------------------------------------
     def _load_v5(self, path: str) -> np.ndarray:
+        where = f"variable {self.variable!r}"
         try:
             names = {name: (shape, cls) for name, shape, cls in scipy.io.whosmat(path)}
         except Exception as err:
-            raise EventFileError(path, f"cannot read the variable table: {err}") from err
+            raise EventFileError(path, f"cannot read the variable table ({relayed(err)})",
+                                 position="byte 128 (the variables after the header)") from err
         if self.variable not in names:
             raise EventFileError(path, f"no variable {self.variable!r} (variables: "
-                                 f"{', '.join(names) or 'none'})")
+                                 f"{', '.join(map(str, names)) or 'none'})",
+                                 position="byte 128 (the variables after the header)")
         try:
             data = scipy.io.loadmat(path, variable_names=[self.variable])[self.variable]
         except Exception as err:  # zlib.error, OSError, ValueError on cut / corrupt files
-            raise EventFileError(path, f"cannot read variable {self.variable!r} (truncated or "
-                                 f"corrupt file?): {err}") from err
+            raise EventFileError(path, f"cannot read variable {self.variable!r}, truncated or "
+                                 f"corrupt ({relayed(err)})", position=where) from err
         if not isinstance(data, np.ndarray) or data.dtype.kind not in "iuf":
             raise EventFileError(path, f"variable {self.variable!r} is {names[self.variable][1]}, "
-                                 f"expected a numeric (N, 4) array")
+                                 f"expected a numeric (N, 4) array", position=where)
         if data.size == 0:
             return np.empty((0, 4), np.int64)
         if data.ndim != 2 or data.shape[1] != 4:
             raise EventFileError(path, f"variable {self.variable!r} has shape {data.shape}, "
-                                 f"expected (N, 4): x, y, polarity, t")
+                                 f"expected (N, 4): x, y, polarity, t", position=where)
         return data
 
     # -- v7.3 -------------------------------------------------------------------------------
     def _open_h5(self, path: str) -> h5py.File:
         try:
             return h5py.File(path, "r")
-        except OSError as err:
-            raise EventFileError(path, f"cannot read MAT v7.3 (HDF5) file: {err}") from err
+        except H5PY_ERRORS as err:
+            raise EventFileError(path, f"cannot read MAT v7.3 (HDF5) file ({relayed(err)})",
+                                 position="byte 512 (HDF5 superblock)") from err
 
     def _inspect_v73(self, path: str) -> tuple[int, bool]:
         with self._open_h5(path) as f:
-            ds = f.get(self.variable)
-            if not isinstance(ds, h5py.Dataset):
-                raise EventFileError(path, f"no variable {self.variable!r} (variables: "
-                                     f"{', '.join(k for k in f if not k.startswith('#')) or 'none'})")
-            if int(np.asarray(ds.attrs.get("MATLAB_empty", 0)).reshape(-1)[0]):
-                return 0, True
-            if ds.dtype.kind not in "iuf" or ds.ndim != 2 or 4 not in ds.shape:
-                raise EventFileError(path, f"variable {self.variable!r} is {ds.dtype} "
-                                     f"{ds.shape}, expected a numeric (N, 4) array")
-            transposed = ds.shape[0] == 4  # MATLAB's column-major layout
-            return (ds.shape[1] if transposed else ds.shape[0]), transposed
+            try:
+                return self._inspect_open_v73(path, f)
+            except PcaflowError:
+                raise
+            except H5PY_ERRORS as err:
+                raise h5_error(path, f"/{self.variable}", err) from err
+
+    def _inspect_open_v73(self, path: str, f: h5py.File) -> tuple[int, bool]:
+        where = f"HDF5 object /{self.variable}"
+        ds = f.get(self.variable)
+        if not isinstance(ds, h5py.Dataset):
+            raise EventFileError(path, f"no variable {self.variable!r} (variables: "
+                                 f"{', '.join(k for k in f if not k.startswith('#')) or 'none'})",
+                                 position="HDF5 object /")
+        empty = np.asarray(ds.attrs.get("MATLAB_empty", 0)).reshape(-1)
+        if empty.size and empty.dtype.kind in "iub" and int(empty[0]):
+            return 0, True
+        if ds.dtype.kind not in "iuf" or ds.ndim != 2 or 4 not in ds.shape:
+            raise EventFileError(path, f"variable {self.variable!r} is {ds.dtype} "
+                                 f"{ds.shape}, expected a numeric (N, 4) array", position=where)
+        transposed = ds.shape[0] == 4  # MATLAB's column-major layout
+        return (ds.shape[1] if transposed else ds.shape[0]), transposed
 
     # -- chunks -----------------------------------------------------------------------------
     def _raw_chunks(self) -> Iterator[EventArray]:
@@ -132,13 +149,16 @@ class MatSource(EventSource):
         if self.n_events == 0:
             return
         with self._open_h5(self.path) as f:
-            ds = f[self.variable]
+            try:
+                ds = f[self.variable]
+            except H5PY_ERRORS as err:
+                raise h5_error(self.path, f"/{self.variable}", err) from err
             for start in range(0, self.n_events, self.chunk_events):
                 stop = min(start + self.chunk_events, self.n_events)
                 try:
                     rows = ds[:, start:stop].T if self._transposed else ds[start:stop, :]
-                except OSError as err:
-                    raise EventFileError(self.path, f"cannot read events: {err}",
+                except H5PY_ERRORS as err:
+                    raise EventFileError(self.path, f"cannot read events ({relayed(err)})",
                                          position=f"{self.variable}({start + 1}:{stop},:)") from err
                 yield self._convert(rows, start)
 
@@ -168,6 +188,10 @@ class MatSource(EventSource):
             i = int(np.argmax(bad))
             raise EventFileError(self.path, f"polarity {p[i]} is not +1 or -1",
                                  position=self._cell(start + i, 2))
+        if len(t) and int(t.min()) < 0:
+            i = int(np.argmin(t))
+            raise EventFileError(self.path, f"t = {int(t[i])} us is negative (event times must "
+                                 f"be >= 0)", position=self._cell(start + i, 3))
         return EventArray(t, x.astype(np.uint16), y.astype(np.uint16),
                           np.where(p > 0, 1, -1).astype(np.int8), self.width, self.height)
 

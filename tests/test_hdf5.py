@@ -55,7 +55,7 @@ def write_dsec_file(path, t_rel, x, y, p, t_offset, *, compress=True):
 @settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(seed=st.integers(0, 2**32 - 1), n=st.integers(0, 300),
        chunk=st.integers(1, 400), compression=st.sampled_from(["blosc-zstd", "gzip", None]),
-       t0=st.integers(-10**12, 10**16))
+       t0=st.integers(0, 10**16))  # event times are >= 0
 def test_round_trip_is_lossless(tmp_path, seed, n, chunk, compression, t0):
     rng = np.random.default_rng(seed)
     ev = random_events(rng, n, t0=t0, span_us=int(rng.integers(1, 10**8)))
