@@ -8,8 +8,11 @@ The format carries no sensor size: the default is the DAVIS240C's 240x180; give 
 
 from __future__ import annotations
 
+import lzma
 import os
+import struct
 import zipfile
+import zlib
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -19,12 +22,18 @@ from pcaflow.datasets import ecd_text
 from pcaflow.atomic import atomic_path
 from pcaflow.datasets.events import DEFAULT_CHUNK_EVENTS, EventArray, EventSource
 from pcaflow.datasets.sequence import Sequence
-from pcaflow.errors import EventFileError
+from pcaflow.errors import EventFileError, relayed
 
 DEFAULT_WIDTH, DEFAULT_HEIGHT = 240, 180
 _BLOCK_BYTES = 8 << 20
 # The shortest event line, "0 0 0 0\n", has 8 bytes: a block never yields more events.
 _MIN_LINE_BYTES = 8
+# What zipfile and its decompressors raise on a corrupt archive or member: a bad deflate
+# stream (zlib.error), a bad CRC (BadZipFile), a cut member (EOFError), an unsupported or
+# encrypted member (NotImplementedError, RuntimeError), bzip2 / lzma garbage (OSError,
+# LZMAError), absurd header fields (ValueError, OverflowError).
+_ZIP_ERRORS = (OSError, zipfile.BadZipFile, EOFError, zlib.error, lzma.LZMAError,
+               NotImplementedError, RuntimeError, ValueError, OverflowError, struct.error)
 
 
 class EcdTextSource(EventSource):
@@ -41,8 +50,9 @@ class EcdTextSource(EventSource):
             try:
                 with zipfile.ZipFile(self.path) as z:
                     self._member = _zip_member(self.path, z)
-            except zipfile.BadZipFile as exc:
-                raise EventFileError(self.path, f"not a valid zip archive ({exc})") from None
+            except _ZIP_ERRORS as exc:
+                raise EventFileError(self.path, f"not a valid zip archive ({relayed(exc)})",
+                                     position="zip central directory (end of file)") from exc
         else:
             self._member = None
 
@@ -60,15 +70,19 @@ class EcdTextSource(EventSource):
         tail = b""
         try:
             f = self._open()
-        except (OSError, zipfile.BadZipFile) as exc:
-            raise EventFileError(self.path, f"cannot open ({exc})") from None
+        except _ZIP_ERRORS as exc:
+            where = f"zip member {self._member}" if self._member else "byte 0"
+            raise EventFileError(self.path, f"cannot open ({relayed(exc)})", position=where) from exc
         with f:
             while True:
                 try:
                     block = f.read(self.block_bytes)
-                except (OSError, zipfile.BadZipFile, EOFError) as exc:
+                except _ZIP_ERRORS as exc:
+                    where = f"byte {byte_base + len(tail)}"
+                    if self._member is not None:
+                        where += f" of zip member {self._member} (uncompressed)"
                     raise EventFileError(self.path, f"read failed, the file is truncated or "
-                                         f"corrupt ({exc})", position=f"byte {byte_base + len(tail)}") from None
+                                         f"corrupt ({relayed(exc)})", position=where) from exc
                 eof = not block
                 data = tail + block
                 if eof:
@@ -126,7 +140,8 @@ def _zip_member(path, z: zipfile.ZipFile) -> str:
     txt = [n for n in names if n.endswith(".txt")]
     if len(txt) == 1:
         return txt[0]
-    raise EventFileError(path, f"zip archive has no events.txt (members: {names[:5]})")
+    raise EventFileError(path, f"zip archive has no events.txt (members: {names[:5]})",
+                         position="zip central directory (end of file)")
 
 
 def _events_file(path: Path) -> Path:

@@ -3,7 +3,8 @@
 One event a line: ``t x y p`` with ``t`` in seconds as a decimal (``1468940145.123456789``),
 ``x``, ``y`` non-negative integers and ``p`` 0/1 (-1 is accepted as 0). Timestamps are converted
 to integer microseconds exactly from the digits (no float rounding): the 7th and later decimals
-round half up. Blank lines and lines starting with ``#`` are skipped.
+round half up. ``t`` has at most 12 integer digits (below 10**12 s, so ``t * 10**6`` never
+overflows int64) and is not negative. Blank lines and lines starting with ``#`` are skipped.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ ERR_COUNT = 2        # fewer or more than 4 fields
 ERR_POLARITY = 3     # polarity not 0, 1 or -1
 ERR_RANGE = 4        # x or y over 65535, or t too large
 ERR_FULL = 5         # output arrays full (internal: caller gives enough room)
+ERR_NEGATIVE = 6     # t below zero
 
 _SP, _TAB, _CR, _LF, _HASH = 32, 9, 13, 10, 35
 
@@ -60,7 +62,7 @@ def _parse_lines_kernel(buf, t_out, x_out, y_out, p_out):
         sec = np.int64(0)
         nd = 0
         while i < end and 48 <= buf[i] <= 57:
-            if nd > 12:
+            if nd >= 12:  # a 13th digit: t * 10**6 could overflow int64
                 return n, ERR_RANGE, lines, line_start
             sec = sec * 10 + (buf[i] - 48)
             i += 1
@@ -83,8 +85,8 @@ def _parse_lines_kernel(buf, t_out, x_out, y_out, p_out):
             frac *= 10
             nf += 1
         t = sec * 1000000 + frac + (1 if round_up else 0)
-        if neg:
-            t = -t
+        if neg and t != 0:
+            return n, ERR_NEGATIVE, lines, line_start
         # --- fields 2..4: integers ---
         for f in range(3):
             if i >= end or not (buf[i] == _SP or buf[i] == _TAB):
@@ -194,4 +196,5 @@ ERROR_TEXT = {
     ERR_COUNT: "expected 4 fields 't x y p'",
     ERR_POLARITY: "polarity must be 0 or 1 (or -1)",
     ERR_RANGE: "value out of range (x, y must be below 65536; t at most 12 integer digits)",
+    ERR_NEGATIVE: "timestamp is negative (event times must be >= 0 s)",
 }
