@@ -19,13 +19,18 @@ What we take from a file:
 
 Every error of the decoder (truncated file, corrupt compressed packet, garbage, unknown stream id)
 becomes an :class:`~pcaflow.errors.EventFileError` naming the file and the packet / byte offset.
+That includes the decoder's Rust panics (``pyo3_runtime.PanicException``, a ``BaseException``):
+while the decoder runs, file descriptor 2 is pointed at ``/dev/null``, so a panic's backtrace
+never reaches the terminal and the error stays one line. Event and IMU times must be >= 0 us.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import struct
+import sys
 from collections.abc import Iterator
 from typing import Any
 
@@ -35,7 +40,7 @@ import numpy as np
 from pcaflow.datasets.events import EventArray, EventSource
 from pcaflow.datasets.imu import ImuSamples
 from pcaflow.datasets.sequence import Sequence
-from pcaflow.errors import EventFileError, TrajectoryError
+from pcaflow.errors import EventFileError, PcaflowError, TrajectoryError, relayed
 
 MAGIC = b"#!AER-DAT4.0\r\n"
 
@@ -177,12 +182,55 @@ def _packet_position(path: str, packet_index: int) -> str:
     return f"{where} (byte {offset})" if offset is not None else where
 
 
+#: Exceptions that stop a program rather than report a bad file: never translated.
+_NOT_DECODER_ERRORS = (KeyboardInterrupt, SystemExit, GeneratorExit)
+
+
+@contextlib.contextmanager
+def _decoder_guard():
+    """Run a decoder call with fd 2 on /dev/null (the Rust panic hook writes a backtrace there)."""
+    with contextlib.suppress(Exception):
+        sys.stderr.flush()
+    saved = os.dup(2)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 2)
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(devnull)
+
+
+def _decoder_failure(err: BaseException) -> bool:
+    """True for what the decoder raises on a bad file: exceptions and Rust panics."""
+    return not isinstance(err, _NOT_DECODER_ERRORS)
+
+
 def _open_decoder(path: str):
     _check_magic(path)
     try:
-        return aedat.Decoder(path)
-    except Exception as err:  # the Rust decoder raises RuntimeError with its own message
-        raise EventFileError(path, f"invalid AEDAT 4 header: {err}", position="header") from err
+        with _decoder_guard():
+            return aedat.Decoder(path)
+    except BaseException as err:  # RuntimeError with the decoder's message, or a Rust panic
+        if not _decoder_failure(err):
+            raise
+        raise EventFileError(path, f"invalid AEDAT 4 header ({relayed(err)})",
+                             position=f"byte {len(MAGIC)} (IOHeader)") from err
+
+
+def _stream_table(path: str) -> dict[int, dict[str, Any]]:
+    """The decoder's stream table (id -> {"type", "width", "height", ...}), errors wrapped."""
+    decoder = _open_decoder(path)
+    try:
+        with _decoder_guard():
+            table = decoder.id_to_stream()
+    except BaseException as err:
+        if not _decoder_failure(err):
+            raise
+        raise EventFileError(path, f"invalid AEDAT 4 stream description ({relayed(err)})",
+                             position=f"byte {len(MAGIC)} (IOHeader)") from err
+    return dict(sorted(table.items()))
 
 
 def _packets(path: str) -> Iterator[tuple[int, dict[str, Any]]]:
@@ -191,11 +239,14 @@ def _packets(path: str) -> Iterator[tuple[int, dict[str, Any]]]:
     index = 0
     while True:
         try:
-            packet = next(decoder)
+            with _decoder_guard():
+                packet = next(decoder)
         except StopIteration:
             break
-        except Exception as err:
-            raise EventFileError(path, f"truncated or corrupt AEDAT 4 packet: {err}",
+        except BaseException as err:
+            if not _decoder_failure(err):
+                raise
+            raise EventFileError(path, f"truncated or corrupt AEDAT 4 packet ({relayed(err)})",
                                  position=_packet_position(path, index)) from err
         yield index, packet
         index += 1
@@ -220,9 +271,7 @@ class Aedat4Source(EventSource):
                  height: int | None = None, sort: bool = False, drop_off_sensor: bool = False,
                  stream_id: int | None = None):
         path = os.fspath(path)
-        decoder = _open_decoder(path)
-        self.streams: dict[int, dict[str, Any]] = dict(sorted(decoder.id_to_stream().items()))
-        del decoder
+        self.streams: dict[int, dict[str, Any]] = _stream_table(path)
         event_ids = [i for i, s in self.streams.items() if s.get("type") == "events"]
         if stream_id is None:
             if not event_ids:
@@ -235,9 +284,15 @@ class Aedat4Source(EventSource):
                                  f"streams: {event_ids})", position="header")
         self.stream_id = int(stream_id)
         info = self.streams[self.stream_id]
-        super().__init__(path, width if width is not None else info["width"],
-                         height if height is not None else info["height"], sort=sort,
-                         drop_off_sensor=drop_off_sensor)
+        size = []
+        for name, given in (("width", width), ("height", height)):
+            value = given if given is not None else info.get(name)
+            if not isinstance(value, int) or not 1 <= value <= 65535:
+                raise EventFileError(path, f"events stream {self.stream_id} declares {name} "
+                                     f"{value!r}, expected 1..65535 (give the sensor size)",
+                                     position=f"byte {len(MAGIC)} (IOHeader)")
+            size.append(value)
+        super().__init__(path, size[0], size[1], sort=sort, drop_off_sensor=drop_off_sensor)
         # (first event index, packet index) of the chunk last yielded, for position_of
         self._current = (0, 0, 0)
 
@@ -250,13 +305,19 @@ class Aedat4Source(EventSource):
                 kind = next((k for k in packet if k != "stream_id"), "unknown")
                 self.skipped[kind] = self.skipped.get(kind, 0) + 1
                 continue
-            t = ev["t"]
-            if len(t) and int(t.max()) > np.iinfo(np.int64).max:
-                raise EventFileError(self.path, "timestamp does not fit int64 microseconds",
-                                     position=_packet_position(self.path, index))
-            on = _field(ev, "on", "p")
-            chunk = EventArray(t.astype(np.int64), np.ascontiguousarray(ev["x"], np.uint16),
-                               np.ascontiguousarray(ev["y"], np.uint16),
+            try:
+                t, x, y, on = ev["t"], ev["x"], ev["y"], _field(ev, "on", "p")
+            except (KeyError, ValueError, TypeError, IndexError) as err:
+                raise EventFileError(self.path, f"events packet lacks a field ({relayed(err)})",
+                                     position=_packet_position(self.path, index)) from err
+            if len(t) and (int(t.min()) < 0 or int(t.max()) > np.iinfo(np.int64).max):
+                bad = int(np.argmin(t)) if int(t.min()) < 0 else int(np.argmax(t))
+                raise EventFileError(self.path, f"timestamp {int(t[bad])} us is outside 0 .. "
+                                     f"2**63-1 (event times must be >= 0 and fit int64)",
+                                     position=f"{_packet_position(self.path, index)}, event "
+                                     f"#{bad} of that packet")
+            chunk = EventArray(t.astype(np.int64), np.ascontiguousarray(x, np.uint16),
+                               np.ascontiguousarray(y, np.uint16),
                                np.where(on, 1, -1).astype(np.int8), self.width, self.height)
             self._current = (first, index, len(chunk))
             first += len(chunk)
@@ -292,9 +353,7 @@ def read_imu(path: str | os.PathLike) -> ImuSamples | None:
 
 def _read_side_streams(path: str) -> dict[str, Any]:
     """One pass over the file collecting IMU samples, triggers and frame timestamps."""
-    decoder = _open_decoder(path)
-    streams = dict(sorted(decoder.id_to_stream().items()))
-    del decoder
+    streams = _stream_table(path)
     imu_ids = [i for i, s in streams.items() if s.get("type") == "imus"]
     imu_id = imu_ids[0] if imu_ids else None
     imus, triggers, frames_t = [], [], []
@@ -317,24 +376,30 @@ def _read_side_streams(path: str) -> dict[str, Any]:
 
 
 def _imu_samples(path: str, packets: list[tuple[int, np.ndarray]]) -> ImuSamples:
-    t = np.concatenate([p["t"] for _, p in packets]).astype(np.int64)
-    bad = np.flatnonzero(np.diff(t) < 0)
-    if bad.size:
-        k = int(bad[0]) + 1
+    def where(k: int) -> str:
         before = 0
         for index, p in packets:
             if k < before + len(p):
                 break
             before += len(p)
-        raise TrajectoryError(path, f"IMU timestamp {t[k]} us is earlier than the previous "
-                              f"sample's {t[k - 1]} us", position=f"{_packet_position(path, index)}, "
-                              f"IMU sample #{k - before} of that packet")
-    cat = np.concatenate([p for _, p in packets])
-    gyro_deg_s = np.stack([cat[f"gyroscope_{a}"] for a in "xyz"], axis=1).astype(np.float64)
-    accel_g = np.stack([cat[f"accelerometer_{a}"] for a in "xyz"], axis=1).astype(np.float64)
-    imu = ImuSamples(t, gyro_deg_s * _DEG_TO_RAD, accel_g * STANDARD_GRAVITY_M_S2,
+        return f"{_packet_position(path, index)}, IMU sample #{k - before} of that packet"
+
+    try:
+        raw_t = np.concatenate([p["t"] for _, p in packets])
+        cat = np.concatenate([p for _, p in packets])
+        gyro_deg_s = np.stack([cat[f"gyroscope_{a}"] for a in "xyz"], axis=1).astype(np.float64)
+        accel_g = np.stack([cat[f"accelerometer_{a}"] for a in "xyz"], axis=1).astype(np.float64)
+    except (KeyError, ValueError, TypeError, IndexError) as err:
+        raise TrajectoryError(path, f"IMU packet lacks a field ({relayed(err)})",
+                              position=_packet_position(path, packets[0][0])) from err
+    if len(raw_t) and (int(raw_t.min()) < 0 or int(raw_t.max()) > np.iinfo(np.int64).max):
+        k = int(np.argmin(raw_t)) if int(raw_t.min()) < 0 else int(np.argmax(raw_t))
+        raise TrajectoryError(path, f"IMU timestamp {int(raw_t[k])} us is outside 0 .. 2**63-1",
+                              position=where(k))
+    imu = ImuSamples(raw_t.astype(np.int64), gyro_deg_s * _DEG_TO_RAD,
+                     accel_g * STANDARD_GRAVITY_M_S2,
                      info={"path": path, "format": "AEDAT 4 imus stream"})
-    imu.check()  # finite values
+    imu.check(positions=where)  # order, finite values within the stated limits
     return imu
 
 

@@ -176,7 +176,7 @@ def test_truncated_header(davis, tmp_path):
     bad.write_bytes(davis.read_bytes()[:200])
     with pytest.raises(EventFileError) as info:
         aedat4.open_events(bad)
-    assert str(bad) in str(info.value) and info.value.position == "header"
+    assert str(bad) in str(info.value) and info.value.position == "byte 14 (IOHeader)"
 
 
 def test_corrupt_compressed_packet(davis, tmp_path):
