@@ -12,6 +12,12 @@ from pcaflow.atomic import atomic_open
 from pcaflow.datasets.trajectory_io import _euroc_table, _order, _whitespace_table, _write_rows
 from pcaflow.errors import TrajectoryError
 
+#: Largest plausible angular velocity, rad/s per axis (about 5,700 deg/s, beyond the widest
+#: MEMS gyroscope ranges of +-4,000 deg/s); larger values are a corrupt file, not a motion.
+GYRO_LIMIT_RAD_S = 100.0
+#: Largest plausible specific force, m/s^2 per axis (about 200 g, beyond MEMS ranges of 16-200 g).
+ACCEL_LIMIT_M_S2 = 2000.0
+
 ECD_IMU_COLUMNS = ("t", "ax", "ay", "az", "gx", "gy", "gz")
 EUROC_IMU_COLUMNS = ("timestamp", "w_RS_S_x", "w_RS_S_y", "w_RS_S_z", "a_RS_S_x", "a_RS_S_y",
                      "a_RS_S_z")
@@ -74,18 +80,23 @@ class ImuSamples:
             raise ValueError(f"dt_us must be whole microseconds, got {dt_us!r}")
         return self._new(self.t_us + np.int64(dt_us), self.gyro_rad_s.copy(), self.accel_m_s2.copy())
 
-    def check(self) -> None:
-        """Raise TrajectoryError unless timestamps never decrease and all values are finite."""
+    def check(self, positions=None) -> None:
+        """Raise TrajectoryError unless timestamps never decrease and every value is finite and
+        within :data:`GYRO_LIMIT_RAD_S` / :data:`ACCEL_LIMIT_M_S2`.
+
+        ``positions``: optional callable ``sample index -> position text`` (``line 12``) for
+        the message; the default names the sample.
+        """
         path = self.info.get("path")
-        bad = np.flatnonzero(np.diff(self.t_us) < 0)
+        where = positions or (lambda i: f"sample {i}")
+        bad = np.flatnonzero(self.t_us[1:] < self.t_us[:-1])
         if bad.size:
             i = int(bad[0]) + 1
             raise TrajectoryError(path, f"IMU timestamp {self.t_us[i]} us is earlier than the "
-                                  f"previous sample's {self.t_us[i - 1]} us", position=f"sample {i}")
-        finite = np.isfinite(self.gyro_rad_s).all(axis=1) & np.isfinite(self.accel_m_s2).all(axis=1)
-        if not finite.all():
-            raise TrajectoryError(path, "IMU sample is not finite",
-                                  position=f"sample {int(np.argmin(finite))}")
+                                  f"previous sample's {self.t_us[i - 1]} us", position=where(i))
+        problem = imu_value_problem(self.gyro_rad_s, self.accel_m_s2)
+        if problem is not None:
+            raise TrajectoryError(path, problem[1], position=where(problem[0]))
 
     @classmethod
     def concatenate(cls, parts: list["ImuSamples"]) -> "ImuSamples":
@@ -98,6 +109,18 @@ class ImuSamples:
                    repairs=parts[0].repairs, info=parts[0].info)
 
 
+def imu_value_problem(gyro_rad_s: np.ndarray, accel_m_s2: np.ndarray) -> tuple[int, str] | None:
+    """(first bad sample, what is wrong) if a value is not finite or beyond the stated limits."""
+    for name, values, limit, unit in (("angular velocity", gyro_rad_s, GYRO_LIMIT_RAD_S, "rad/s"),
+                                      ("acceleration", accel_m_s2, ACCEL_LIMIT_M_S2, "m/s^2")):
+        ok = np.all(np.abs(values) <= limit, axis=1)  # False for NaN too
+        if not ok.all():
+            i = int(np.argmin(ok))
+            return i, (f"IMU {name} {values[i].tolist()} {unit} is not finite or beyond "
+                       f"+-{limit:g} {unit} per axis")
+    return None
+
+
 def read_ecd_imu(path: str | os.PathLike, *, sort: bool = False) -> ImuSamples:
     """Read an Event Camera Dataset ``imu.txt``: ``t ax ay az gx gy gz`` a line.
 
@@ -107,10 +130,17 @@ def read_ecd_imu(path: str | os.PathLike, *, sort: bool = False) -> ImuSamples:
     the moved samples in ``repairs["sorted_out_of_order"]``.
     """
     t, v, lines = _whitespace_table(path, ECD_IMU_COLUMNS, "an ECD imu.txt")
+    _check_values(path, v[:, 3:6], v[:, 0:3], lines)
     order, rep = _order(path, t, lines, strict=False, sort=sort)
     return ImuSamples(t[order], v[order, 3:6], v[order, 0:3],
                       repairs={"sorted_out_of_order": rep["sorted_out_of_order"]},
                       info={"path": os.fspath(path), "format": "ecd"})
+
+
+def _check_values(path, gyro: np.ndarray, accel: np.ndarray, lines: np.ndarray) -> None:
+    problem = imu_value_problem(gyro, accel)
+    if problem is not None:
+        raise TrajectoryError(path, problem[1], position=f"line {int(lines[problem[0]])}")
 
 
 def write_ecd_imu(path: str | os.PathLike, imu: ImuSamples) -> None:
@@ -132,6 +162,7 @@ def read_euroc_imu(path: str | os.PathLike, *, sort: bool = False) -> ImuSamples
     exactly to microseconds (half to even). Order checks and ``sort`` as in :func:`read_ecd_imu`.
     """
     t, v, lines = _euroc_table(path, EUROC_IMU_COLUMNS, "a EuRoC IMU file")
+    _check_values(path, v[:, 0:3], v[:, 3:6], lines)
     order, rep = _order(path, t, lines, strict=False, sort=sort)
     return ImuSamples(t[order], v[order, 0:3], v[order, 3:6],
                       repairs={"sorted_out_of_order": rep["sorted_out_of_order"]},

@@ -88,6 +88,10 @@ def _mocap_rows(path, rows, first: int, stop: int, time_of, cols: list[int], n_c
         v_list.append([_parse_float(path, row[c], lineno, c + 1, "value") for c in cols])
         t_list.append(t)
         l_list.append(lineno)
+    for t, lineno in zip(t_list, l_list):
+        if not -2**63 <= t < 2**63:
+            raise TrajectoryError(path, f"time {t} us (t0 + frame time) does not fit int64",
+                                  position=f"line {lineno}")
     return (np.array(t_list, dtype=np.int64), np.array(v_list, dtype=np.float64).reshape(-1, len(cols)),
             np.array(l_list, dtype=np.int64), n_missing)
 

@@ -38,7 +38,8 @@ from pcaflow.datasets.events import EventArray, EventSource
 from pcaflow.datasets.imu import ImuSamples
 from pcaflow.datasets.sequence import Sequence
 from pcaflow.datasets.trajectory import Trajectory
-from pcaflow.errors import EventFileError, PcaflowError, TrajectoryError
+from pcaflow.datasets.trajectory_io import POSITION_LIMIT_M
+from pcaflow.errors import EventFileError, PcaflowError, TrajectoryError, relayed
 
 ROS1_MAGIC = b"#ROSBAG V2.0\n"
 EVENT_ARRAY_TYPE = "dvs_msgs/msg/EventArray"
@@ -182,12 +183,23 @@ def _open_bag(path: str) -> Iterator[AnyReader]:
         reader.open()
     except Exception as err:  # rosbags raises its own errors, sqlite3 / mcap / OS errors
         hint = " (cut short? `rosbag reindex` may recover a ROS 1 bag)" if ros1 else ""
-        raise EventFileError(path, f"cannot open ROS bag: {err}{hint}") from err
+        raise EventFileError(path, f"cannot open ROS bag ({relayed(err)}){hint}",
+                             position=_open_position(p, ros1)) from err
     try:
         yield reader
     finally:
         with contextlib.suppress(Exception):
             reader.close()
+
+
+def _open_position(p: Path, ros1: bool) -> str:
+    """Where opening a bag reads first: what a failed open names as the position."""
+    if ros1:
+        return f"byte {len(ROS1_MAGIC)} (bag header record and the index it points to)"
+    bag = _bag_path(p)
+    if bag.is_dir():
+        return "metadata.yaml and the storage files it lists (schema, index)"
+    return "storage header (schema, index)"
 
 
 def _topics(reader: AnyReader) -> str:
@@ -244,7 +256,7 @@ class RosbagSource(EventSource):
                 if self.declared_size is None:
                     raise EventFileError(path, f"topic {self.topic!r} has no messages, so the "
                                          f"sensor size is unknown: give width and height")
-                if min(self.declared_size) <= 0:
+                if min(self.declared_size) <= 0 or max(self.declared_size) > 65535:
                     raise EventFileError(path, f"the first message declares sensor size "
                                          f"{self.declared_size[0]}x{self.declared_size[1]}: give "
                                          f"width and height",
@@ -266,14 +278,14 @@ class RosbagSource(EventSource):
                     else:
                         decoded = decode_event_array_generic(reader.deserialize(raw, conn.msgtype))
                 except Exception as err:  # ValueError of ours, rosbags' errors, odd fields
-                    raise EventFileError(path, f"malformed {EVENT_ARRAY_TYPE} message: {err}",
+                    raise EventFileError(path, f"malformed {EVENT_ARRAY_TYPE} message ({relayed(err)})",
                                          position=f"topic {self.topic} message #{k} (bag time "
                                          f"{bag_ns} ns)") from err
                 yield bag_ns, decoded
         except PcaflowError:
             raise
         except Exception as err:
-            raise EventFileError(path, f"cannot read the bag: {err}",
+            raise EventFileError(path, f"cannot read the bag ({relayed(err)})",
                                  position=f"topic {self.topic} after message #{k}") from err
 
     def _raw_chunks(self) -> Iterator[EventArray]:
@@ -290,6 +302,12 @@ class RosbagSource(EventSource):
                                          f"first one {first_w}x{first_h}",
                                          position=f"topic {self.topic} message #{k} (bag time "
                                          f"{bag_ns} ns)")
+                if len(t) and int(t.min()) < 0:
+                    i = int(np.argmin(t))
+                    raise EventFileError(self.path, f"event time {int(t[i])} us is negative "
+                                         f"(event times must be >= 0)",
+                                         position=f"topic {self.topic} message #{k} (bag time "
+                                         f"{bag_ns} ns), event #{i} of that message")
                 self._current = (first, k, len(t), bag_ns)
                 first += len(t)
                 yield EventArray(t, x, y, p, self.width, self.height)
@@ -344,7 +362,7 @@ def _read_side_topics(path: str, imu_topic: str | None, pose_topic: str | None) 
                         pose_rows.append((stamp_us(m.header.stamp), pos.x, pos.y, pos.z,
                                           q.x, q.y, q.z, q.w))
             except Exception as err:
-                raise TrajectoryError(path, f"cannot read message: {err}",
+                raise TrajectoryError(path, f"cannot read message ({relayed(err)})",
                                       position=f"topic {conn_topic[kind]} message "
                                       f"#{counts[kind]}") from err
     imu = None
@@ -355,12 +373,17 @@ def _read_side_topics(path: str, imu_topic: str | None, pose_topic: str | None) 
         imu = ImuSamples(t, a[:, 1:4], a[:, 4:7],
                          info={"path": path, "format": f"ROS bag {IMU_TYPE}",
                                "topic": conn_topic["imu"]})
-        imu.check()  # finite values
+        imu.check(positions=lambda k: f"topic {conn_topic['imu']} message #{k}")
     traj = None
     if pose_rows:
         a = np.asarray(pose_rows, dtype=np.float64)
         t = np.asarray([r[0] for r in pose_rows], np.int64)
         _check_times(path, t, conn_topic["pose"], strict=True)
+        far = np.flatnonzero(~np.all(np.abs(a[:, 1:4]) <= POSITION_LIMIT_M, axis=1))
+        if far.size:
+            raise TrajectoryError(path, f"position {a[far[0], 1:4].tolist()} m is not finite or "
+                                  f"beyond +-{POSITION_LIMIT_M:g} m per axis",
+                                  position=f"topic {conn_topic['pose']} message #{far[0]}")
         norm = np.linalg.norm(a[:, 4:8], axis=1)
         bad = np.flatnonzero(np.abs(norm - 1.0) > 1e-6)  # Trajectory.check's tolerance
         if bad.size:
@@ -376,8 +399,7 @@ def _read_side_topics(path: str, imu_topic: str | None, pose_topic: str | None) 
 
 
 def _check_times(path: str, t: np.ndarray, topic: str, strict: bool) -> None:
-    d = np.diff(t)
-    bad = np.flatnonzero(d <= 0 if strict else d < 0)
+    bad = np.flatnonzero(t[1:] <= t[:-1] if strict else t[1:] < t[:-1])
     if bad.size:
         k = int(bad[0]) + 1
         need = "increase" if strict else "not decrease"

@@ -18,6 +18,9 @@ the line for anything it cannot read. Changes a reader makes are counted in
 ``dropped_missing``
     mocap CSV only: frames with an empty / occluded cell for the chosen body, dropped.
 
+Positions must be finite and within :data:`POSITION_LIMIT_M` per axis (a larger value is a
+corrupt file, not a pose): an error naming the line.
+
 Decimal seconds are converted to microseconds exactly from the text (no float round trip),
 rounding half to even below 1 us: see :func:`seconds_text_to_us`.
 """
@@ -38,6 +41,10 @@ from pcaflow.errors import TrajectoryError
 QUAT_NORM_TOLERANCE = 1e-3
 #: A norm deviation above this (and within QUAT_NORM_TOLERANCE) is counted as a repair.
 QUAT_NORM_COUNT_ABOVE = 1e-6
+
+#: Largest plausible position coordinate, metres per axis: Earth-centred and UTM coordinates
+#: (a few 10**6 m) still fit; 1e300 does not.
+POSITION_LIMIT_M = 1e7
 
 _DECIMAL = re.compile(r"^([+-]?)(\d*)(?:\.(\d*))?(?:[eE]([+-]?\d{1,3}))?$")
 
@@ -162,8 +169,8 @@ def _order(path, t_us: np.ndarray, lines: np.ndarray, *, strict: bool, sort: boo
 
     ``strict``: timestamps must increase (trajectories); otherwise not decrease (IMU).
     """
-    d = np.diff(t_us)
-    bad = np.flatnonzero(d <= 0 if strict else d < 0)
+    later, earlier = t_us[1:], t_us[:-1]  # compared, never subtracted (no int64 overflow)
+    bad = np.flatnonzero(later <= earlier if strict else later < earlier)
     repairs = {"sorted_out_of_order": 0, "dropped_duplicate_time": 0}
     if bad.size == 0:
         return np.arange(len(t_us)), repairs
@@ -199,8 +206,17 @@ def _unit_quaternions(path, q: np.ndarray, lines: np.ndarray) -> tuple[np.ndarra
     return q / scale[:, None], int(np.count_nonzero(dev > QUAT_NORM_COUNT_ABOVE))
 
 
+def _check_positions(path, p: np.ndarray, lines: np.ndarray) -> None:
+    ok = np.all(np.abs(p) <= POSITION_LIMIT_M, axis=1)  # False for NaN too
+    if not ok.all():
+        i = int(np.argmin(ok))
+        raise TrajectoryError(path, f"position {p[i].tolist()} m is not finite or beyond "
+                              f"+-{POSITION_LIMIT_M:g} m per axis", position=f"line {int(lines[i])}")
+
+
 def _trajectory(path, t_us, p, q, lines, *, sort: bool, fmt: str, repairs=None,
                 info=None) -> Trajectory:
+    _check_positions(path, p, lines)
     q, n_norm = _unit_quaternions(path, q, lines)
     order, rep = _order(path, t_us, lines, strict=True, sort=sort)
     all_repairs = {"normalized_quaternions": n_norm, **rep, "dropped_missing": 0}
