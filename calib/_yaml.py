@@ -13,7 +13,7 @@ import math
 
 import yaml
 
-from pcaflow.errors import CalibrationError
+from pcaflow.errors import CalibrationError, relayed
 
 
 class YamlMap(dict):
@@ -73,6 +73,11 @@ def load_yaml(path, text: str):
         raise CalibrationError(path, f"invalid YAML: {exc.problem or exc.context}", position=position) from None
     except yaml.YAMLError as exc:
         raise CalibrationError(path, f"invalid YAML: {exc}") from None
+    except (ValueError, TypeError, OverflowError, RecursionError, KeyError) as exc:
+        # PyYAML's constructors raise these for a bad !!timestamp / !!binary / merge key, and a
+        # deeply nested document exhausts the recursion limit
+        raise CalibrationError(path, f"invalid YAML value ({relayed(exc)})",
+                               position="line 1 (document)") from exc
 
 
 def line_of(container, key=None) -> str | None:

@@ -19,6 +19,14 @@ from pcaflow.calib import undistort as _undist
 from pcaflow.errors import ConfigError
 
 
+#: Focal lengths fx, fy (px) must lie in this range times the sensor's larger side.
+FOCAL_RANGE_X_SIDE = (0.05, 100.0)
+#: The principal point may lie this many sensor sizes outside the sensor (per axis).
+PRINCIPAL_MARGIN_X_SIZE = 1.0
+#: Largest magnitude of any distortion coefficient (unitless).
+DISTORTION_LIMIT = 1000.0
+
+
 @dataclass(frozen=True)
 class CameraModel:
     """Intrinsic calibration of one camera.
@@ -31,7 +39,12 @@ class CameraModel:
         dist_coeffs: the coefficients of ``distortion``, in the order above (unitless).
 
     Instances are immutable and hashable, so per-camera lookup tables are cached on the model.
-    Invalid values raise :class:`pcaflow.errors.ConfigError`.
+    Invalid values raise :class:`pcaflow.errors.ConfigError`, and so do values no real camera
+    has (the limits below, :data:`FOCAL_RANGE_X_SIDE`, :data:`PRINCIPAL_MARGIN_X_SIZE`,
+    :data:`DISTORTION_LIMIT`): with ``S = max(width, height)``, ``0.05 S <= fx, fy <= 100 S``
+    (fields of view from about 180 deg down to 0.6 deg); ``-width <= cx <= 2 width`` and
+    ``-height <= cy <= 2 height`` (the principal point within one sensor size of the sensor);
+    every distortion coefficient ``|c| <= 1000``; width and height at most 65535.
     """
 
     width: int
@@ -47,8 +60,9 @@ class CameraModel:
         for name in ("width", "height"):
             value = getattr(self, name)
             if not isinstance(value, (int, np.integer, float, np.floating)) or isinstance(value, bool) \
-                    or not float(value).is_integer() or int(value) <= 0:
-                raise ConfigError(f"CameraModel.{name} must be a positive integer, got {value!r}")
+                    or not math.isfinite(float(value)) or not float(value).is_integer() \
+                    or not 0 < int(value) <= 65535:
+                raise ConfigError(f"CameraModel.{name} must be an integer 1..65535, got {value!r}")
             object.__setattr__(self, name, int(value))
         for name in ("fx", "fy", "cx", "cy"):
             try:
@@ -60,6 +74,20 @@ class CameraModel:
             object.__setattr__(self, name, value)
         if self.fx <= 0 or self.fy <= 0:
             raise ConfigError(f"CameraModel focal lengths must be positive, got fx={self.fx}, fy={self.fy}")
+        side = max(self.width, self.height)
+        lo, hi = FOCAL_RANGE_X_SIDE[0] * side, FOCAL_RANGE_X_SIDE[1] * side
+        for name in ("fx", "fy"):
+            if not lo <= getattr(self, name) <= hi:
+                raise ConfigError(
+                    f"CameraModel.{name} = {getattr(self, name)!r} px is not plausible for a "
+                    f"{self.width}x{self.height} sensor (expected {lo:g} .. {hi:g} px)")
+        m = PRINCIPAL_MARGIN_X_SIZE
+        for name, size in (("cx", self.width), ("cy", self.height)):
+            if not -m * size <= getattr(self, name) <= (1 + m) * size:
+                raise ConfigError(
+                    f"CameraModel.{name} = {getattr(self, name)!r} px is not plausible for a "
+                    f"{self.width}x{self.height} sensor (expected {-m * size:g} .. "
+                    f"{(1 + m) * size:g} px)")
         if self.distortion not in _dist.COEFF_COUNTS:
             raise ConfigError(
                 f"CameraModel.distortion must be one of {sorted(_dist.COEFF_COUNTS)}, got {self.distortion!r}"
@@ -76,6 +104,9 @@ class CameraModel:
             )
         if not all(math.isfinite(c) for c in coeffs):
             raise ConfigError(f"CameraModel.dist_coeffs must be finite, got {coeffs}")
+        if any(abs(c) > DISTORTION_LIMIT for c in coeffs):
+            raise ConfigError(f"CameraModel.dist_coeffs {coeffs} are not plausible (expected "
+                              f"|coefficient| <= {DISTORTION_LIMIT:g})")
         object.__setattr__(self, "dist_coeffs", coeffs)
 
     # ----------------------------------------------------------------- intrinsics
