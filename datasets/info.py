@@ -9,16 +9,42 @@ from pcaflow.datasets.sequence import Sequence
 #: Bin width of the peak event rate, microseconds.
 PEAK_BIN_US = 10_000
 
+#: Where the sensor size comes from, for readers whose metadata does not say (by module).
+_SENSOR_SOURCE_BY_READER = {
+    "pcaflow.datasets.ecd": "default 240x180 (ECD text stores no size)",
+    "pcaflow.datasets.aedat4": "stream header (sizeX x sizeY)",
+    "pcaflow.datasets.hdf5": "file attributes width/height, else the DSEC default 640x480",
+    "pcaflow.datasets.rosbag": "first event message (width, height)",
+    "pcaflow.datasets.matlab": "default 128x128 (DVS128; .mat stores no size)",
+}
 
-def sequence_info(seq: Sequence, progress=None) -> dict:
-    """Sensor size, event count, duration, mean and peak rate, polarity balance, extras.
+#: Keys of ``Sequence.extra`` summarized by a count instead of printed.
+_COUNTED_EXTRAS = {"frames_t_us": "frames", "triggers": "triggers"}
+
+
+def sensor_source(seq: Sequence, size_from_option: bool = False) -> str:
+    """Where the sensor size of ``seq`` came from: the option, a header field, a table, a default."""
+    if size_from_option:
+        return "option (--sensor)"
+    meta = seq.events.metadata()
+    if "sensor_source" in meta:
+        return str(meta["sensor_source"])
+    return _SENSOR_SOURCE_BY_READER.get(type(seq.events).__module__, "reader default")
+
+
+def sequence_info(seq: Sequence, progress=None, size_from_option: bool = False) -> dict:
+    """Sensor size and its source, event count, duration, mean and peak rate, polarity balance,
+    largest coordinates, what else the sequence carries (calibration, IMU, frames, triggers,
+    poses), counted repairs and skipped records, and the reader's metadata.
 
     The peak rate is the largest event count in any ``PEAK_BIN_US`` bin (aligned to the first
     event), divided by the bin width. ``progress`` is called with the events read so far.
+    ``size_from_option``: the caller gave the sensor size (``--sensor``).
     """
     src = seq.events
     n = 0
     n_pos = 0
+    max_x = max_y = -1
     t_first = t_last = None
     counts = np.zeros(0, np.int64)
     for chunk in src.chunks():
@@ -29,6 +55,8 @@ def sequence_info(seq: Sequence, progress=None) -> dict:
         t_last = int(chunk.t[-1])
         n += len(chunk)
         n_pos += int(np.count_nonzero(chunk.p > 0))
+        max_x = max(max_x, int(chunk.x.max()))
+        max_y = max(max_y, int(chunk.y.max()))
         bins = (chunk.t - t_first) // PEAK_BIN_US
         c = np.bincount(bins - bins[0])
         lo = int(bins[0])
@@ -41,6 +69,7 @@ def sequence_info(seq: Sequence, progress=None) -> dict:
     info = {
         "path": seq.path,
         "sensor": f"{src.width}x{src.height}",
+        "sensor_source": sensor_source(seq, size_from_option),
         "events": n,
         "t_first_us": t_first,
         "t_last_us": t_last,
@@ -48,12 +77,24 @@ def sequence_info(seq: Sequence, progress=None) -> dict:
         "mean_rate_ev_s": (n / (duration_us / 1e6)) if duration_us > 0 else None,
         "peak_rate_ev_s": (int(counts.max()) * 1e6 / PEAK_BIN_US) if n else None,
         "positive_fraction": (n_pos / n) if n else None,
+        "max_x": max_x if n else None,
+        "max_y": max_y if n else None,
         "calibration": seq.camera is not None,
         "imu_samples": len(seq.imu) if seq.imu is not None else 0,
         "groundtruth_poses": len(seq.groundtruth) if seq.groundtruth is not None else 0,
+        "frames": 0,
+        "triggers": 0,
+        "repairs": dict(src.repairs),
+        "skipped": dict(src.skipped),
     }
-    info.update({f"skipped_{k}": v for k, v in src.skipped.items()})
-    info.update({f"repaired_{k}": v for k, v in src.repairs.items()})
     info.update({f"meta_{k}": v for k, v in src.metadata().items()})
-    info.update({k: v for k, v in seq.extra.items()})
+    for k, v in seq.extra.items():
+        if k in _COUNTED_EXTRAS:
+            info[_COUNTED_EXTRAS[k]] = int(len(v))
+        elif k == "metadata":
+            continue                       # the reader's metadata, already in meta_*
+        elif isinstance(v, np.ndarray):
+            info[k] = f"{len(v)} values"
+        else:
+            info[k] = v
     return info

@@ -7,7 +7,9 @@ same events for any block size. Layouts, conventions and repairs: ``docs/formats
 
 Sensor size: the ``width`` / ``height`` arguments when given (they override the header), else
 the header (``% format EVT3;width=..;height=..``, ``% geometry WxH``, ``% Width`` /
-``% Height``), else :class:`~pcaflow.errors.EventFileError`.
+``% Height``), else the sensor named by ``% plugin_name`` or ``% system_ID`` (tables
+:data:`PLUGIN_SENSORS`, :data:`SYSTEM_ID_SENSORS`), else :class:`~pcaflow.errors.EventFileError`
+asking for ``--sensor WxH``.
 """
 
 from __future__ import annotations
@@ -40,6 +42,27 @@ _DAT_CD_TYPES = {0x00: "Event2d", 0x0C: "EventCD"}
 _DAT_TRIGGER_TYPE = 0x0E
 _SIZE_HINT = ("common Prophesee sensors: Gen3 VGA 640x480, Gen3 ATIS 480x360, Gen4.1 / IMX636 "
               "1280x720, GenX320 320x320")
+
+#: ``% plugin_name`` substring (lower case) -> (sensor, width, height); the first match wins, so
+#: the more specific names come first. Sizes are the sensors' full pixel arrays.
+PLUGIN_SENSORS = (
+    ("imx636", ("IMX636", 1280, 720)),
+    ("imx646", ("IMX646", 1280, 720)),
+    ("imx637", ("IMX637", 640, 512)),
+    ("imx647", ("IMX647", 640, 512)),
+    ("genx320", ("GenX320", 320, 320)),
+    ("gen41", ("Gen4.1", 1280, 720)),
+    ("gen4_1", ("Gen4.1", 1280, 720)),
+    ("gen4", ("Gen4", 1280, 720)),
+    ("gen31", ("Gen3.1 VGA", 640, 480)),
+    ("gen3_1", ("Gen3.1 VGA", 640, 480)),
+    ("atis", ("Gen3 ATIS", 480, 360)),
+    ("gen3", ("Gen3 VGA", 640, 480)),
+)
+
+#: ``% system_ID`` (decimal) -> (sensor, width, height): Metavision's ids of the cameras whose
+#: recordings we have seen (0x15 CCAM3 Gen3, 0x30 EVK3 Gen4.1).
+SYSTEM_ID_SENSORS = {21: ("Gen3 VGA", 640, 480), 48: ("Gen4.1", 1280, 720)}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -150,18 +173,38 @@ def raw_encoding(path: str | os.PathLike, header: PropheseeHeader) -> str:
 
 
 def header_geometry(header: PropheseeHeader) -> tuple[int, int] | None:
-    """(width, height) in pixels from the header, or None if it has none."""
+    """(width, height) in pixels from the header's size fields, or None if it has none."""
+    found = _header_geometry(header)
+    return found[0] if found else None
+
+
+def _header_geometry(header: PropheseeHeader) -> tuple[tuple[int, int], str] | None:
     _, opts = _format_options(header)
-    candidates = [(opts.get("width"), opts.get("height"))]
+    candidates = [(opts.get("width"), opts.get("height"), "'% format ...;width=;height='")]
     geom = _field(header, "geometry")
     if geom:
         m = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", geom)
         if m:
-            candidates.append((m.group(1), m.group(2)))
-    candidates.append((_field(header, "width"), _field(header, "height")))
-    for w, h in candidates:
+            candidates.append((m.group(1), m.group(2), "'% geometry WxH'"))
+    candidates.append((_field(header, "width"), _field(header, "height"), "'% Width' / '% Height'"))
+    for w, h, where in candidates:
         if w and h and w.strip().isdigit() and h.strip().isdigit():
-            return int(w), int(h)
+            return (int(w), int(h)), f"header {where}"
+    return None
+
+
+def sensor_from_plugin(header: PropheseeHeader) -> tuple[tuple[int, int], str] | None:
+    """(width, height) and a description from ``% plugin_name`` / ``% system_ID``, or None."""
+    plugin = _field(header, "plugin_name")
+    if plugin:
+        name = plugin.strip().lower()
+        for key, (sensor, w, h) in PLUGIN_SENSORS:
+            if key in name:
+                return (w, h), f"plugin table ('% plugin_name {plugin.strip()}': {sensor})"
+    system_id = _field(header, "system_id")
+    if system_id and system_id.strip().isdigit() and int(system_id) in SYSTEM_ID_SENSORS:
+        sensor, w, h = SYSTEM_ID_SENSORS[int(system_id)]
+        return (w, h), f"system-ID table ('% system_ID {system_id.strip()}': {sensor})"
     return None
 
 
@@ -174,17 +217,25 @@ class _PropheseeSource(EventSource):
     def __init__(self, path, header: PropheseeHeader, *, width, height, sort, drop_off_sensor,
                  block_bytes, chunk_events):
         self.header = header
-        self.header_geometry = header_geometry(header)
+        found = _header_geometry(header)
+        plugin = sensor_from_plugin(header)
+        self.header_geometry = found[0] if found else None
         if width is not None or height is not None:
             if width is None or height is None:
                 raise ConfigError("give both width and height, or neither")
             size, self.geometry_source = (int(width), int(height)), "arguments"
-        elif self.header_geometry is not None:
-            size, self.geometry_source = self.header_geometry, "header"
+            self.sensor_source = "option (--sensor / width=, height=)"
+        elif found is not None:
+            (size, self.sensor_source), self.geometry_source = found, "header"
+        elif plugin is not None:
+            (size, self.sensor_source), self.geometry_source = plugin, "plugin"
         else:
+            named = _field(header, "plugin_name")
+            what = (f"unknown plugin '{named.strip()}'" if named else "no '% plugin_name'")
             raise EventFileError(path, "the header gives no sensor size ('% format ...;width=..;"
-                                 "height=..', '% geometry WxH' or '% Width' / '% Height'): pass "
-                                 f"width= and height= ({_SIZE_HINT})", position="header")
+                                 "height=..', '% geometry WxH' or '% Width' / '% Height') and "
+                                 f"{what}: pass the sensor size with --sensor WxH (width=, "
+                                 f"height=; {_SIZE_HINT})", position="header")
         super().__init__(path, size[0], size[1], sort=sort, drop_off_sensor=drop_off_sensor)
         if block_bytes <= 0:
             raise ConfigError(f"block size must be positive, got {block_bytes} bytes")
@@ -305,6 +356,7 @@ class _PropheseeSource(EventSource):
             "encoding": _ENCODING_NAMES[self.encoding],
             "width": self.width, "height": self.height,
             "geometry_source": self.geometry_source,
+            "sensor_source": self.sensor_source,
             "header_geometry": self.header_geometry,
             "header": dict(self.header.fields),
             "header_lines": list(self.header.lines),
