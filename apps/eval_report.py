@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pcaflow.atomic import atomic_open, atomic_path
+from pcaflow.atomic import atomic_dir, atomic_open, atomic_path
 from pcaflow.vo.trajectory_metrics import TrajectoryErrors
 
 
@@ -89,11 +89,19 @@ def _figures(e: TrajectoryErrors, est_full=None, gt_full=None):
 
 
 def write_report(e: TrajectoryErrors, report_dir: Path, *, title: str, est_path: str, gt_path: str) -> dict:
-    """Write ``report.md``, ``report.html``, ``errors.json`` and figures into ``report_dir``."""
+    """Write ``report.md``, ``report.html``, ``errors.json`` and figures into ``report_dir``.
+
+    The directory appears complete or not at all (:func:`pcaflow.atomic.atomic_dir`); an
+    existing one must be empty or an earlier report (it has ``errors.json``).
+    """
+    with atomic_dir(report_dir, marker="errors.json") as tmp:
+        return _write_report(e, tmp, title=title, est_path=est_path, gt_path=gt_path)
+
+
+def _write_report(e: TrajectoryErrors, report_dir: Path, *, title: str, est_path: str,
+                  gt_path: str) -> dict:
     import matplotlib.pyplot as plt
 
-    report_dir = Path(report_dir)
-    report_dir.mkdir(parents=True, exist_ok=True)
     summary = error_summary(e)
     rows = [(k, v) for k, v in summary.items()]
     md = [f"# {title}", "", f"Estimate: `{est_path}`  ", f"Ground truth: `{gt_path}`", "",

@@ -4,23 +4,26 @@ One row per input event, in input order: ``t_us`` (int64), ``x``, ``y`` (uint16)
 ``vx``, ``vy`` (float64, px/s), ``lifetime_s`` (float64), ``valid`` (bool), and ``reason``
 (uint8 code, see ``pcaflow.flow.result.Reason``). With a calibration also ``vx_n``, ``vy_n``
 (normalized-coordinate flow, 1/s); for the PCA methods ``t_ref_us`` (int64, the time the flow
-describes). Scalars ``width``, ``height`` and ``method`` (string).
+describes); for ``pca`` also ``planarity`` (float64, ``l_min / l_mid`` of its planarity
+test, NaN where no fit reached it). Scalars ``width``, ``height`` and ``method`` (string).
 
-The writer streams: columns go chunk by chunk to temporary files, and the ``.npz`` (a zip of
-``.npy`` members, as ``numpy.savez`` writes it) is assembled at the end, so memory stays bounded
-for any stream length; the final file appears atomically.
+The writer streams: columns go chunk by chunk to temporary files in a ``.flowcols.XXXXXXXX/``
+folder beside the output, and the ``.npz`` (a zip of ``.npy`` members, as ``numpy.savez``
+writes it) is assembled at the end, so memory stays bounded for any stream length; the final
+file appears atomically. The column folder is removed on every exit path Python sees; one left
+by a killed run is removed by the next writer in the same folder (:mod:`pcaflow.atomic`).
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
-import tempfile
 import zipfile
 
 import numpy as np
 
-from pcaflow.atomic import atomic_path
+from pcaflow.atomic import atomic_path, scratch_dir
 from pcaflow.datasets.events import EventArray
 from pcaflow.errors import EventFileError
 
@@ -37,8 +40,9 @@ class FlowFileWriter:
         self.path = os.fspath(path)
         self.scalars = {"width": np.array(width), "height": np.array(height),
                         "method": np.array(method)}
-        os.makedirs(os.path.dirname(os.path.abspath(self.path)), exist_ok=True)
-        self._dir = tempfile.mkdtemp(prefix=".flowcols.", dir=os.path.dirname(os.path.abspath(self.path)))
+        self._scratch = contextlib.ExitStack()
+        self._dir = os.fspath(self._scratch.enter_context(
+            scratch_dir(os.path.dirname(os.path.abspath(self.path)), ".flowcols.")))
         self._files: dict[str, tuple] = {}   # name -> (file, dtype)
         self.rows = 0
 
@@ -59,6 +63,12 @@ class FlowFileWriter:
         self.rows += len(events)
 
     def close(self) -> None:
+        try:
+            self._write()
+        finally:
+            self._cleanup()
+
+    def _write(self) -> None:
         for f, _ in self._files.values():
             f.close()
         with atomic_path(self.path) as tmp:
@@ -73,12 +83,11 @@ class FlowFileWriter:
                                 "fortran_order": False, "shape": (self.rows,)})
                         with open(os.path.join(self._dir, k), "rb") as f:
                             shutil.copyfileobj(f, m, 1 << 20)
-        self._cleanup()
 
     def _cleanup(self) -> None:
         for f, _ in self._files.values():
             f.close()
-        shutil.rmtree(self._dir, ignore_errors=True)
+        self._scratch.close()
 
     def __enter__(self):
         return self

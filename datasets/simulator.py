@@ -31,7 +31,7 @@ import numpy as np
 
 from pcaflow.calib import CameraModel, write_ecd_calib
 from pcaflow.datasets import sim_events, sim_motion, sim_render, sim_scene
-from pcaflow.atomic import atomic_open
+from pcaflow.atomic import atomic_dir, atomic_open
 from pcaflow.datasets.events import EventArray
 from pcaflow.datasets.imu import ImuSamples, write_ecd_imu
 from pcaflow.datasets.trajectory import Trajectory
@@ -424,31 +424,32 @@ def write_simulation(outdir: str | os.PathLike, result: SimulationResult,
                      progress: Callable[[float], None] | None = None) -> Path:
     """Write ``result`` as an Event Camera Dataset directory; returns its path.
 
-    Files (each written atomically): ``events.txt``, ``calib.txt``, ``groundtruth.txt``,
-    ``imu.txt`` (ECD layout, readable by :func:`pcaflow.datasets.open_sequence`);
-    ``groundtruth_flow.npz`` (:data:`GROUNDTRUTH_FLOW_ARRAYS`, one row per event in
-    ``events.txt`` order, see :func:`read_groundtruth_flow`); ``simulation.toml`` (the options).
+    Files: ``events.txt``, ``calib.txt``, ``groundtruth.txt``, ``imu.txt`` (ECD layout,
+    readable by :func:`pcaflow.datasets.open_sequence`); ``groundtruth_flow.npz``
+    (:data:`GROUNDTRUTH_FLOW_ARRAYS`, one row per event in ``events.txt`` order, see
+    :func:`read_groundtruth_flow`); ``simulation.toml`` (the options). The directory is
+    written under a temporary name beside ``outdir`` and renamed when complete, so ``outdir``
+    appears whole or not at all; an existing ``outdir`` must be empty or an earlier simulation
+    (it has ``simulation.toml``), which is replaced whole.
     """
     from pcaflow.datasets.ecd import write_events_txt
     from pcaflow.datasets.trajectory_io import write_ecd_groundtruth
 
     out = Path(outdir)
-    if out.exists() and not out.is_dir():
-        raise ConfigError(f"{out}: output path exists and is not a directory")
-    out.mkdir(parents=True, exist_ok=True)
     n = max(len(result.events), 1)
-    write_events_txt(out / "events.txt", result.events,
-                     progress=None if progress is None else (lambda k: progress(0.8 * k / n)))
-    write_ecd_calib(out / "calib.txt", result.camera)
-    write_ecd_groundtruth(out / "groundtruth.txt", result.groundtruth)
-    write_ecd_imu(out / "imu.txt", result.imu)
-    ev = result.events
-    with atomic_open(out / "groundtruth_flow.npz", "wb") as f:
-        np.savez(f, t_us=ev.t, x=ev.x, y=ev.y, p=ev.p, flow_px_s=result.flow_px_s,
-                 normal_flow_px_s=result.normal_flow_px_s, lifetime_s=result.lifetime_s,
-                 is_noise=result.is_noise)
-    with atomic_open(out / "simulation.toml", "w", encoding="utf-8", newline="\n") as f:
-        f.write(options_to_toml(result.options))
+    with atomic_dir(out, marker="simulation.toml") as tmp:
+        write_events_txt(tmp / "events.txt", result.events,
+                         progress=None if progress is None else (lambda k: progress(0.8 * k / n)))
+        write_ecd_calib(tmp / "calib.txt", result.camera)
+        write_ecd_groundtruth(tmp / "groundtruth.txt", result.groundtruth)
+        write_ecd_imu(tmp / "imu.txt", result.imu)
+        ev = result.events
+        with atomic_open(tmp / "groundtruth_flow.npz", "wb") as f:
+            np.savez(f, t_us=ev.t, x=ev.x, y=ev.y, p=ev.p, flow_px_s=result.flow_px_s,
+                     normal_flow_px_s=result.normal_flow_px_s, lifetime_s=result.lifetime_s,
+                     is_noise=result.is_noise)
+        with atomic_open(tmp / "simulation.toml", "w", encoding="utf-8", newline="\n") as f:
+            f.write(options_to_toml(result.options))
     if progress is not None:
         progress(1.0)
     return out
