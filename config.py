@@ -166,6 +166,8 @@ def apply_overrides(defaults: dict[str, Any], overrides: dict[str, dict[str, Any
         if callable(validate):
             try:
                 validate()
+            except ConfigError as exc:
+                raise ConfigError(f"{source}, [{comp}]: {exc}") from exc
             except (TypeError, ValueError, OverflowError, ZeroDivisionError) as exc:
                 raise ConfigError(f"{source}, [{comp}]: {type(exc).__name__}: {exc}") from exc
     return out

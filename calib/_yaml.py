@@ -71,8 +71,12 @@ def load_yaml(path, text: str):
         mark = exc.problem_mark or exc.context_mark
         position = None if mark is None else f"line {mark.line + 1}, column {mark.column + 1}"
         raise CalibrationError(path, f"invalid YAML: {exc.problem or exc.context}", position=position) from None
+    except yaml.reader.ReaderError as exc:  # a control character or bad encoding: no mark
+        line = text[:exc.position].count("\n") + 1
+        raise CalibrationError(path, f"invalid YAML: {exc.reason} {exc.character!r}",
+                               position=f"line {line} (character {exc.position})") from None
     except yaml.YAMLError as exc:
-        raise CalibrationError(path, f"invalid YAML: {exc}") from None
+        raise CalibrationError(path, f"invalid YAML: {exc}", position="line 1 (document)") from None
     except (ValueError, TypeError, OverflowError, RecursionError, KeyError) as exc:
         # PyYAML's constructors raise these for a bad !!timestamp / !!binary / merge key, and a
         # deeply nested document exhausts the recursion limit

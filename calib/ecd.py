@@ -48,7 +48,8 @@ def load_ecd_calib(path: str | os.PathLike, width: int = 240, height: int = 180)
     text = read_text(path)
     lines = [(i + 1, line.split()) for i, line in enumerate(text.splitlines()) if line.strip()]
     if not lines:
-        raise CalibrationError(path, "empty file, expected one line 'fx fy cx cy k1 k2 p1 p2 k3'")
+        raise CalibrationError(path, "empty file, expected one line 'fx fy cx cy k1 k2 p1 p2 k3'",
+                               position="line 1")
     if len(lines) > 1:
         raise CalibrationError(
             path, "expected exactly one line 'fx fy cx cy k1 k2 p1 p2 k3', found more", position=f"line {lines[1][0]}"

@@ -45,7 +45,7 @@ def _make_camera(path, position, *args) -> CameraModel:
 def _top_mapping(path, text: str) -> Y.YamlMap:
     doc = Y.load_yaml(path, text)
     if doc is None:
-        raise CalibrationError(path, "empty calibration file")
+        raise CalibrationError(path, "empty calibration file", position="line 1")
     return Y.require_map(path, doc, "the top level", "line 1")
 
 
@@ -68,7 +68,8 @@ def load_kalibr_camchain(path: str | os.PathLike, cam: str | int = "cam0") -> Ca
     name = _kalibr_cam_name(cam)
     if name not in top:
         cams = sorted(k for k in top if isinstance(k, str) and re.fullmatch(r"cam\d+", k))
-        raise CalibrationError(path, f"no camera '{name}' in camchain (cameras: {', '.join(cams) or 'none'})")
+        raise CalibrationError(path, f"no camera '{name}' in camchain (cameras: {', '.join(cams) or 'none'})",
+                               position="line 1 (top level)")
     node = Y.require_map(path, top[name], name, Y.line_of(top, name))
 
     model = Y.get(path, node, "camera_model", f"{name}.camera_model")
@@ -195,7 +196,7 @@ def detect_format(path: str | os.PathLike) -> str:
         return "ros"
     raise CalibrationError(
         p, "unrecognised calibration format: expected ECD calib.txt, Kalibr camchain (cam0: ...),"
-        " ROS camera_info (camera_matrix: ...) or OpenCV FileStorage"
+        " ROS camera_info (camera_matrix: ...) or OpenCV FileStorage", position="line 1"
     )
 
 

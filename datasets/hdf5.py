@@ -294,7 +294,8 @@ def write_h5(path: str | os.PathLike, source: EventSource | EventArray, *,
         source = ArraySource(source, path="<EventArray given to write_h5>")
     count = 0
     with atomic_path(path) as tmp:
-        with h5py.File(tmp, "w") as f:
+        # HDF5 would flock the file, which atomic_path already holds locked for us
+        with h5py.File(tmp, "w", locking=False) as f:
             g = f.create_group("events")
             g.attrs["width"] = np.int64(source.width)
             g.attrs["height"] = np.int64(source.height)

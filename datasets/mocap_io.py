@@ -27,7 +27,12 @@ _EULER_SEQ = re.compile(r"^(?:[XYZ]{3}|[xyz]{3})$")
 
 def _csv_rows(path) -> list[list[str]]:
     lines = _read_text(path)
-    return [[c.strip() for c in row] for row in csv.reader(lines)]
+    reader = csv.reader(lines)
+    try:
+        return [[c.strip() for c in row] for row in reader]
+    except csv.Error as exc:  # a carriage return inside a field, an unterminated quote
+        raise TrajectoryError(path, f"not a readable CSV line ({exc})",
+                              position=f"line {reader.line_num}") from exc
 
 
 def _blank(row: list[str]) -> bool:
@@ -283,7 +288,7 @@ def read_vicon_csv(path: str | os.PathLike, *, t0_us: int, body: str | None = No
     sections = _vicon_sections(rows)
     if not sections:
         raise TrajectoryError(path, "no Vicon section header (a name line such as 'Segments' "
-                              "followed by a frame-rate line)")
+                              "followed by a frame-rate line)", position="line 1")
 
     def has_pose(i):
         cols_row = rows[i + 3] if i + 3 < len(rows) else []

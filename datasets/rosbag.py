@@ -384,8 +384,9 @@ def _read_side_topics(path: str, imu_topic: str | None, pose_topic: str | None) 
             raise TrajectoryError(path, f"position {a[far[0], 1:4].tolist()} m is not finite or "
                                   f"beyond +-{POSITION_LIMIT_M:g} m per axis",
                                   position=f"topic {conn_topic['pose']} message #{far[0]}")
-        norm = np.linalg.norm(a[:, 4:8], axis=1)
-        bad = np.flatnonzero(np.abs(norm - 1.0) > 1e-6)  # Trajectory.check's tolerance
+        with np.errstate(over="ignore", invalid="ignore"):  # huge components: an error below
+            norm = np.linalg.norm(a[:, 4:8], axis=1)
+        bad = np.flatnonzero(~(np.abs(norm - 1.0) <= 1e-6))  # Trajectory.check's tolerance
         if bad.size:
             raise TrajectoryError(path, f"orientation quaternion has norm {norm[bad[0]]:.6g}, "
                                   f"expected a unit quaternion",

@@ -193,7 +193,8 @@ def _order(path, t_us: np.ndarray, lines: np.ndarray, *, strict: bool, sort: boo
 
 def _unit_quaternions(path, q: np.ndarray, lines: np.ndarray) -> tuple[np.ndarray, int]:
     """Rescale quaternions to unit norm; error if a norm is off by more than 1e-3."""
-    norm = np.linalg.norm(q, axis=1)
+    with np.errstate(over="ignore", invalid="ignore"):  # 1e300 components: an error below
+        norm = np.linalg.norm(q, axis=1)
     dev = np.abs(norm - 1.0)
     bad = np.flatnonzero(~(dev <= QUAT_NORM_TOLERANCE))
     if bad.size:
