@@ -539,3 +539,45 @@ def test_fuzz_whole_file(tmp_path, suffix, head, lines, tail):
             src.metadata()
         except EventFileError:
             pass
+
+
+# -- sensor size from the plugin / system ID ----------------------------------------------------
+def test_evt3_sample_without_sensor_converts_like_with_it(shared_data, tmp_path):
+    import subprocess
+    import sys
+    src = shared_data / "prophesee" / "evt3_sample.raw"
+    outs = []
+    for extra in ([], ["--sensor", "1280x720"]):
+        out = tmp_path / f"out{len(outs)}.txt"
+        subprocess.run([sys.executable, "-m", "pcaflow.apps.cli", "convert", str(src), str(out),
+                        *extra], check=True, capture_output=True)
+        outs.append(out.read_bytes())
+    assert outs[0] == outs[1] and outs[0].count(b"\n") == 219_596
+    meta = open_events(src).metadata()
+    assert meta["geometry_source"] == "plugin" and "hal_plugin_gen41_evk3" in meta["sensor_source"]
+
+
+def test_evt2_sample_opens_without_sensor(shared_data):
+    src = open_events(shared_data / "prophesee" / "evt2_sample.raw")
+    assert (src.width, src.height) == EVT2_SIZE and src.count() == 539_481
+    assert "Gen3" in src.metadata()["sensor_source"]
+
+
+@pytest.mark.parametrize("lines, size", [
+    (b"% plugin_name hal_plugin_imx636_evk4\n", (1280, 720)),
+    (b"% plugin_name hal_plugin_gen31_fx3\n", (640, 480)),
+    (b"% plugin_name hal_plugin_genx320\n", (320, 320)),
+    (b"% system_ID 48\n", (1280, 720)),
+    (b"% plugin_name hal_plugin_gen41_evk3\n% geometry 320x240\n", (320, 240)),   # header wins
+])
+def test_plugin_and_system_id_tables(tmp_path, lines, size):
+    path = write(tmp_path, "p.raw", b"% evt 3.0\n" + lines + b"% end\n")
+    assert (open_events(path).width, open_events(path).height) == size
+    assert (open_events(path, width=8, height=9).width, open_events(path, width=8, height=9).height) == (8, 9)
+
+
+def test_unknown_plugin_asks_for_sensor(tmp_path):
+    path = write(tmp_path, "q.raw", b"% evt 3.0\n% plugin_name hal_plugin_future\n% end\n")
+    with pytest.raises(EventFileError, match=r"unknown plugin 'hal_plugin_future': pass the "
+                       r"sensor size with --sensor WxH"):
+        open_events(path)
