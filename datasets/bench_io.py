@@ -1,4 +1,5 @@
-"""Benchmarks of event-file reading: text parse rate and resident memory while streaming."""
+"""Benchmarks of event-file reading: text parse and AEDAT 2.0 decode rates, resident memory while
+streaming."""
 
 from __future__ import annotations
 
@@ -59,11 +60,66 @@ def _stream(path: str) -> int:
     return sum(len(c) for c in open_events(path).chunks())
 
 
+def write_synthetic_aedat2(path: Path, n_events: int, seed=0) -> int:
+    """Write a DAVIS240C AEDAT 2.0 file: ``n_events`` DVS events with one 7-word IMU sample
+    every 50 events (as in real recordings, ~2 kHz at 100 k events/s); returns the events."""
+    from pcaflow.datasets.aedat2 import MAGIC
+    rng = np.random.default_rng(seed)
+    per = 1_000_000
+    with open(path, "wb") as f:
+        f.write(MAGIC + b"\r\n# AEChip: eu.seebetter.ini.chips.davis.DAVIS240C\r\n")
+        t0 = 1_000_000
+        for start in range(0, n_events, per):
+            k = min(per, n_events - start)
+            addr = (rng.integers(0, 180, k) << 22) | (rng.integers(0, 240, k) << 12) | \
+                (rng.integers(0, 2, k) << 11)
+            ts = t0 + np.cumsum(rng.integers(0, 3, k))
+            t0 = int(ts[-1])
+            rec = np.empty((k + 7 * (k // 50), 2), ">u4")
+            body = np.ones(len(rec), bool)
+            imu_rows = (np.arange(k // 50) * 57)[:, None] + np.arange(50, 57)
+            body[imu_rows.ravel()] = False
+            rec[body, 0], rec[body, 1] = addr, ts
+            rec[~body, 0] = (0x80000C00 | (np.arange(7) << 28))[None, :].repeat(k // 50, 0).ravel()
+            rec[~body, 1] = ts[49::50][:k // 50].repeat(7)
+            f.write(rec.tobytes())
+    return n_events
+
+
+def _stream_aedat2(path: str) -> int:
+    from pcaflow.datasets.aedat2 import open_events as open_aedat2
+    return sum(len(c) for c in open_aedat2(path).chunks())
+
+
+def bench_aedat2_decode(n_events: int = 20_000_000, repeats: int = 5, workdir: str | None = None,
+                        log=print) -> dict:
+    """Decode rate of jAER AEDAT 2.0 (DVS events and IMU words, full checks), median of
+    ``repeats`` after a warm-up."""
+    with tempfile.TemporaryDirectory(dir=workdir) as d:
+        path = Path(d) / "bench.aedat"
+        n = write_synthetic_aedat2(path, n_events)
+        _stream_aedat2(str(path))
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            got = _stream_aedat2(str(path))
+            times.append(time.perf_counter() - t0)
+            assert got == n
+        med = statistics.median(times)
+        mb = path.stat().st_size / 1e6
+    log(f"AEDAT 2.0 decode: {n:,} DVS events + IMU words ({mb:.0f} MB), median of {repeats}: "
+        f"{med:.3f} s = {n / med / 1e6:.2f} M events/s ({mb / med:.0f} MB/s)")
+    return {"aedat2_events": n, "aedat2_median_s": med, "aedat2_mev_s": n / med / 1e6}
+
+
 def bench_text_parse(size_mb: float = 200, repeats: int = 5, rss_size_mb: float = 1024,
-                     workdir: str | None = None, log=print) -> dict:
-    """Parse rate of ECD ``events.txt`` (median of ``repeats``), and peak RSS streaming a
-    ``rss_size_mb`` file in a fresh process (0 skips the memory run)."""
+                     workdir: str | None = None, log=print, aedat2_events: int = 20_000_000) -> dict:
+    """Parse rate of ECD ``events.txt`` (median of ``repeats``), the AEDAT 2.0 decode rate
+    (:func:`bench_aedat2_decode`, 0 skips it), and peak RSS streaming a ``rss_size_mb`` file in
+    a fresh process (0 skips the memory run)."""
     out = {"environment": environment_line()}
+    if aedat2_events:
+        out.update(bench_aedat2_decode(aedat2_events, repeats, workdir, log))
     with tempfile.TemporaryDirectory(dir=workdir) as d:
         path = Path(d) / "events.txt"
         n = write_synthetic_txt(path, size_mb)
