@@ -125,10 +125,11 @@ class PcaFlow(_PcaBase):
 
     def _process(self, events: EventArray) -> FlowResult:
         vx, vy, life, reason, t_ref = self._outputs(len(events))
+        planarity = np.empty(len(events), np.float64)
         _pca_flow_kernel(*self._common_args(events), self.pca.neighbourhood // 2, self._prm,
-                         vx, vy, life, reason, t_ref)
+                         vx, vy, life, reason, t_ref, planarity)
         self.filter.n_seen += len(events)
-        return self._result(vx, vy, life, reason, t_ref)
+        return dataclasses.replace(self._result(vx, vy, life, reason, t_ref), planarity=planarity)
 
 
 class PcaWeightedFlow(_PcaBase):
@@ -269,9 +270,19 @@ def estimate_flow(source: EventSource | EventArray, method: str = "pca",
 
 
 def with_normalized_flow(result: FlowResult, events: EventArray, camera) -> FlowResult:
-    """``result`` with ``vx_n``, ``vy_n`` (1/s): the pixel flow of each valid event mapped to
-    normalized camera coordinates by ``camera.flow_jacobian_events`` at its pixel (NaN where not
-    valid, or where the distortion model cannot be inverted)."""
+    """``result`` with ``vx_n``, ``vy_n`` (1/s): the normal flow of each valid event in
+    normalized camera coordinates (NaN where not valid, or where the distortion model cannot be
+    inverted).
+
+    A normal flow ``v = s n`` (pixels) says only that the full flow ``u`` satisfies
+    ``n . u = s``. With ``J = d(normalized)/d(pixel)`` at the event's pixel
+    (``camera.flow_jacobian_events``) and ``u_n = J u``, that is ``(J^-T n) . u_n = s``: the
+    normal in normalized coordinates is ``m = J^-T n`` (an edge's normal does not map like a
+    vector through an anisotropic ``J``) and the normal speed ``s / |m|``, so
+    ``v_n = |v|^2 w / |w|^2`` with ``w = J^-T v``. For an isotropic ``J`` (a pinhole with
+    ``fx = fy``) this is ``J v``; through a lens it is not. A full flow (LK where both
+    eigenvalues pass) gives the same constraint on ``u_n``.
+    """
     n = len(result)
     vx_n = np.full(n, np.nan)
     vy_n = np.full(n, np.nan)
@@ -280,6 +291,11 @@ def with_normalized_flow(result: FlowResult, events: EventArray, camera) -> Flow
         jac = camera.flow_jacobian_events(events.x[ok], events.y[ok])
         fx = result.vx[ok]
         fy = result.vy[ok]
-        vx_n[ok] = jac[:, 0, 0] * fx + jac[:, 0, 1] * fy
-        vy_n[ok] = jac[:, 1, 0] * fx + jac[:, 1, 1] * fy
+        det = jac[:, 0, 0] * jac[:, 1, 1] - jac[:, 0, 1] * jac[:, 1, 0]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            wx = (jac[:, 1, 1] * fx - jac[:, 1, 0] * fy) / det
+            wy = (jac[:, 0, 0] * fy - jac[:, 0, 1] * fx) / det
+            g = (fx * fx + fy * fy) / (wx * wx + wy * wy)
+        vx_n[ok] = g * wx
+        vy_n[ok] = g * wy
     return dataclasses.replace(result, vx_n=vx_n, vy_n=vy_n)

@@ -97,8 +97,16 @@ def _assert_same(result: FlowResult, ref, events: EventArray, rtol=1e-9):
 def test_kernel_matches_reference(name, pca, filters):
     ev = _streams()[name]
     result = make_estimator("pca", ev.width, ev.height, pca=pca, **filters).process(ev)
-    _assert_same(result, naive_pca(ev, pca, **filters), ev)
+    planarity = []
+    _assert_same(result, naive_pca(ev, pca, **filters, planarity=planarity), ev)
     assert len(set(result.reason.tolist())) >= 2
+    # the ratio the planarity test saw: NaN exactly where no fit reached the test; eigh and
+    # the kernel's closed form agree to rounding (a small l_min has few exact digits)
+    want = np.array(planarity)
+    np.testing.assert_array_equal(np.isnan(result.planarity), np.isnan(want))
+    seen = ~np.isnan(want)
+    assert seen.sum() > 50
+    np.testing.assert_allclose(result.planarity[seen], want[seen], rtol=1e-6, atol=1e-9)
 
 
 def _refired(ev, delay_us=25_000):
@@ -294,8 +302,27 @@ def test_normalized_flow_with_a_camera():
     r = estimate_flow(ev, camera=cam, chunk_events=500)
     ok = r.valid
     px = np.stack([ev.x[ok], ev.y[ok]], 1).astype(float)
-    want = cam.normalized_flow_from_pixel_flow(px, np.stack([r.vx[ok], r.vy[ok]], 1))
-    np.testing.assert_allclose(np.stack([r.vx_n[ok], r.vy_n[ok]], 1), want, rtol=1e-12)
+    v_px = np.stack([r.vx[ok], r.vy[ok]], 1)
+    v_n = np.stack([r.vx_n[ok], r.vy_n[ok]], 1)
+    # the normal-flow constraint, moved through the lens: every full pixel flow u with
+    # n . u = |v| (u = v + a t along the edge tangent t, any a) maps to u_n = J u with
+    # n_n . u_n = |v_n|, n_n = v_n / |v_n|
+    s = np.linalg.norm(v_px, axis=1)
+    n_px = v_px / s[:, None]
+    tangent = np.stack([-n_px[:, 1], n_px[:, 0]], 1)
+    for a in (-300.0, 0.0, 170.0):
+        u_n = cam.normalized_flow_from_pixel_flow(px, v_px + a * tangent)
+        s_n = np.linalg.norm(v_n, axis=1)
+        np.testing.assert_allclose(np.sum(u_n * v_n, axis=1) / s_n, s_n, rtol=1e-9)
+    # with distortion, mapping v itself through J gives another (wrong) normal
+    jv = cam.normalized_flow_from_pixel_flow(px, v_px)
+    cos = np.sum(jv * v_n, 1) / np.linalg.norm(jv, axis=1) / np.linalg.norm(v_n, axis=1)
+    assert np.degrees(np.arccos(np.clip(cos, -1, 1))).max() > 0.5
+    # a pinhole with fx = fy: J is isotropic and v_n = J v
+    pin = calib.CameraModel(ev.width, ev.height, 40.0, 40.0, 17.5, 13.5)
+    rp = estimate_flow(ev, camera=pin, chunk_events=500)
+    want = pin.normalized_flow_from_pixel_flow(px, v_px)
+    np.testing.assert_allclose(np.stack([rp.vx_n[ok], rp.vy_n[ok]], 1), want, rtol=1e-9)
     assert np.isnan(r.vx_n[~ok]).all()
     with pytest.raises(ConfigError, match="calibration"):
         estimate_flow(ev, camera=calib.CameraModel(10, 10, 1.0, 1.0, 5.0, 5.0))
