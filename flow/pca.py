@@ -279,25 +279,26 @@ def _fit_plane(sums, flat, centre, wp, t, r, max_age_us, prm):
     ``max_age_us`` old) are ``sums``; the steps of :class:`~pcaflow.flow.options.PcaFlowOptions`:
     fit, speed-relative horizon and refit, planarity test, consensus, refit on the inliers.
 
-    Returns ``(reason, vx px/s, vy px/s, lifetime s, n, age_sum_us)``: ``n`` points of the final
-    fit (the inliers when refitting) and the sum of their ages ``t - t_i``, µs (an exact integer
-    in float64); ``n = 0`` unless the reason is OK.
+    Returns ``(reason, vx px/s, vy px/s, lifetime s, n, age_sum_us, planarity)``: ``n`` points
+    of the final fit (the inliers when refitting) and the sum of their ages ``t - t_i``, µs (an
+    exact integer in float64); ``n = 0`` unless the reason is OK; ``planarity``: the ratio
+    ``l_min / l_mid`` the planarity test saw (NaN if the fit failed before that test).
     """
     nan = math.nan
     n = sums[0]
     n_pixels = float((2 * r + 1) * (2 * r + 1))
     need = (1.0 - prm[P_EPS]) * 0.5 * n_pixels
     if n < 3.0 or n < need:
-        return _TOO_FEW, nan, nan, nan, 0.0, 0.0
+        return _TOO_FEW, nan, nan, nan, 0.0, 0.0, nan
     ok, a, b, c, ratio = _plane(sums, prm[P_SCALE])
     if not ok:
-        return _DEGENERATE, nan, nan, nan, 0.0, 0.0
+        return _DEGENERATE, nan, nan, nan, 0.0, 0.0, nan
     ab2 = a * a + b * b
     if not ab2 > 0.0:
-        return _DEGENERATE, nan, nan, nan, 0.0, 0.0
+        return _DEGENERATE, nan, nan, nan, 0.0, 0.0, nan
     speed = abs(c) / math.sqrt(ab2)
     if not (speed >= prm[P_MIN_SPEED] and speed <= prm[P_MAX_SPEED]):
-        return _DEGENERATE, nan, nan, nan, 0.0, 0.0
+        return _DEGENERATE, nan, nan, nan, 0.0, 0.0, nan
     horizon = float(max_age_us)
     if prm[P_HORIZON] > 0.0:
         h = max(prm[P_HORIZON] * 1e6 / speed, prm[P_MIN_HORIZON])
@@ -306,35 +307,36 @@ def _fit_plane(sums, flat, centre, wp, t, r, max_age_us, prm):
             sums = _masked_sums(flat, centre, wp, t, r, horizon, 0.0, 0.0, 0.0, math.inf)
             n = sums[0]
             if n < 3.0 or n < need:
-                return _TOO_FEW, nan, nan, nan, 0.0, 0.0
+                return _TOO_FEW, nan, nan, nan, 0.0, 0.0, nan
             ok, a, b, c, ratio = _plane(sums, prm[P_SCALE])
             ab2 = a * a + b * b
             if not (ok and ab2 > 0.0):
-                return _DEGENERATE, nan, nan, nan, 0.0, 0.0
+                return _DEGENERATE, nan, nan, nan, 0.0, 0.0, nan
             speed = abs(c) / math.sqrt(ab2)
             if not (speed >= prm[P_MIN_SPEED] and speed <= prm[P_MAX_SPEED]):
-                return _DEGENERATE, nan, nan, nan, 0.0, 0.0
+                return _DEGENERATE, nan, nan, nan, 0.0, 0.0, nan
+    tested = ratio
     if ratio > prm[P_MAX_RATIO]:
-        return _REJECTED, nan, nan, nan, 0.0, 0.0
+        return _REJECTED, nan, nan, nan, 0.0, 0.0, tested
     lifetime = 1.0 / speed
     delta = max(prm[P_INLIER_PX] * lifetime, prm[P_INLIER_MIN_S])
     # |t_est - t| <= delta  <=>  |a dx + b dy + c dt| <= delta |c|   (plane through the event)
     inl = _masked_sums(flat, centre, wp, t, r, horizon, a, b, c, delta * abs(c))
     if inl[0] < (1.0 - prm[P_EPS]) * max(n, 0.5 * n_pixels):
-        return _REJECTED, nan, nan, nan, 0.0, 0.0
+        return _REJECTED, nan, nan, nan, 0.0, 0.0, tested
     fit = sums
     if prm[P_REFIT] > 0.0:
         fit = inl
         ok, a, b, c, ratio = _plane(inl, prm[P_SCALE])
         ab2 = a * a + b * b
         if not (ok and ab2 > 0.0):
-            return _DEGENERATE, nan, nan, nan, 0.0, 0.0
+            return _DEGENERATE, nan, nan, nan, 0.0, 0.0, tested
         speed = abs(c) / math.sqrt(ab2)
         if not (speed >= prm[P_MIN_SPEED] and speed <= prm[P_MAX_SPEED]):
-            return _DEGENERATE, nan, nan, nan, 0.0, 0.0
+            return _DEGENERATE, nan, nan, nan, 0.0, 0.0, tested
     f = -c / ab2
     # the moment sums hold -1e-6 * (sum of ages in µs): undo the scaling exactly
-    return _OK, f * a, f * b, 1.0 / speed, fit[0], float(round(-1e6 * fit[3]))
+    return _OK, f * a, f * b, 1.0 / speed, fit[0], float(round(-1e6 * fit[3])), tested
 
 
 @njit
@@ -359,11 +361,12 @@ def _write_surface(flat, centre, t, refresh_us):
 @njit
 def _pca_flow_kernel(t, x, y, p, last_t, rate, clock, ref_on, ref_same, ref_opp, act_on, min_nb,
                      t_min, t_max, inv_ln_lo, inv_ln_hi, tau, area, surface, r, prm,
-                     vx, vy, life, reason, t_ref):
+                     vx, vy, life, reason, t_ref, planarity):
     """Filters (§4.1) + PCA flow (§4.2) for a chunk; state arrays updated in place.
 
     Outputs per event: ``vx``, ``vy`` px/s, ``life`` s (NaN unless OK), ``reason`` uint8,
-    ``t_ref`` int64 µs (centroid time of the final fit, step 6; the event's time unless OK).
+    ``t_ref`` int64 µs (centroid time of the final fit, step 6; the event's time unless OK),
+    ``planarity``: the ``l_min / l_mid`` of the planarity test (NaN where no fit reached it).
     """
     nan = math.nan
     hp = surface.shape[1]
@@ -386,6 +389,7 @@ def _pca_flow_kernel(t, x, y, p, last_t, rate, clock, ref_on, ref_same, ref_opp,
             vy[i] = nan
             life[i] = nan
             t_ref[i] = ti
+            planarity[i] = nan
             continue
         centre = (pi * hp + yi + PAD) * wp + xi + PAD
         if not _write_surface(flat, centre, ti, refresh):
@@ -394,9 +398,12 @@ def _pca_flow_kernel(t, x, y, p, last_t, rate, clock, ref_on, ref_same, ref_opp,
             vy[i] = nan
             life[i] = nan
             t_ref[i] = ti
+            planarity[i] = nan
             continue
         sums = _band_sums(flat, centre, wp, ti, -1, r, max_age)
-        code, fx, fy, lt, nf, age_sum = _fit_plane(sums, flat, centre, wp, ti, r, max_age, prm)
+        code, fx, fy, lt, nf, age_sum, ratio = _fit_plane(sums, flat, centre, wp, ti, r, max_age,
+                                                          prm)
+        planarity[i] = ratio
         reason[i] = code
         vx[i] = fx
         vy[i] = fy

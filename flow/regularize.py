@@ -97,7 +97,7 @@ def _weighted_flow_kernel(t, x, y, p, last_t, rate, clock, ref_on, ref_same, ref
             t_ref[i] = ti
             continue
         sums = _band_sums(flat, centre, wp, ti, -1, r, max_age)
-        code, fx, fy, lt, nf, age_sum = _fit_plane(sums, flat, centre, wp, ti, r, max_age, prm)
+        code, fx, fy, lt, nf, age_sum, _ = _fit_plane(sums, flat, centre, wp, ti, r, max_age, prm)
         if code == _OK:
             fvx[centre] = fx
             fvy[centre] = fy
@@ -196,7 +196,7 @@ def _levels_flow_kernel(t, x, y, p, last_t, rate, clock, ref_on, ref_same, ref_o
             rl = sizes[lv] // 2
             sums = _add_sums(sums, _band_sums(flat, centre, wp, ti, r_prev, rl, max_age))
             r_prev = rl
-            c, fx, fy, lt, nf, age_sum = _fit_plane(sums, flat, centre, wp, ti, rl, max_age, prm)
+            c, fx, fy, lt, nf, age_sum, _ = _fit_plane(sums, flat, centre, wp, ti, rl, max_age, prm)
             if c == _OK:
                 sx += fx
                 sy += fy

@@ -34,6 +34,10 @@ class FlowResult:
     events of the (final) fit (the centroid ``mu_t`` of eqs. (6)-(7)), rounded to the nearest
     µs; for events without flow, the event's own time. Set by the PCA estimators (see
     ``docs/algorithms.md`` for the per-method definition); ``None`` for the baselines.
+    ``planarity``: optional float64 ``l_min / l_mid`` of the scaled scatter matrix that the
+    planarity test of :class:`~pcaflow.flow.options.PcaFlowOptions` saw (NaN where no fit reached
+    that test); set by ``pca``, ``None`` for the other methods. A consumer can apply its own
+    planarity threshold to estimates computed with the test off (``max_eigen_ratio = 1``).
     """
 
     vx: np.ndarray
@@ -44,6 +48,7 @@ class FlowResult:
     vx_n: np.ndarray | None = None
     vy_n: np.ndarray | None = None
     t_ref_us: np.ndarray | None = None
+    planarity: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.vx)

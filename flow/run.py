@@ -20,7 +20,8 @@ def flow_columns(events: EventArray, result: FlowResult, camera=None) -> dict[st
     """Per-event output columns of a chunk: ``vx``, ``vy`` (px/s), ``lifetime_s``, ``valid``,
     ``reason``; with a calibration ``vx_n``, ``vy_n``: the flow in normalized camera coordinates
     (1/s), through the per-pixel Jacobian d(normalized)/d(pixel); for the PCA methods
-    ``t_ref_us``: the time the flow describes (centroid of its support, int64 µs)."""
+    ``t_ref_us``: the time the flow describes (centroid of its support, int64 µs); for ``pca``
+    ``planarity``: the ``l_min / l_mid`` its planarity test saw (NaN where no fit reached it)."""
     if camera is not None:
         result = with_normalized_flow(result, events, camera)
     cols = {"vx": result.vx, "vy": result.vy, "lifetime_s": result.lifetime_s,
@@ -29,6 +30,8 @@ def flow_columns(events: EventArray, result: FlowResult, camera=None) -> dict[st
         cols["vx_n"], cols["vy_n"] = result.vx_n, result.vy_n
     if result.t_ref_us is not None:
         cols["t_ref_us"] = result.t_ref_us
+    if result.planarity is not None:
+        cols["planarity"] = result.planarity
     return cols
 
 

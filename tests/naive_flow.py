@@ -82,13 +82,17 @@ def nearest_us(t_us):
     return math.ceil(Fraction(t_us) - Fraction(1, 2))
 
 
-def naive_plane_flow(surface, width, height, x, y, p, t, n, o: PcaFlowOptions, exact_t=False):
+def naive_plane_flow(surface, width, height, x, y, p, t, n, o: PcaFlowOptions, exact_t=False,
+                     planarity=None):
     """(reason, vx, vy, lifetime, t_ref) of the event at (x, y, p, t) from ``surface`` (dict
     (p, x, y) -> latest accepted time, the event itself included), neighbourhood n x n.
     ``t_ref``: mean timestamp (µs) of the points of the final fit, rounded to the nearest µs
-    (``exact_t``: the unrounded Fraction); ``t`` unless the reason is OK."""
+    (``exact_t``: the unrounded Fraction); ``t`` unless the reason is OK. ``planarity``: a
+    one-element list that receives the ratio the planarity test saw (NaN if none)."""
     nan = math.nan
     fail = (nan, nan, nan, t)
+    if planarity is not None:
+        planarity[0] = nan
     r = n // 2
     pts = []
     for dy in range(-r, r + 1):
@@ -134,6 +138,8 @@ def naive_plane_flow(surface, width, height, x, y, p, t, n, o: PcaFlowOptions, e
             if code != OK:
                 return code, *fail
     m = len(pts)
+    if planarity is not None:
+        planarity[0] = ratio
     if ratio > o.max_eigen_ratio:                            # not planar (corner, junction)
         return int(Reason.PLANE_REJECTED), *fail
     lifetime = 1.0 / speed
@@ -153,9 +159,20 @@ def naive_plane_flow(surface, width, height, x, y, p, t, n, o: PcaFlowOptions, e
     return OK, k * a, k * b, 1.0 / speed, (mean_t if exact_t else nearest_us(mean_t))
 
 
-def _run(events, per_event, refractory, activity, refresh_us=0):
+def _spread(per_call, visited):
+    """Per-event values: ``per_call[k]`` for the k-th event that reached the plane fit
+    (``visited``: their indices), NaN for the others."""
+    out = [math.nan] * visited[0]
+    for k, i in enumerate(visited[1]):
+        out[i] = per_call[k]
+    return out
+
+
+def _run(events, per_event, refractory, activity, refresh_us=0, visited=None):
     """``refresh_us``: ``PcaFlowOptions.surface_refresh_us``; an accepted event whose pixel's
-    surface time is younger than that keeps the surface as it is and gets no flow."""
+    surface time is younger than that keeps the surface as it is and gets no flow.
+    ``visited``: a list that receives the indices of the events that reached ``per_event``
+    (then a sixth item ``(n_events, visited)`` is returned)."""
     filt = NaiveFilter(events.width, events.height, refractory, activity)
     surface = {}
     n = len(events)
@@ -169,19 +186,35 @@ def _run(events, per_event, refractory, activity, refresh_us=0):
             code = int(Reason.FILTERED_REFRACTORY)          # a re-fire: the surface keeps prev
         if code == OK:
             surface[(p, x, y)] = t
+            if visited is not None:
+                visited.append(i)
             code, vx, vy, life, t_ref = per_event(surface, x, y, p, t)
             out[0][i], out[1][i], out[2][i], out[4][i] = vx, vy, life, t_ref
         out[3][i] = code
+    if visited is not None:
+        return (*out, (n, visited))
     return out
 
 
 def naive_pca(events, pca=PcaFlowOptions(), refractory=RefractoryOptions(),
-              activity=ActivityOptions()):
-    """(vx, vy, lifetime, reason, t_ref_us) of every event: filters + PCA flow (Algorithm 1)."""
+              activity=ActivityOptions(), planarity=None):
+    """(vx, vy, lifetime, reason, t_ref_us) of every event: filters + PCA flow (Algorithm 1).
+    ``planarity``: a list that receives, per event, the ratio its planarity test saw (NaN if
+    none)."""
     W, H = events.width, events.height
-    return _run(events, lambda s, x, y, p, t: naive_plane_flow(s, W, H, x, y, p, t,
-                                                             pca.neighbourhood, pca),
-                refractory, activity, pca.surface_refresh_us)
+    seen = {}
+
+    def per_event(s, x, y, p, t):
+        box = [math.nan]
+        out = naive_plane_flow(s, W, H, x, y, p, t, pca.neighbourhood, pca, planarity=box)
+        seen[len(seen)] = box[0]
+        return out
+
+    out = _run(events, per_event, refractory, activity, pca.surface_refresh_us,
+               visited=None if planarity is None else [])
+    if planarity is not None:
+        planarity.extend(_spread(seen, out[5]))
+    return out[:5]
 
 
 def _regularized(vx, vy, o, t, t_ref):
