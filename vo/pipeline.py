@@ -17,6 +17,7 @@ covariance, so the graph stays connected; they are counted in ``VoResult.degener
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections import deque
 from collections.abc import Callable
 
@@ -58,6 +59,22 @@ class VoOptions:
     ``t - min(k lifetime, max)``. Measured with the estimate on the 6-DoF simulation (seed 0):
     per-window angular-velocity error 15.3 % without the delay, 10.7 % with k = 1, 8.6 % with
     k = 1.5, 12.2 % with k = 2. The delay is capped at ``max_flow_delay_us`` either way.
+    ``max_eigen_ratio``, ``min_planar_events``: the planarity test of the PCA flow, applied per
+    window by the VO (the flow runs with its own test off and reports each estimate's
+    ``planarity``, ``l_min / l_mid``): a window uses its events with a ratio of at most
+    ``max_eigen_ratio``, or, where fewer than ``min_planar_events`` pass, its
+    ``min_planar_events`` most planar ones (if it has that many). A fixed 0.05 keeps 77-85 %
+    of the estimates on the simulator and 73 % / 55 % on the real ECD shapes_rotation /
+    boxes_translation windows, but 0.01 % on the real IMU_translBoxes recording, whose sparse,
+    dotted edges make every plane thick; the budget keeps the test where it costs little and
+    relaxes it where it would leave a window without events. Flow methods without a planarity
+    (the baselines) are not gated.
+    ``min_window_flow_events``, ``max_window_us``, ``window_probe_us``: the keyframe spacing is
+    the smallest multiple of ``window_us`` that holds ``min_window_flow_events`` valid-flow
+    events at the flow rate of the recording's first ``window_probe_us`` (at most
+    ``max_window_us``); a recording with enough flow keeps ``window_us``. The simulator gives
+    ~10,000 flow events per 20 ms, the real ECD windows ~700-900, the real IMU_translBoxes
+    (DAVIS240C, sparse edges) ~130, which a 20 ms window cannot solve.
     ``plane_normal_gain``: planar solver, the tracker's ``normal_gain``: the smallest gain with
     which the tracked plane normal moves towards each window's own (a Kalman gain from the two
     normals' variances when larger); the k -> k+1 twist, the long baselines and the bridges are
@@ -82,6 +99,11 @@ class VoOptions:
     max_flow_delay_us: int = 50_000
     bridge_windows: int = 3
     plane_normal_gain: float = 0.1
+    max_eigen_ratio: float = 0.05
+    min_planar_events: int = 150
+    min_window_flow_events: int = 400
+    max_window_us: int = 200_000
+    window_probe_us: int = 200_000
 
     def validate(self) -> "VoOptions":
         def bad(name, expected):
@@ -116,6 +138,16 @@ class VoOptions:
             bad("bridge_windows", "an integer in [1, 8]")
         if not (isinstance(self.plane_normal_gain, (int, float)) and 0 <= self.plane_normal_gain < 1):
             bad("plane_normal_gain", "a number in [0, 1)")
+        if not (isinstance(self.max_eigen_ratio, (int, float)) and 0 < self.max_eigen_ratio <= 1):
+            bad("max_eigen_ratio", "a ratio in (0, 1]")
+        if not (isinstance(self.min_planar_events, int) and self.min_planar_events >= 0):
+            bad("min_planar_events", "an integer >= 0")
+        if not (isinstance(self.min_window_flow_events, int) and self.min_window_flow_events >= 0):
+            bad("min_window_flow_events", "an integer >= 0")
+        if not (isinstance(self.max_window_us, int) and self.max_window_us > 0):
+            bad("max_window_us", "an integer > 0 µs (never below window_us in effect)")
+        if not (isinstance(self.window_probe_us, int) and self.window_probe_us > 0):
+            bad("window_probe_us", "an integer > 0 µs")
         return self
 
 
@@ -173,12 +205,44 @@ def default_vo_options(flow_method: str = "pca") -> dict:
     ``+planar`` options (:data:`pcaflow.flow.options.PLANAR_PCA`: corner and burst estimates
     rejected, each plane refitted on its inliers). On the 6-DoF simulation they halve the
     robust rms of the normal-flow equations the ego-motion solves (pca 6.9 -> 3.2 px/s) and
-    the visual ATE (docs/algorithms.md)."""
+    the visual ATE (docs/algorithms.md). For ``pca`` the planarity test moves to the VO, which
+    applies it per window with an event budget (``VoOptions.max_eigen_ratio``,
+    ``min_planar_events``): the flow runs with ``max_eigen_ratio = 1`` and reports each
+    estimate's ratio."""
     flow = default_options(flow_method)
     for component, fields in PLANAR_PCA.items():
         if component in flow:
             flow[component] = dataclasses.replace(flow[component], **fields)
-    return {"vo": VoOptions(flow_method=flow_method), "egomotion": VO_EGOMOTION, **flow}
+    vo = VoOptions(flow_method=flow_method)
+    if flow_method == "pca":
+        vo = dataclasses.replace(vo, max_eigen_ratio=flow["pca"].max_eigen_ratio)
+        flow["pca"] = dataclasses.replace(flow["pca"], max_eigen_ratio=1.0)
+    return {"vo": vo, "egomotion": VO_EGOMOTION, **flow}
+
+
+#: Share of planar estimates below which a window's planarity test is relaxed to its budget:
+#: 77-85 % pass on the simulator, 55-73 % on the real ECD windows, 0.01 % on IMU_translBoxes.
+_THICK_SHARE = 0.1
+
+
+def _planar_events(data, max_ratio: float, budget: int):
+    """The events of a window ``(t, xn, yn, vxn, vyn, planarity)`` that the ego-motion uses:
+    planarity at most ``max_ratio``; or, where fewer than ``budget`` and fewer than
+    :data:`_THICK_SHARE` of the window pass (a recording whose planes are all thick) and the
+    window holds at least ``budget``, its ``budget`` most planar. A window with little flow
+    (the surfaces filling at the start) or with a normal share of planar estimates gains only
+    corners from relaxing: on 6-DoF seed 3 relaxing every window below 150 planar events
+    started the trajectory 0.1 s earlier on poor windows (rotation 0.32 -> 0.97 deg). NaN
+    planarity is not gated. Returns the 5 arrays without the planarity, in window order."""
+    *arrs, ratio = data
+    keep = ~(ratio > max_ratio)
+    if keep.sum() < min(budget, _THICK_SHARE * len(ratio)) and budget <= len(ratio):
+        order = np.argsort(np.where(np.isnan(ratio), -np.inf, ratio), kind="stable")
+        keep = np.zeros(len(ratio), bool)
+        keep[order[:budget]] = True
+    if keep.all():
+        return tuple(arrs)
+    return tuple(a[keep] for a in arrs)
 
 
 class _Windows:
@@ -197,7 +261,7 @@ class _Windows:
         self.parts: dict[int, list] = {}
         self.dropped = 0
 
-    def add(self, t_flow, xn, yn, vxn, vyn, t_now: int) -> list[int]:
+    def add(self, t_flow, xn, yn, vxn, vyn, planarity, t_now: int) -> list[int]:
         """Add events (any order of ``t_flow``); returns the windows completed once the stream
         has reached ``t_now`` (in order)."""
         if len(t_flow):
@@ -214,7 +278,7 @@ class _Windows:
                 if e > s:
                     sel = order[s:e]
                     self.parts.setdefault(int(ks[s]), []).append(
-                        (t_flow[sel], xn[sel], yn[sel], vxn[sel], vyn[sel]))
+                        (t_flow[sel], xn[sel], yn[sel], vxn[sel], vyn[sel], planarity[sel]))
         if self.t0 is None:
             return []
         last_complete = (t_now - self.max_delay - self.t0) // self.w - 1
@@ -223,8 +287,8 @@ class _Windows:
     def pop(self, j: int):
         parts = self.parts.pop(j, [])
         if not parts:
-            return tuple(np.empty(0) for _ in range(5))
-        return tuple(np.concatenate([p[i] for p in parts]) for i in range(5))
+            return tuple(np.empty(0) for _ in range(6))
+        return tuple(np.concatenate([p[i] for p in parts]) for i in range(6))
 
     def remaining(self) -> list[int]:
         return sorted(self.parts)
@@ -266,7 +330,7 @@ def run_vo(seq: Sequence, config: dict | None = None,
         tracker = None
     ego_solver = dataclasses.replace(ego, solver=vo.solver)
     rotation_solver = dataclasses.replace(ego, solver="rotation")
-    wins = _Windows(vo.window_us, vo.max_flow_delay_us if vo.flow_delay_lifetimes > 0 else 0)
+    wins: _Windows | None = None    # made once the probe has chosen the window length
     history: deque = deque(maxlen=max(max(vo.baselines), vo.bridge_windows))
     measurements: list[RelativePoseMeasurement] = []
     records: list[WindowRecord] = []
@@ -275,8 +339,13 @@ def run_vo(seq: Sequence, config: dict | None = None,
     bridged = 0
     n_events = 0
     t_last = None
-    dt = vo.window_us * 1e-6
-    big = np.diag([vo.degenerate_sigma ** 2 * dt * dt] * 6)
+    dt = big = None
+
+    def start(w_us: int) -> None:
+        nonlocal wins, dt, big
+        wins = _Windows(w_us, vo.max_flow_delay_us if vo.flow_delay_lifetimes > 0 else 0)
+        dt = w_us * 1e-6
+        big = np.diag([vo.degenerate_sigma ** 2 * dt * dt] * 6)
 
     # planar tracker: update index -> (index in measurements, index in records) of the k -> k+1
     # measurement taken from it, so that a later branch decision can revise it
@@ -294,7 +363,8 @@ def run_vo(seq: Sequence, config: dict | None = None,
 
     def solve(j: int, data) -> None:
         nonlocal last_twist, degenerate, bridged
-        t, xn, yn, vxn, vyn = data
+        n_flow = len(data[0])
+        data = _planar_events(data, vo.max_eigen_ratio, vo.min_planar_events)
         sub = _subsample(data, vo.max_events_per_window)
         if tracker is not None:
             est = tracker.update(sub[1], sub[2], sub[3], sub[4], sub[0].astype(np.int64))
@@ -303,7 +373,7 @@ def run_vo(seq: Sequence, config: dict | None = None,
         else:
             est = estimate_window(sub[1], sub[2], sub[3], sub[4], sub[0].astype(np.int64), ego_solver)
         if on_window is not None:
-            on_window(j, int(wins.t0 + (j + 1) * vo.window_us), est)
+            on_window(j, int(wins.t0 + (j + 1) * wins.w), est)
         if est.valid:
             R, tr, cov = relative_pose(est, dt)   # (planar: its index is in planar_taken)
             if vo.solver == "rotation":
@@ -341,8 +411,8 @@ def run_vo(seq: Sequence, config: dict | None = None,
             v = last_twist[1]
             R, tr = se3_exp(omega, v, dt)
         measurements.append(RelativePoseMeasurement(j, j + 1, R, tr, _graph_cov(cov)))
-        records.append(WindowRecord(j, int(wins.t0 + j * vo.window_us), int(wins.t0 + (j + 1) * vo.window_us),
-                                    int(len(t)), bool(est.valid), est.reason.name,
+        records.append(WindowRecord(j, int(wins.t0 + j * wins.w), int(wins.t0 + (j + 1) * wins.w),
+                                    n_flow, bool(est.valid), est.reason.name,
                                     tuple(float(a) for a in omega), tuple(float(a) for a in v),
                                     int(est.n_inliers)))
         # longer baselines: one window over the last b windows, scaled like the tracker
@@ -359,6 +429,14 @@ def run_vo(seq: Sequence, config: dict | None = None,
         if vo.solver == "planar":
             revise(tracker.take_revisions())
 
+    def feed(items) -> None:
+        for item in items:
+            for j in wins.add(*item):
+                _fill_gaps(j, records, solve, wins)
+                solve(j, wins.pop(j))
+
+    t_first = None
+    pending: list = []     # flow chunks not yet in windows (all of them during the probe)
     chunking = {} if chunk_events is None else {"chunk_events": int(chunk_events)}
     for events, cols in iter_flow(seq.events, vo.flow_method, options=flow_options, camera=camera,
                                   progress=progress, **chunking):
@@ -373,27 +451,40 @@ def run_vo(seq: Sequence, config: dict | None = None,
         if not ok.any():
             continue
         xy = camera.normalize_events(events.x[ok], events.y[ok])
-        if wins.t0 is None:
-            wins.t0 = int(events.t[ok][0])   # keyframes start with the first flow event
+        if t_first is None:
+            t_first = int(events.t[ok][0])   # keyframes start with the first flow event
         if "t_ref_us" in cols:   # PCA methods: the centroid time of each estimate's support
             t_flow = np.maximum(cols["t_ref_us"][ok], events.t[ok] - vo.max_flow_delay_us)
         else:                    # baselines: the geometric estimate of that delay
             t_flow = events.t[ok] - np.minimum(vo.flow_delay_lifetimes * cols["lifetime_s"][ok] * 1e6,
                                                vo.max_flow_delay_us).astype(np.int64)
-        done = wins.add(t_flow, xy[:, 0], xy[:, 1], cols["vx_n"][ok], cols["vy_n"][ok], t_last)
-        for j in done:
-            _fill_gaps(j, records, solve, wins)
-            solve(j, wins.pop(j))
+        planarity = cols["planarity"][ok] if "planarity" in cols else np.full(int(ok.sum()), np.nan)
+        pending.append((t_flow, xy[:, 0], xy[:, 1], cols["vx_n"][ok], cols["vy_n"][ok], planarity,
+                        t_last))
+        if wins is None:
+            if t_last - t_first < vo.window_probe_us:
+                continue
+            start(_window_length(sum(len(q[0]) for q in pending), t_last - t_first, vo))
+            wins.t0 = t_first
+        feed(pending)
+        pending = []
+    if wins is None:
+        if t_first is None:
+            raise ConfigError(f"{seq.path}: no event with valid flow: the sequence is too short "
+                              f"or has too few events for visual odometry")
+        start(_window_length(sum(len(q[0]) for q in pending), t_last - t_first, vo))
+        wins.t0 = t_first
+        feed(pending)
     for j in wins.remaining():
         # the stream ended inside the last window: keep it only if the stream covers it
-        if wins.t0 + (j + 1) * vo.window_us - 1 > t_last:
+        if wins.t0 + (j + 1) * wins.w - 1 > t_last:
             break
         _fill_gaps(j, records, solve, wins)
         solve(j, wins.pop(j))
     if vo.solver == "planar":
         revise(tracker.finish())
     if len(measurements) == 0:
-        raise ConfigError(f"{seq.path}: no window of {vo.window_us} µs with valid flow: the "
+        raise ConfigError(f"{seq.path}: no window of {wins.w} µs with valid flow: the "
                           f"sequence is too short or has too few events for visual odometry")
     # the trajectory starts at the first window with a valid estimate: before it the flow is
     # still filling its surfaces (6-DoF seed 3: 30-84 flow events in each of the first four
@@ -402,7 +493,7 @@ def run_vo(seq: Sequence, config: dict | None = None,
     if k0 > 0:
         measurements = [dataclasses.replace(m, i=m.i - k0, j=m.j - k0) for m in measurements
                         if m.i >= k0]
-    times = wins.t0 + vo.window_us * np.arange(k0, len(records) + 1, dtype=np.int64)
+    times = wins.t0 + wins.w * np.arange(k0, len(records) + 1, dtype=np.int64)
     prior = _anchor(seq, vo, int(times[0]))
     robust = None if vo.robust == "none" else vo.robust
     visual = fuse_relative_poses(times, measurements, prior_pose=prior, robust=robust, method=vo.fusion)
@@ -431,6 +522,17 @@ def run_vo(seq: Sequence, config: dict | None = None,
     config_used = {"vo": vo, "egomotion": ego, **flow_options}
     return VoResult(trajectory, visual, imu_result, records, degenerate, measurements, times,
                     n_events, config_used, imu_note or "fused", bridged)
+
+
+def _window_length(n_flow: int, span_us: int, vo: VoOptions) -> int:
+    """Keyframe spacing, µs: the smallest multiple of ``vo.window_us`` that holds
+    ``vo.min_window_flow_events`` at ``n_flow`` valid-flow events per ``span_us``, at most
+    ``vo.max_window_us``."""
+    if n_flow <= 0 or span_us <= 0:
+        return vo.window_us
+    per_window = n_flow * vo.window_us / span_us
+    k = max(1, math.ceil(vo.min_window_flow_events / per_window))
+    return int(min(k, max(1, vo.max_window_us // vo.window_us)) * vo.window_us)
 
 
 def _fill_gaps(j: int, records: list, solve, wins: _Windows) -> None:

@@ -1,0 +1,87 @@
+"""The VO's adaptations to real recordings: the per-window planarity budget, the keyframe spacing
+chosen from the flow rate, and the default run on the real ECD shapes_rotation window against
+its motion capture."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation, Slerp
+
+from pcaflow.datasets import open_sequence
+from pcaflow.vo.pipeline import (VoOptions, _planar_events, _window_length, default_vo_options,
+                                 run_vo)
+
+
+def _window(ratios):
+    n = len(ratios)
+    t = np.arange(n, dtype=np.int64)
+    cols = [np.arange(n, dtype=float) + k for k in range(4)]
+    return (t, *cols, np.asarray(ratios, dtype=float))
+
+
+def test_planar_events_keep_the_planar_estimates_where_enough_pass():
+    r = np.r_[np.full(300, 0.01), np.full(100, 0.5), [np.nan]]
+    out = _planar_events(_window(r), 0.05, 150)
+    assert len(out) == 5 and len(out[0]) == 301            # 300 planar + the ungated NaN
+    np.testing.assert_array_equal(out[0], np.r_[np.arange(300), 400])
+
+
+def test_planar_events_relax_to_the_budget_where_every_plane_is_thick():
+    rng = np.random.default_rng(0)
+    r = rng.uniform(0.06, 1.0, 600)
+    r[[5, 17]] = 0.02                                        # 2 of 600 pass: a thick recording
+    out = _planar_events(_window(r), 0.05, 150)
+    kept = out[0]
+    assert len(kept) == 150
+    np.testing.assert_array_equal(kept, np.sort(kept))       # window order is kept
+    assert np.max(r[kept]) <= np.sort(r)[149]                # the 150 most planar
+    assert {5, 17} <= set(kept.tolist())
+
+
+def test_planar_events_do_not_relax_a_sparse_or_normal_window():
+    # fewer events than the budget (the surfaces still filling): only the planar ones
+    r = np.r_[np.full(20, 0.01), np.full(80, 0.5)]
+    assert len(_planar_events(_window(r), 0.05, 150)[0]) == 20
+    # enough events and a normal share of planar ones (> 10 %): only the planar ones
+    r = np.r_[np.full(100, 0.01), np.full(500, 0.5)]
+    assert len(_planar_events(_window(r), 0.05, 150)[0]) == 100
+
+
+def test_window_length_is_the_smallest_multiple_that_holds_the_flow_budget():
+    vo = VoOptions()                                        # 20 ms, 400 events, at most 200 ms
+    assert _window_length(100_000, 200_000, vo) == 20_000   # the simulator: 10,000 per window
+    assert _window_length(1_300, 200_000, vo) == 80_000     # 130 per 20 ms -> 4 windows
+    assert _window_length(10, 200_000, vo) == 200_000       # capped
+    assert _window_length(0, 200_000, vo) == 20_000
+    assert _window_length(10, 200_000, dataclasses.replace(vo, window_us=50_000,
+                                                            max_window_us=20_000)) == 50_000
+
+
+def test_default_vo_moves_the_planarity_test_to_the_windows():
+    cfg = default_vo_options()
+    assert cfg["pca"].max_eigen_ratio == 1.0 and cfg["vo"].max_eigen_ratio == 0.05
+    assert cfg["pca"].refit_inliers and cfg["pca"].surface_refresh_us == 40_000
+
+
+@pytest.mark.realdata
+def test_default_vo_on_the_real_ecd_rotation_window_against_mocap(shared_data):
+    """Default options on 20,000 real events (DAVIS240C through its k1 = -0.37 lens) against
+    the official motion capture: the rotation over the 80 ms of keyframes. Measured 10.2 % of
+    the mocap's 2.6 deg (57 % before the normal flow went through the lens correctly); the
+    mocap itself is noisy at about 0.1 deg per pose."""
+    d = shared_data / "ecd_mocap" / "shapes_rotation_2s"
+    seq = open_sequence(d)
+    res = run_vo(seq)
+    assert all(w.valid for w in res.windows)
+    gt = np.loadtxt(d / "groundtruth.txt")
+    slerp = Slerp(gt[:, 0], Rotation.from_quat(gt[:, 4:8]))
+    tr = res.visual.as_trajectory()
+    est = Rotation.from_quat(tr.quat_xyzw)
+    ref = slerp(tr.t_us * 1e-6)
+    rel_est = est[0].inv() * est[-1]
+    rel_ref = ref[0].inv() * ref[-1]
+    err = (rel_est.inv() * rel_ref).magnitude() / rel_ref.magnitude()
+    assert err < 0.15
