@@ -2,20 +2,44 @@
 
 from __future__ import annotations
 
+import argparse
 import sys
 
 from pcaflow.apps.common import Progress
+
+#: CLI flag -> SimulatorOptions field, for the options passed only when given.
+_OPTION_FLAGS = {
+    "width": "width", "height": "height", "fx": "fx", "fy": "fy", "cx": "cx", "cy": "cy",
+    "distortion": "distortion", "dist_coeffs": "dist_coeffs",
+    "contrast_threshold": "contrast_threshold", "threshold_sigma": "contrast_sigma",
+    "refractory_us": "refractory_us", "noise_rate": "noise_rate_hz",
+    "noise_on_fraction": "noise_on_fraction", "hot_pixels": "hot_pixel_fraction",
+    "hot_pixel_rate": "hot_pixel_rate_hz", "leak_rate": "leak_rate_hz",
+    "jitter_us": "timestamp_jitter_us", "tick_us": "timestamp_tick_us",
+}
+
+
+def _coeffs(text: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(v) for v in text.replace(",", " ").split())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected numbers separated by commas, got {text!r}") from None
 
 
 def add_parser(sub) -> None:
     p = sub.add_parser("simulate", help="simulate an event camera over a textured plane "
                        "(writes an ECD directory with ground truth)",
                        description="ESIM-style simulation of an event camera looking at a "
-                       "textured plane along a smooth trajectory. Writes the Event Camera "
-                       "Dataset layout (events.txt, calib.txt, groundtruth.txt, imu.txt) plus "
-                       "per-event ground-truth flow and lifetime (groundtruth_flow.npz) and the "
-                       "options used (simulation.toml).")
+                       "textured plane along a smooth trajectory, through an optional lens and "
+                       "with optional sensor non-idealities. Writes the Event Camera Dataset "
+                       "layout (events.txt, calib.txt, groundtruth.txt, imu.txt) plus per-event "
+                       "ground-truth flow and lifetime (groundtruth_flow.npz) and the options "
+                       "used with the sensor's noise description (simulation.toml). Options "
+                       "not given take the preset's value, or the simulator's default.")
     p.add_argument("outdir", help="output directory (created)")
+    p.add_argument("--preset", default="", choices=["", "davis240c"],
+                   help="sensor preset: davis240c = 240x180, the Event Camera Dataset's lens and "
+                        "literature noise values (default: the ideal pinhole simulator)")
     p.add_argument("--scene", default="checkerboard",
                    choices=["checkerboard", "shapes", "natural", "stripes"],
                    help="texture on the plane, or the paper's two-stripes lifetime scene "
@@ -24,24 +48,44 @@ def add_parser(sub) -> None:
                    help="camera motion preset (ignored by --scene stripes; default: %(default)s)")
     p.add_argument("--duration", type=float, default=2.0, help="seconds (default: %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default: %(default)s)")
-    p.add_argument("--width", type=int, default=240, help="sensor width, px (default: %(default)s)")
-    p.add_argument("--height", type=int, default=180, help="sensor height, px (default: %(default)s)")
-    p.add_argument("--noise-rate", type=float, default=None,
-                   help="background-activity noise, events per pixel per second "
-                        "(default: the simulator's)")
+    g = p.add_argument_group("camera (default: 240x180 pinhole, fx = fy = 200 px * width / 240)")
+    g.add_argument("--width", type=int, help="sensor width, px")
+    g.add_argument("--height", type=int, help="sensor height, px")
+    for name in ("fx", "fy", "cx", "cy"):
+        g.add_argument(f"--{name}", type=float, help=f"{name}, px")
+    g.add_argument("--distortion", choices=["none", "radtan", "equidistant"],
+                   help="lens model: radtan = OpenCV k1,k2,p1,p2[,k3]; equidistant = "
+                        "Kannala-Brandt k1,k2,k3,k4 (written as camchain.yaml)")
+    g.add_argument("--dist-coeffs", type=_coeffs, metavar="K1,K2,...",
+                   help="the lens model's coefficients, comma-separated")
+    g = p.add_argument_group("sensor (the first four default to the ideal simulator's "
+                             "0.2, 0.03, 100 us, 0.1 Hz; the rest are off)")
+    g.add_argument("--contrast-threshold", type=float, help="nominal contrast threshold C (log)")
+    g.add_argument("--threshold-sigma", type=float, help="per-pixel threshold mismatch, std (log)")
+    g.add_argument("--refractory-us", type=int, help="refractory period, us")
+    g.add_argument("--noise-rate", type=float,
+                   help="background activity, events per pixel per second (ON + OFF)")
+    g.add_argument("--noise-on-fraction", type=float, help="ON share of the background (0.5)")
+    g.add_argument("--hot-pixels", type=float, help="fraction of hot pixels (0)")
+    g.add_argument("--hot-pixel-rate", type=float, help="events per second of a hot pixel (100)")
+    g.add_argument("--leak-rate", type=float, help="leak ON events per pixel per second (0)")
+    g.add_argument("--jitter-us", type=float, help="timestamp jitter, std in us (0)")
+    g.add_argument("--tick-us", type=int, help="readout clock, us (1)")
     p.set_defaults(run=run)
 
 
 def run(args) -> int:
     from pcaflow.datasets.simulator import run_simulation
 
-    extra = {}
-    if args.noise_rate is not None:
-        extra["noise_rate_hz"] = args.noise_rate
+    extra = {field: getattr(args, flag) for flag, field in _OPTION_FLAGS.items()
+             if getattr(args, flag) is not None}
     bar = Progress("simulating", total=1.0)
     result = run_simulation(args.outdir, scene=args.scene, motion=args.motion,
-                            duration_s=args.duration, seed=args.seed, width=args.width,
-                            height=args.height, progress=bar, **extra)
+                            duration_s=args.duration, seed=args.seed, progress=bar,
+                            preset=args.preset, **extra)
     bar.close()
-    print(f"wrote {len(result.events):,} events to {args.outdir}", file=sys.stderr)
+    info = result.sensor_info
+    print(f"wrote {len(result.events):,} events to {args.outdir} ({info['events_background']:,} "
+          f"background, {info['events_hot_pixel']:,} from {info['hot_pixel_count']} hot pixels; "
+          f"lens {info['distortion']})", file=sys.stderr)
     return 0

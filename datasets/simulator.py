@@ -1,17 +1,22 @@
 """The built-in simulated sequence: an event camera over a textured plane (ESIM-style).
 
-A pinhole camera (no distortion) moves along a smooth analytic 6-DoF trajectory in front of a
-textured plane (:mod:`~pcaflow.datasets.sim_motion`, :mod:`~pcaflow.datasets.sim_scene`), or
-watches the paper's two-stripes scene. The log intensity of every pixel is rendered at
-adaptively chosen times so that no pixel's scene point moves more than ``max_px_per_sample``
-pixels between consecutive samples (:mod:`~pcaflow.datasets.sim_render`); events are the
-threshold crossings of the piecewise-linear log intensity, with per-pixel threshold mismatch,
-a refractory period and background-activity noise (:mod:`~pcaflow.datasets.sim_events`).
+A camera (pinhole, or with a radial-tangential or equidistant lens) moves along a smooth
+analytic 6-DoF trajectory in front of a textured plane (:mod:`~pcaflow.datasets.sim_motion`,
+:mod:`~pcaflow.datasets.sim_scene`), or watches the paper's two-stripes scene. The log
+intensity of every sensor pixel is rendered along that pixel's ray (so through a lens the
+events are in distorted pixels) at adaptively chosen times so that no pixel's scene point moves
+more than ``max_px_per_sample`` pixels between consecutive samples
+(:mod:`~pcaflow.datasets.sim_render`); events are the threshold crossings of the
+piecewise-linear log intensity, with per-pixel threshold mismatch, a refractory period and leak
+events, plus background activity, hot pixels, timestamp jitter and readout quantization
+(:mod:`~pcaflow.datasets.sim_events`); :data:`SENSOR_PRESETS` holds a DAVIS240C.
 Everything is drawn from one seed: the same options give identical output.
 
 Ground truth, all from the same analytic trajectory:
-  per event: the motion field (px/s) at the event's pixel and time, its projection on the
-  log-intensity gradient (normal flow, px/s) and the lifetime ``1 / |normal flow|`` (s);
+  per event: the motion field at the event's pixel and time, its projection on the
+  log-intensity gradient (normal flow) and the lifetime ``1 / |normal flow|`` (s), in distorted
+  pixels (px/s) and in normalized camera coordinates (1/s), the depth of the seen point (m) and
+  the event's source (signal, background activity, hot pixel);
   camera poses ``T_w_c`` (``groundtruth_rate_hz``) and IMU samples (``imu_rate_hz``).
 
 :func:`simulate` returns it all in memory; :func:`write_simulation` writes the Event Camera
@@ -30,6 +35,7 @@ from typing import Any, Callable
 import numpy as np
 
 from pcaflow.calib import CameraModel, write_ecd_calib
+from pcaflow.calib.distortion import COEFF_COUNTS
 from pcaflow.datasets import sim_events, sim_motion, sim_render, sim_scene
 from pcaflow.atomic import atomic_dir, atomic_open
 from pcaflow.datasets.events import EventArray
@@ -44,6 +50,31 @@ _INITIAL_EVENT_CAPACITY = 1 << 20
 #: Arrays of ``groundtruth_flow.npz``, one row per event in ``events.txt`` order.
 GROUNDTRUTH_FLOW_ARRAYS = ("t_us", "x", "y", "p", "flow_px_s", "normal_flow_px_s", "lifetime_s",
                            "is_noise")
+#: Further arrays of ``groundtruth_flow.npz`` (read when present): flow and normal flow in
+#: normalized coordinates (N, 2) 1/s, depth (N,) m, source (N,) int8 (:data:`EVENT_SOURCES`).
+GROUNDTRUTH_FLOW_EXTRA_ARRAYS = ("flow_normalized_s", "normal_flow_normalized_s", "depth_m",
+                                 "source")
+#: ``source`` values: the index of the process an event came from.
+EVENT_SOURCES = ("signal", "background", "hot_pixel")
+
+#: Sensor presets: option values of a real camera (see :func:`preset_options`).
+#: ``davis240c``: the DAVIS240C of the Event Camera Dataset (Mueggler et al., IJRR 2017): its
+#: calib.txt (fx fy cx cy k1 k2 p1 p2 k3) and 240x180 sensor. Noise: per-pixel threshold
+#: mismatch sigma 0.035 (the DVS contrast-threshold mismatch of 3.5 % of Brandli et al., JSSC
+#: 2014; Lichtsteiner et al., JSSC 2008 give 2.1 % for the DVS128); leak events 0.1 Hz per
+#: pixel (v2e's default leak rate, Hu et al., CVPRW 2021); timestamp jitter 3 us (the DAVIS240's
+#: 3 us latency, Brandli et al. 2014) on its 1 us clock; background activity 0.1 Hz per pixel
+#: split evenly ON/OFF, 0.05 % hot pixels at 50 Hz and the 100 us refractory period are our
+#: choices of the right order for a DAVIS indoors (not values from those papers).
+SENSOR_PRESETS = {
+    "davis240c": dict(
+        width=240, height=180, fx=199.092366542, fy=198.82882047, cx=132.192071378,
+        cy=110.712660011, distortion="radtan",
+        dist_coeffs=(-0.368436311798, 0.150947243557, -0.000296130534385, -0.000759431726241, 0.0),
+        contrast_threshold=0.2, contrast_sigma=0.035, refractory_us=100, noise_rate_hz=0.1,
+        noise_on_fraction=0.5, hot_pixel_fraction=0.0005, hot_pixel_rate_hz=50.0,
+        leak_rate_hz=0.1, timestamp_jitter_us=3.0, timestamp_tick_us=1),
+}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,16 +89,30 @@ class SimulatorOptions:
       ``plane_depth_m``: nominal distance of the camera from the plane, 2.0 m.
       ``duration_s``: 2.0 s; ``seed``: 0; ``t0_us``: time of the first sample, 1_000_000 us
         (non-zero on purpose: code must not assume time starts at 0).
-    Camera (pinhole, no distortion): ``width`` x ``height`` = 240 x 180 px; ``fx``, ``fy``
+    Camera: ``width`` x ``height`` = 240 x 180 px; ``fx``, ``fy``
       default to 200 px scaled by ``width / 240``; ``cx``, ``cy`` to the image centre
-      ``((width - 1) / 2, (height - 1) / 2)`` (pixel centres at integer coordinates).
-    Events:
+      ``((width - 1) / 2, (height - 1) / 2)`` (pixel centres at integer coordinates);
+      ``distortion``: ``none`` (pinhole, the default), ``radtan`` (OpenCV ``k1 k2 p1 p2 [k3]``,
+      as the ECD calib.txt) or ``equidistant`` (Kannala-Brandt / OpenCV fisheye ``k1 k2 k3
+      k4``), ``dist_coeffs`` its coefficients (:class:`~pcaflow.calib.CameraModel`).
+    Events (the first four keep the values of the ideal simulator; every other non-ideality
+    is off by default):
       ``contrast_threshold``: nominal C of both polarities, 0.2 (log intensity);
       ``contrast_sigma``: std of the per-pixel thresholds around C, 0.03;
       ``contrast_min``: thresholds are clipped below at 0.01;
-      ``refractory_us``: 100 us; ``noise_rate_hz``: background activity, 0.1 events/pixel/s;
+      ``refractory_us``: 100 us (signal and leak events; not background or hot pixels);
+      ``noise_rate_hz``: background activity, 0.1 events/pixel/s, ON with probability
+      ``noise_on_fraction`` (0.5);
+      ``hot_pixel_fraction``: fraction of pixels that are hot, 0; each fires ON events at
+      ``hot_pixel_rate_hz`` (100 Hz);
+      ``leak_rate_hz``: leak (ON) events per static pixel per second, 0;
+      ``timestamp_jitter_us``: std of Gaussian timestamp jitter, 0 us;
+      ``timestamp_tick_us``: readout clock, 1 us (timestamps are multiples of it after
+      ``t0_us``: events in one tick share a timestamp);
       ``max_px_per_sample``: largest image motion between two samples, 0.2 px;
       ``max_sample_interval_s``: longest interval between samples, 2 ms.
+    ``preset``: name of the :data:`SENSOR_PRESETS` entry the values came from, or ``""``
+      (a record only: :func:`preset_options` sets the values).
     Ground truth and IMU:
       ``groundtruth_rate_hz``: 200 Hz poses; ``imu_rate_hz``: 1000 Hz;
       ``gyro_noise_density``: 1.7e-4 rad/s/sqrt(Hz), ``accel_noise_density``: 2.0e-3
@@ -101,6 +146,15 @@ class SimulatorOptions:
     accel_noise_density: float = 2.0e-3
     gyro_bias_rad_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
     accel_bias_m_s2: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    distortion: str = "none"
+    dist_coeffs: tuple[float, ...] = ()
+    noise_on_fraction: float = 0.5
+    hot_pixel_fraction: float = 0.0
+    hot_pixel_rate_hz: float = 100.0
+    leak_rate_hz: float = 0.0
+    timestamp_jitter_us: float = 0.0
+    timestamp_tick_us: int = 1
+    preset: str = ""
 
     def __post_init__(self):
         def bad(name, why):
@@ -110,7 +164,7 @@ class SimulatorOptions:
             bad("scene", f"expected one of {', '.join(sim_scene.SCENES)}")
         if self.motion not in sim_motion.MOTIONS:
             bad("motion", f"expected one of {', '.join(sim_motion.MOTIONS)}")
-        for name in ("seed", "t0_us", "width", "height", "refractory_us"):
+        for name in ("seed", "t0_us", "width", "height", "refractory_us", "timestamp_tick_us"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
                 bad(name, "expected an integer")
@@ -121,6 +175,10 @@ class SimulatorOptions:
             bad("seed", "expected a non-negative integer")
         if self.t0_us < 0 or self.refractory_us < 0:
             bad("t0_us" if self.t0_us < 0 else "refractory_us", "expected >= 0")
+        if self.timestamp_tick_us < 1:
+            bad("timestamp_tick_us", "expected >= 1 us")
+        if self.preset not in ("",) + tuple(SENSOR_PRESETS):
+            bad("preset", f"expected \"\" or one of {', '.join(SENSOR_PRESETS)}")
         defaults = {"fx": 200.0 * self.width / 240.0, "fy": 200.0 * self.width / 240.0,
                     "cx": (self.width - 1) / 2.0, "cy": (self.height - 1) / 2.0}
         for name, default in defaults.items():
@@ -129,7 +187,9 @@ class SimulatorOptions:
         floats = ("duration_s", "fx", "fy", "cx", "cy", "plane_depth_m", "motion_speed_scale",
                   "contrast_threshold", "contrast_sigma", "contrast_min", "noise_rate_hz",
                   "max_px_per_sample", "max_sample_interval_s", "groundtruth_rate_hz",
-                  "imu_rate_hz", "gyro_noise_density", "accel_noise_density")
+                  "imu_rate_hz", "gyro_noise_density", "accel_noise_density",
+                  "noise_on_fraction", "hot_pixel_fraction", "hot_pixel_rate_hz", "leak_rate_hz",
+                  "timestamp_jitter_us")
         for name in floats:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) \
@@ -141,9 +201,13 @@ class SimulatorOptions:
                      "max_sample_interval_s", "groundtruth_rate_hz", "imu_rate_hz"):
             if not getattr(self, name) > 0:
                 bad(name, "expected > 0")
-        for name in ("contrast_sigma", "noise_rate_hz", "gyro_noise_density", "accel_noise_density"):
+        for name in ("contrast_sigma", "noise_rate_hz", "gyro_noise_density", "accel_noise_density",
+                     "hot_pixel_rate_hz", "leak_rate_hz", "timestamp_jitter_us"):
             if getattr(self, name) < 0:
                 bad(name, "expected >= 0")
+        for name in ("noise_on_fraction", "hot_pixel_fraction"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                bad(name, "expected a fraction in [0, 1]")
         if self.max_px_per_sample > 1.0:
             bad("max_px_per_sample", "expected at most 1 px (events would skip pixels)")
         for name in ("gyro_bias_rad_s", "accel_bias_m_s2"):
@@ -151,10 +215,37 @@ class SimulatorOptions:
             if len(v) != 3 or not all(math.isfinite(x) for x in v):
                 bad(name, "expected three finite numbers")
             object.__setattr__(self, name, v)
+        if self.distortion not in COEFF_COUNTS or self.distortion not in sim_render.LENS_IDS:
+            bad("distortion", "expected none, radtan or equidistant")
+        try:
+            coeffs = tuple(float(x) for x in np.asarray(self.dist_coeffs, np.float64).ravel())
+        except (TypeError, ValueError):
+            bad("dist_coeffs", "expected numbers")
+        object.__setattr__(self, "dist_coeffs", coeffs)
+        if self.distortion == "radtan" and len(coeffs) not in (4, 5):
+            bad("dist_coeffs", "radtan takes k1 k2 p1 p2 [k3]")
+        self.camera()  # the camera's own checks (coefficient counts, plausible intrinsics)
+        if self.scene == "stripes" and self.distortion != "none":
+            bad("distortion", "the stripes scene is a 2-D image; it has no lens")
 
     def camera(self) -> CameraModel:
-        """The simulated camera: pinhole, no distortion."""
-        return CameraModel(self.width, self.height, self.fx, self.fy, self.cx, self.cy)
+        """The simulated camera (:class:`~pcaflow.calib.CameraModel`, with its lens)."""
+        return CameraModel(self.width, self.height, self.fx, self.fy, self.cx, self.cy,
+                           self.distortion, self.dist_coeffs)
+
+
+def preset_options(preset: str = "", **options) -> SimulatorOptions:
+    """Options of sensor preset ``preset`` (:data:`SENSOR_PRESETS`; ``""``: the defaults),
+    with ``options`` (any :class:`SimulatorOptions` field) replacing the preset's values."""
+    if preset and preset not in SENSOR_PRESETS:
+        raise ConfigError(f"unknown sensor preset {preset!r}; expected one of "
+                          f"{', '.join(SENSOR_PRESETS)}")
+    names = {f.name for f in dataclasses.fields(SimulatorOptions)}
+    unknown = sorted(set(options) - names)
+    if unknown:
+        raise ConfigError(f"unknown simulator option {unknown[0]!r} (known: {', '.join(sorted(names))})")
+    values = {**SENSOR_PRESETS.get(preset, {}), **options}
+    return SimulatorOptions(**{**values, "preset": preset})
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -167,8 +258,18 @@ class SimulationResult:
     ``flow_px_s`` (N, 2) motion field at the event's pixel and time, px/s;
     ``normal_flow_px_s`` (N, 2) its projection on the log-intensity gradient, px/s;
     ``lifetime_s`` (N,) ``1 / |normal flow|``, s (inf where the normal flow is 0, NaN where the
-    gradient is 0); ``is_noise`` (N,) background-activity events (their ground truth is the
-    scene's at that pixel and time, not the cause of the event).
+    gradient is 0); ``is_noise`` (N,) background-activity and hot-pixel events (their ground
+    truth is the scene's at that pixel and time, not the cause of the event); ``source`` (N,)
+    int8 index into :data:`EVENT_SOURCES`. Pixel quantities are in distorted pixels (the
+    sensor's); ``flow_normalized_s``, ``normal_flow_normalized_s`` (N, 2) are the same in
+    normalized camera coordinates, 1/s (the normal there is the gradient with respect to the
+    normalized coordinates, ``J^T`` times the pixel gradient with ``J = dpx/dn``: it maps like
+    a covector, not like the pixel normal flow); ``depth_m`` (N,) the camera-frame depth of the
+    point seen (NaN for the 2-D stripes scene). Ground truth is taken at the reported (jittered,
+    quantized) timestamp.
+    ``contrast_pos``, ``contrast_neg`` (H, W): the per-pixel thresholds; ``hot_pixels`` (K,)
+    row-major indices of the hot pixels; ``sensor_info``: the sensor's noise description
+    (written as the ``[sensor]`` table of ``simulation.toml``).
     ``camera``; ``groundtruth``: ``T_w_c`` poses; ``imu``: gyro / accelerometer in the camera
     frame. Diagnostics: ``motion`` (the analytic trajectory, times in s since ``t0_us``),
     ``sample_times_s`` (render times, s since ``t0_us``), ``sample_max_displacement_px`` (per
@@ -183,6 +284,14 @@ class SimulationResult:
     normal_flow_px_s: np.ndarray
     lifetime_s: np.ndarray
     is_noise: np.ndarray
+    source: np.ndarray
+    flow_normalized_s: np.ndarray
+    normal_flow_normalized_s: np.ndarray
+    depth_m: np.ndarray
+    contrast_pos: np.ndarray
+    contrast_neg: np.ndarray
+    hot_pixels: np.ndarray
+    sensor_info: dict[str, Any]
     options: SimulatorOptions
     motion: sim_motion.CameraMotion
     sample_times_s: np.ndarray
@@ -215,7 +324,8 @@ class SimulationResult:
 
 # -- simulation ------------------------------------------------------------------------------
 def _rngs(seed: int) -> dict[str, np.random.Generator]:
-    names = ("texture", "motion", "thresholds", "noise", "imu")
+    # appended streams leave the earlier ones unchanged (spawned children depend on their index)
+    names = ("texture", "motion", "thresholds", "noise", "imu", "hot_pixels", "leak", "timing")
     seeds = np.random.SeedSequence(seed).spawn(len(names))
     return {n: np.random.default_rng(s) for n, s in zip(names, seeds)}
 
@@ -227,7 +337,7 @@ def _scene(opt: SimulatorOptions, rngs):
         info = {"kind": "stripes", "period_px": scene.period_px, "edge_px": scene.edge_px,
                 "bands": [dict(name=b.name, rows=(b.row_start, b.row_stop), speed_px_s=b.speed_px_s,
                                lifetime_s=b.lifetime_s) for b in scene.bands]}
-        return (sim_render.StripesRenderer(scene, opt.width, opt.height),
+        return (sim_render.StripesRenderer(scene, opt.width, opt.height, opt.fx, opt.fy),
                 sim_motion.static_motion(opt.plane_depth_m), info)
     texture = sim_scene.make_texture(opt.scene, rngs["texture"])
     motion = sim_motion.preset_motion(opt.motion, rngs["motion"], opt.plane_depth_m,
@@ -235,9 +345,13 @@ def _scene(opt: SimulatorOptions, rngs):
     info = {"kind": "plane", "texture": texture.name, "texel_m": texture.texel_m,
             "period_m": texture.period_m, "plane_depth_m": opt.plane_depth_m,
             "R_w_P": sim_motion.R_W_P.tolist(), "p_w_P": motion.p_w_P.tolist()}
-    renderer = sim_render.PlaneRenderer(motion, texture, opt.fx, opt.fy, opt.cx, opt.cy,
-                                        opt.width, opt.height)
-    return renderer, motion, info
+    camera = opt.camera()
+    lut = camera.undistortion_lut()
+    if not np.all(np.isfinite(lut)):
+        y, x = np.argwhere(~np.all(np.isfinite(lut), axis=2))[0]
+        raise ConfigError(f"the {camera.distortion} lens {camera.dist_coeffs} cannot be inverted "
+                          f"at pixel ({x}, {y}) (beyond the fold of the distortion polynomial)")
+    return sim_render.PlaneRenderer(motion, texture, camera), motion, info
 
 
 class _EventBuffer:
@@ -265,7 +379,7 @@ def _no_ray(opt, t_s):
                        f"camera (motion {opt.motion!r} too large for this field of view)")
 
 
-def _sample_and_fire(opt: SimulatorOptions, renderer, c_pos, c_neg, progress):
+def _sample_and_fire(opt: SimulatorOptions, renderer, c_pos, c_neg, rng_leak, progress):
     """Render at adaptive times from 0 to ``duration_s`` and collect the threshold crossings.
 
     Each interval is chosen from the motion-field speed at its start (90 % of the bound) and
@@ -278,6 +392,10 @@ def _sample_and_fire(opt: SimulatorOptions, renderer, c_pos, c_neg, progress):
         raise _no_ray(opt, 0.0)
     renderer.commit()
     ref = L_prev.copy()
+    drift = np.zeros((H, W))
+    if opt.leak_rate_hz > 0:
+        drift[:] = opt.leak_rate_hz * opt.contrast_threshold
+        ref -= sim_events.leak_reference_offsets(rng_leak, c_pos)
     last_us = np.full((H, W), sim_events.NEVER_US, np.int64)
     buf = _EventBuffer(_INITIAL_EVENT_CAPACITY)
     times, disps = [0.0], []
@@ -301,7 +419,7 @@ def _sample_and_fire(opt: SimulatorOptions, renderer, c_pos, c_neg, progress):
             dt = (t1 - t) * 0.9 * bound / disp
         renderer.commit()
         while True:
-            n = sim_events._events_kernel(L_prev, L_new, t, t1, ref, c_pos, c_neg, last_us,
+            n = sim_events._events_kernel(L_prev, L_new, drift, t, t1, ref, c_pos, c_neg, last_us,
                                           opt.refractory_us, opt.t0_us, buf.t, buf.x, buf.y,
                                           buf.p, buf.n)
             if n >= 0:
@@ -327,37 +445,78 @@ def simulate(options: SimulatorOptions | None = None,
     H, W = opt.height, opt.width
     c_pos, c_neg = sim_events.pixel_thresholds(rngs["thresholds"], H, W, opt.contrast_threshold,
                                                opt.contrast_sigma, opt.contrast_min)
-    buf, times, disps = _sample_and_fire(opt, renderer, c_pos, c_neg,
+    buf, times, disps = _sample_and_fire(opt, renderer, c_pos, c_neg, rngs["leak"],
                                          None if progress is None else (lambda f: progress(0.8 * f)))
     T = opt.duration_s
-    noise = sim_events.noise_events(rngs["noise"], H, W, opt.noise_rate_hz, T, opt.t0_us)
+    noise = sim_events.noise_events(rngs["noise"], H, W, opt.noise_rate_hz, T, opt.t0_us,
+                                    opt.noise_on_fraction)
+    hot = sim_events.hot_pixels(rngs["hot_pixels"], H, W, opt.hot_pixel_fraction)
+    hot_ev = sim_events.hot_pixel_events(rngs["hot_pixels"], hot, W, opt.hot_pixel_rate_hz, T,
+                                         opt.t0_us)
     n_sig = buf.n
-    t_all = np.concatenate([buf.t[:n_sig], noise[0]])
+    parts = [(buf.t[:n_sig], buf.x[:n_sig], buf.y[:n_sig], buf.p[:n_sig]), noise, hot_ev]
+    source = np.concatenate([np.full(len(part[0]), k, np.int8) for k, part in enumerate(parts)])
+    t_all = np.concatenate([part[0] for part in parts])
+    if opt.timestamp_jitter_us > 0 or opt.timestamp_tick_us > 1:
+        t_all = sim_events.readout_times(rngs["timing"], t_all, opt.timestamp_jitter_us,
+                                         opt.timestamp_tick_us, opt.t0_us,
+                                         opt.t0_us + int(round(T * 1e6)))
     order = np.argsort(t_all, kind="stable")
-    events = EventArray(t_all[order], np.concatenate([buf.x[:n_sig], noise[1]])[order],
-                        np.concatenate([buf.y[:n_sig], noise[2]])[order],
-                        np.concatenate([buf.p[:n_sig], noise[3]])[order], W, H)
-    is_noise = order >= n_sig
-    del buf, t_all
+    events = EventArray(t_all[order], np.concatenate([part[1] for part in parts])[order],
+                        np.concatenate([part[2] for part in parts])[order],
+                        np.concatenate([part[3] for part in parts])[order], W, H)
+    source = source[order]
+    del buf, t_all, parts
     if progress is not None:
         progress(0.85)
 
     t_ev = (events.t - opt.t0_us) * 1e-6
-    gt = renderer.flow_and_gradient(events.x, events.y, t_ev)
+    gt = renderer.groundtruth(events.x, events.y, t_ev)
     if gt is None:
         raise _no_ray(opt, float("nan"))
-    flow, normal, lifetime = normal_flow_and_lifetime(*gt)
+    flow, normal, lifetime = normal_flow_and_lifetime(gt["flow_px_s"], gt["grad_px"])
+    flow_n, normal_n, _ = normal_flow_and_lifetime(gt["flow_normalized_s"], gt["grad_normalized"])
     if progress is not None:
         progress(0.95)
     result = SimulationResult(
         events=events, camera=opt.camera(), groundtruth=_groundtruth(opt, motion),
         imu=_imu(opt, motion, rngs["imu"]), flow_px_s=flow, normal_flow_px_s=normal,
-        lifetime_s=lifetime, is_noise=is_noise, options=opt, motion=motion,
+        lifetime_s=lifetime, is_noise=source != 0, source=source, flow_normalized_s=flow_n,
+        normal_flow_normalized_s=normal_n, depth_m=gt["depth_m"], contrast_pos=c_pos,
+        contrast_neg=c_neg, hot_pixels=hot,
+        sensor_info=_sensor_info(opt, c_pos, c_neg, hot, source), options=opt, motion=motion,
         sample_times_s=times, sample_max_displacement_px=disps,
         scene_info=scene_info)
     if progress is not None:
         progress(1.0)
     return result
+
+
+def _sensor_info(opt: SimulatorOptions, c_pos, c_neg, hot, source) -> dict[str, Any]:
+    """The ``[sensor]`` table of ``simulation.toml``: lens, noise rates, hot pixels, counts."""
+    counts = np.bincount(source, minlength=len(EVENT_SOURCES))
+    W = opt.width
+    return {
+        "preset": opt.preset or "none",
+        "sensor": f"{opt.width}x{opt.height}",
+        "distortion": opt.distortion,
+        "dist_coeffs": list(opt.dist_coeffs),
+        "background_on_rate_hz": opt.noise_rate_hz * opt.noise_on_fraction,
+        "background_off_rate_hz": opt.noise_rate_hz * (1.0 - opt.noise_on_fraction),
+        "leak_rate_hz": opt.leak_rate_hz,
+        "hot_pixel_count": int(len(hot)),
+        "hot_pixel_rate_hz": opt.hot_pixel_rate_hz if len(hot) else 0.0,
+        "hot_pixel_x": (hot % W).tolist(),
+        "hot_pixel_y": (hot // W).tolist(),
+        "contrast_threshold": opt.contrast_threshold,
+        "contrast_sigma": opt.contrast_sigma,
+        "contrast_pos_mean": float(c_pos.mean()), "contrast_pos_std": float(c_pos.std()),
+        "contrast_neg_mean": float(c_neg.mean()), "contrast_neg_std": float(c_neg.std()),
+        "refractory_us": opt.refractory_us,
+        "timestamp_jitter_us": opt.timestamp_jitter_us,
+        "timestamp_tick_us": opt.timestamp_tick_us,
+        **{f"events_{name}": int(c) for name, c in zip(EVENT_SOURCES, counts)},
+    }
 
 
 def normal_flow_and_lifetime(flow_px_s: np.ndarray, grad: np.ndarray):
@@ -405,10 +564,14 @@ def _imu(opt: SimulatorOptions, motion: sim_motion.CameraMotion, rng) -> ImuSamp
 
 
 # -- options as TOML -------------------------------------------------------------------------
-def options_to_toml(options: SimulatorOptions) -> str:
-    """The options as a ``[simulator]`` TOML table (every field, defaults resolved)."""
-    return to_toml({"simulator": options},
-                   header="pcaflow simulator options (see pcaflow.datasets.simulator.SimulatorOptions)")
+def options_to_toml(options: SimulatorOptions, sensor_info: dict[str, Any] | None = None) -> str:
+    """The options as a ``[simulator]`` TOML table (every field, defaults resolved), followed
+    by the ``[sensor]`` description (:attr:`SimulationResult.sensor_info`) if given."""
+    tables: dict[str, Any] = {"simulator": options}
+    if sensor_info is not None:
+        tables["sensor"] = sensor_info
+    return to_toml(tables, header="pcaflow simulator options (see "
+                   "pcaflow.datasets.simulator.SimulatorOptions); [sensor]: what they produced")
 
 
 def load_options(path: str | os.PathLike) -> SimulatorOptions:
@@ -416,7 +579,13 @@ def load_options(path: str | os.PathLike) -> SimulatorOptions:
     doc = load_toml(path)
     if "simulator" not in doc:
         raise ConfigError(f"{os.fspath(path)}: no [simulator] table")
-    return apply_overrides({"simulator": SimulatorOptions()}, doc, source=os.fspath(path))["simulator"]
+    return apply_overrides({"simulator": SimulatorOptions()}, {"simulator": doc["simulator"]},
+                           source=os.fspath(path))["simulator"]
+
+
+def load_sensor_info(path: str | os.PathLike) -> dict[str, Any]:
+    """The ``[sensor]`` table of a ``simulation.toml`` (empty if it has none)."""
+    return dict(load_toml(path).get("sensor", {}))
 
 
 # -- files -----------------------------------------------------------------------------------
@@ -425,9 +594,12 @@ def write_simulation(outdir: str | os.PathLike, result: SimulationResult,
     """Write ``result`` as an Event Camera Dataset directory; returns its path.
 
     Files: ``events.txt``, ``calib.txt``, ``groundtruth.txt``, ``imu.txt`` (ECD layout,
-    readable by :func:`pcaflow.datasets.open_sequence`); ``groundtruth_flow.npz``
-    (:data:`GROUNDTRUTH_FLOW_ARRAYS`, one row per event in ``events.txt`` order, see
-    :func:`read_groundtruth_flow`); ``simulation.toml`` (the options). The directory is
+    readable by :func:`pcaflow.datasets.open_sequence`); an equidistant lens, which calib.txt
+    cannot hold, is written as a Kalibr ``camchain.yaml`` instead of ``calib.txt``;
+    ``groundtruth_flow.npz`` (:data:`GROUNDTRUTH_FLOW_ARRAYS` and
+    :data:`GROUNDTRUTH_FLOW_EXTRA_ARRAYS`, one row per event in ``events.txt`` order, see
+    :func:`read_groundtruth_flow`); ``simulation.toml`` (the options, and the ``[sensor]``
+    description: noise rates, hot pixels, threshold spread, event counts). The directory is
     written under a temporary name beside ``outdir`` and renamed when complete, so ``outdir``
     appears whole or not at all; an existing ``outdir`` must be empty or an earlier simulation
     (it has ``simulation.toml``), which is replaced whole.
@@ -440,23 +612,47 @@ def write_simulation(outdir: str | os.PathLike, result: SimulationResult,
     with atomic_dir(out, marker="simulation.toml") as tmp:
         write_events_txt(tmp / "events.txt", result.events,
                          progress=None if progress is None else (lambda k: progress(0.8 * k / n)))
-        write_ecd_calib(tmp / "calib.txt", result.camera)
+        if result.camera.distortion == "equidistant":
+            with atomic_open(tmp / "camchain.yaml", "w", encoding="utf-8", newline="\n") as f:
+                f.write(kalibr_camchain_yaml(result.camera))
+        else:
+            write_ecd_calib(tmp / "calib.txt", result.camera)
         write_ecd_groundtruth(tmp / "groundtruth.txt", result.groundtruth)
         write_ecd_imu(tmp / "imu.txt", result.imu)
         ev = result.events
         with atomic_open(tmp / "groundtruth_flow.npz", "wb") as f:
             np.savez(f, t_us=ev.t, x=ev.x, y=ev.y, p=ev.p, flow_px_s=result.flow_px_s,
                      normal_flow_px_s=result.normal_flow_px_s, lifetime_s=result.lifetime_s,
-                     is_noise=result.is_noise)
+                     is_noise=result.is_noise, flow_normalized_s=result.flow_normalized_s,
+                     normal_flow_normalized_s=result.normal_flow_normalized_s,
+                     depth_m=result.depth_m, source=result.source)
         with atomic_open(tmp / "simulation.toml", "w", encoding="utf-8", newline="\n") as f:
-            f.write(options_to_toml(result.options))
+            f.write(options_to_toml(result.options, result.sensor_info))
     if progress is not None:
         progress(1.0)
     return out
 
 
+def kalibr_camchain_yaml(camera: CameraModel) -> str:
+    """``camera`` as a one-camera Kalibr camchain (``cam0``, pinhole projection), the text
+    :func:`pcaflow.calib.load_kalibr_camchain` reads back."""
+    model = {"none": "none", "radtan": "radtan", "equidistant": "equidistant"}[camera.distortion]
+    if camera.distortion == "radtan" and (len(camera.dist_coeffs) != 4 and any(camera.dist_coeffs[4:])):
+        raise ConfigError("a Kalibr radtan camchain holds k1 k2 p1 p2 only")
+    coeffs = list(camera.dist_coeffs[:4]) if camera.distortion == "radtan" else list(camera.dist_coeffs)
+    fmt = lambda vals: "[" + ", ".join(repr(float(v)) for v in vals) + "]"  # noqa: E731
+    return (f"cam0:\n  camera_model: pinhole\n"
+            f"  intrinsics: {fmt((camera.fx, camera.fy, camera.cx, camera.cy))}\n"
+            f"  distortion_model: {model}\n  distortion_coeffs: {fmt(coeffs)}\n"
+            f"  resolution: [{camera.width}, {camera.height}]\n")
+
+
 def read_groundtruth_flow(path: str | os.PathLike) -> dict[str, np.ndarray]:
-    """Read ``groundtruth_flow.npz`` (or the directory holding it); checks names and lengths."""
+    """Read ``groundtruth_flow.npz`` (or the directory holding it); checks names and lengths.
+
+    Returns :data:`GROUNDTRUTH_FLOW_ARRAYS`, plus those of :data:`GROUNDTRUTH_FLOW_EXTRA_ARRAYS`
+    the file has.
+    """
     p = Path(path)
     if p.is_dir():
         p = p / "groundtruth_flow.npz"
@@ -466,11 +662,13 @@ def read_groundtruth_flow(path: str | os.PathLike) -> dict[str, np.ndarray]:
             if missing:
                 raise EventFileError(p, f"missing array {missing[0]!r} (expected "
                                      f"{', '.join(GROUNDTRUTH_FLOW_ARRAYS)})")
-            data = {k: z[k] for k in GROUNDTRUTH_FLOW_ARRAYS}
+            data = {k: z[k] for k in GROUNDTRUTH_FLOW_ARRAYS + GROUNDTRUTH_FLOW_EXTRA_ARRAYS
+                    if k in z.files}
     except (OSError, ValueError) as exc:
         raise EventFileError(p, f"not a readable .npz file ({exc})") from None
     n = len(data["t_us"])
-    shapes = {"flow_px_s": (n, 2), "normal_flow_px_s": (n, 2)}
+    shapes = {"flow_px_s": (n, 2), "normal_flow_px_s": (n, 2), "flow_normalized_s": (n, 2),
+              "normal_flow_normalized_s": (n, 2)}
     for k, a in data.items():
         want = shapes.get(k, (n,))
         if a.shape != want:
@@ -481,17 +679,17 @@ def read_groundtruth_flow(path: str | os.PathLike) -> dict[str, np.ndarray]:
 
 def run_simulation(outdir: str | os.PathLike, scene: str = "checkerboard", motion: str = "6dof",
                    duration_s: float = 2.0, seed: int = 0,
-                   progress: Callable[[float], None] | None = None, **options) -> SimulationResult:
+                   progress: Callable[[float], None] | None = None, preset: str = "",
+                   **options) -> SimulationResult:
     """Simulate and write a sequence to ``outdir`` (what ``pcaflow simulate`` runs).
 
-    ``options``: any other :class:`SimulatorOptions` field (unknown names raise ConfigError).
-    ``progress(fraction)``: 0..0.8 while simulating, up to 1 when the files are written.
+    ``preset``: a :data:`SENSOR_PRESETS` name (``""``: the defaults); ``options``: any other
+    :class:`SimulatorOptions` field, replacing the preset's value (unknown names raise
+    ConfigError). ``progress(fraction)``: 0..0.8 while simulating, up to 1 when the files are
+    written.
     """
-    names = {f.name for f in dataclasses.fields(SimulatorOptions)}
-    unknown = sorted(set(options) - names)
-    if unknown:
-        raise ConfigError(f"unknown simulator option {unknown[0]!r} (known: {', '.join(sorted(names))})")
-    opt = SimulatorOptions(scene=scene, motion=motion, duration_s=duration_s, seed=seed, **options)
+    opt = preset_options(preset, scene=scene, motion=motion, duration_s=duration_s, seed=seed,
+                         **options)
     result = simulate(opt, None if progress is None else (lambda f: progress(0.8 * f)))
     write_simulation(outdir, result,
                      None if progress is None else (lambda f: progress(0.8 + 0.2 * f)))

@@ -105,19 +105,24 @@ def max_displacement(motion, fx, fy, cx, cy, width, height, t0: float, t1: float
 
 
 # -- events ------------------------------------------------------------------------------------
-def events_between_samples(samples, times_s, c_pos, c_neg, refractory_us, t0_us):
+def events_between_samples(samples, times_s, c_pos, c_neg, refractory_us, t0_us, drift=None,
+                           ref0=None):
     """ESIM crossings pixel by pixel, from a list of log-intensity images and their times.
 
-    Returns a list of ``(t_us, x, y, p)`` tuples (unordered across pixels).
+    ``drift`` (H, W): leak, added to the log intensity as ``drift * t``; ``ref0`` (H, W): the
+    initial references (default: the first sample). Returns a list of ``(t_us, x, y, p)``
+    tuples (unordered across pixels).
     """
     H, W = samples[0].shape
+    drift = np.zeros((H, W)) if drift is None else drift
     out = []
     for y in range(H):
         for x in range(W):
-            ref = samples[0][y, x]
+            ref = samples[0][y, x] if ref0 is None else ref0[y, x]
             last = None
             for k in range(1, len(samples)):
-                l0, l1 = samples[k - 1][y, x], samples[k][y, x]
+                l0 = samples[k - 1][y, x] + drift[y, x] * times_s[k - 1]
+                l1 = samples[k][y, x] + drift[y, x] * times_s[k]
                 while True:
                     if l1 - ref >= c_pos[y, x]:
                         ref, pol = ref + c_pos[y, x], 1
@@ -132,3 +137,69 @@ def events_between_samples(samples, times_s, c_pos, c_neg, refractory_us, t0_us)
                         out.append((t_us, x, y, pol))
                         last = t_us
     return out
+
+
+# -- lenses (OpenCV as the independent model) --------------------------------------------------
+def opencv_project(camera, points_c) -> np.ndarray:
+    """Pixels (N, 2) of camera-frame points (N, 3) by ``cv2.projectPoints`` (radtan, none) or
+    ``cv2.fisheye.projectPoints`` (equidistant)."""
+    import cv2
+
+    pts = np.asarray(points_c, np.float64).reshape(-1, 1, 3)
+    K, D, zero = camera.K, camera.opencv_dist_coeffs(), np.zeros(3)
+    if camera.distortion == "equidistant":
+        out, _ = cv2.fisheye.projectPoints(pts, zero, zero, K, D)
+    else:
+        out, _ = cv2.projectPoints(pts, zero, zero, K, D)
+    return out.reshape(-1, 2)
+
+
+def opencv_ray(camera, px) -> np.ndarray:
+    """Undistorted normalized coordinates (2,) of pixel ``px``: the root of OpenCV's forward
+    projection, found by least squares from the pinhole guess."""
+    from scipy.optimize import least_squares
+
+    px = np.asarray(px, np.float64)
+    start = np.array([(px[0] - camera.cx) / camera.fx, (px[1] - camera.cy) / camera.fy])
+    sol = least_squares(lambda n: opencv_project(camera, [[n[0], n[1], 1.0]])[0] - px, start,
+                        xtol=1e-15, ftol=1e-15, gtol=1e-15)
+    return sol.x
+
+
+def lens_plane_point(R, c, ray) -> tuple[np.ndarray, float]:
+    """Plane-frame point seen along the normalized ray ``(ray, 1)`` and its depth."""
+    d = R @ np.array([ray[0], ray[1], 1.0])
+    s = -c[2] / d[2]
+    return c + s * d, s
+
+
+def lens_project(R, c, point_P, camera) -> np.ndarray:
+    """Pixel of a plane-frame point through the lens (OpenCV) at pose ``(R, c)``."""
+    return opencv_project(camera, (R.T @ (point_P - c))[None])[0]
+
+
+def lens_render_plane(motion, texture, camera, t: float, rays) -> np.ndarray:
+    """Log intensity (H, W) at ``t`` along the given per-pixel rays (H, W, 2)."""
+    R, c = pose_P(motion, t)
+    inv = 1.0 / texture.texel_m
+    H, W = rays.shape[:2]
+    out = np.empty((H, W))
+    for y in range(H):
+        for x in range(W):
+            p, _ = lens_plane_point(R, c, rays[y, x])
+            out[y, x] = bilinear_periodic(texture.log_intensity, p[0] * inv, p[1] * inv)
+    return out
+
+
+def lens_max_displacement(motion, camera, t0: float, t1: float, rays) -> float:
+    """Largest image motion (px, through the lens) of the point seen at each pixel centre."""
+    R0, c0 = pose_P(motion, t0)
+    R1, c1 = pose_P(motion, t1)
+    H, W = rays.shape[:2]
+    worst = 0.0
+    for y in range(H):
+        for x in range(W):
+            p, _ = lens_plane_point(R0, c0, rays[y, x])
+            worst = max(worst, float(np.hypot(*(lens_project(R1, c1, p, camera) - (x, y)))))
+    return worst
+

@@ -13,6 +13,7 @@ from scipy.spatial.transform import Rotation
 
 from naive_simulator import (bilinear_periodic, events_between_samples, max_displacement,
                              plane_point, pose_P, project, render_plane, render_stripes, twist_c)
+from pcaflow.calib import CameraModel
 from pcaflow.datasets import sim_events, sim_motion, sim_render, sim_scene, simulator
 from pcaflow.datasets.simulator import SimulatorOptions, simulate
 from pcaflow.errors import ConfigError
@@ -104,7 +105,7 @@ def test_render_kernel_matches_reference(scene):
     texture = sim_scene.make_texture(scene, np.random.default_rng(2))
     motion = sim_motion.preset_motion("6dof", np.random.default_rng(3))
     W, H, cam = 12, 9, (10.0, 10.0, 5.5, 4.0)
-    ren = sim_render.PlaneRenderer(motion, texture, *cam, W, H)
+    ren = sim_render.PlaneRenderer(motion, texture, CameraModel(W, H, *cam))
     L = np.empty((H, W))
     assert ren.render(0.2, L) == 0.0
     ren.commit()
@@ -148,13 +149,15 @@ def test_events_kernel_matches_reference(refractory_us):
     c_pos, c_neg = sim_events.pixel_thresholds(rng, H, W, 0.2, 0.05, 0.01)
     ref, last = walk[0].copy(), np.full((H, W), sim_events.NEVER_US, np.int64)
     cap = 4  # tiny buffers: the kernel must refuse and leave its state alone, then succeed
-    out = [np.empty(cap, np.int64), np.empty(cap, np.uint16), np.empty(cap, np.uint16), np.empty(cap, np.int8)]
+    out = [np.empty(cap, np.int64), np.empty(cap, np.uint16), np.empty(cap, np.uint16),
+           np.empty(cap, np.int8)]
     count = 0
     for k in range(1, n):
         while True:
             saved = ref.copy(), last.copy()
-            m = sim_events._events_kernel(walk[k - 1], walk[k], times[k - 1], times[k], ref, c_pos,
-                                          c_neg, last, refractory_us, 500, *out, count)
+            m = sim_events._events_kernel(walk[k - 1], walk[k], np.zeros((H, W)), times[k - 1],
+                                          times[k], ref, c_pos, c_neg, last, refractory_us, 500,
+                                          *out, count)
             if m >= 0:
                 break
             assert np.array_equal(ref, saved[0]) and np.array_equal(last, saved[1])
@@ -419,7 +422,7 @@ def test_a_longer_run_extends_a_shorter_one():
 
 def test_ray_missing_the_plane_is_a_config_error():
     with pytest.raises(ConfigError, match="does not meet the plane"):
-        simulate(SimulatorOptions(width=48, height=36, fx=2.0, fy=2.0, motion="rotation", duration_s=1.0))
+        simulate(SimulatorOptions(width=48, height=36, fx=3.0, fy=3.0, motion="rotation", duration_s=1.0))
 
 
 def test_write_and_reread(tmp_path, sim_6dof):
