@@ -2,12 +2,15 @@
 #   make demo   create .venv if missing, install pcaflow, run the main job on the built-in
 #               simulated sequence and print where its outputs are
 #   make test   create or update .venv with the test extras and run the whole test suite
+#   make fuzz   the large mutation-fuzzing campaign over every reader (FUZZ_MUTANTS per input kind)
 PYTHON ?= python3
 VENV   ?= .venv
 BIN    := $(VENV)/bin
 DEMO_OUT ?= demo_out
+FUZZ_MUTANTS ?= 1000
+FUZZ_SEED ?= 1
 
-.PHONY: demo test venv venv-test clean
+.PHONY: demo test fuzz venv venv-test clean
 
 $(BIN)/python:
 	$(PYTHON) -c 'import sys; assert sys.version_info >= (3, 11), "pcaflow needs Python 3.11 or newer"'
@@ -31,6 +34,9 @@ demo: venv
 
 test: venv-test
 	$(BIN)/python -m pytest
+
+fuzz: venv-test
+	$(BIN)/python tests/test_fuzz.py --mutants $(FUZZ_MUTANTS) --seed $(FUZZ_SEED)
 
 clean:
 	rm -rf $(VENV) $(DEMO_OUT) .pytest_cache

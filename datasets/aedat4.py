@@ -207,8 +207,50 @@ def _decoder_failure(err: BaseException) -> bool:
     return not isinstance(err, _NOT_DECODER_ERRORS)
 
 
+def _check_description(path: str) -> None:
+    """The IOHeader's XML stream description must be ASCII, well-formed XML.
+
+    DV writes it in ASCII. Non-ASCII text can abort the whole process inside the decoder (a
+    pyo3 panic at the FFI boundary, which no Python code can catch), so it is refused first.
+    """
+    start = len(MAGIC) + 4
+    try:
+        with open(path, "rb") as f:
+            f.seek(len(MAGIC))
+            (length,) = struct.unpack("<I", f.read(4))
+            buf = f.read(length)
+        root = struct.unpack_from("<I", buf, 0)[0]
+        vtable = root - struct.unpack_from("<i", buf, root)[0]
+        vsize = struct.unpack_from("<H", buf, vtable)[0]
+        field = struct.unpack_from("<H", buf, vtable + 8)[0] if vsize >= 10 else 0
+        if not field:
+            return  # no description: the decoder reports that itself
+        at = root + field + struct.unpack_from("<I", buf, root + field)[0]
+        (n,) = struct.unpack_from("<I", buf, at)
+        text = buf[at + 4:at + 4 + n]
+        if len(text) != n:
+            raise struct.error("description runs past the IOHeader")
+    except (struct.error, OSError) as err:
+        raise EventFileError(path, f"cannot parse the AEDAT 4 IOHeader ({relayed(err)})",
+                             position=f"byte {len(MAGIC)} (IOHeader)") from err
+    where = f"byte {start + at + 4} (IOHeader stream description)"
+    if not text.isascii():
+        bad = next(i for i, c in enumerate(text) if c > 127)
+        raise EventFileError(path, f"stream description has a non-ASCII byte 0x{text[bad]:02x} "
+                             f"(DV writes ASCII; refused because the decoder can abort on such "
+                             f"text)", position=f"byte {start + at + 4 + bad} (IOHeader stream "
+                             f"description)")
+    import xml.etree.ElementTree as ET
+    try:
+        ET.fromstring(text.rstrip(b"\0"))
+    except ET.ParseError as err:
+        raise EventFileError(path, f"stream description is not well-formed XML ({err})",
+                             position=where) from err
+
+
 def _open_decoder(path: str):
     _check_magic(path)
+    _check_description(path)
     try:
         with _decoder_guard():
             return aedat.Decoder(path)

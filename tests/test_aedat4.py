@@ -284,3 +284,19 @@ def test_stream_choice(davis):
     with pytest.raises(EventFileError, match="not an events stream"):
         aedat4.open_events(davis, stream_id=imu_id)
     assert aedat4.open_events(davis, stream_id=src.stream_id).count() == 117_667
+
+
+def test_decoder_panic_is_translated(davis, monkeypatch):
+    """A Rust panic (pyo3 PanicException derives from BaseException) becomes EventFileError."""
+    class PanicException(BaseException):
+        pass
+
+    class Panicking:
+        def __init__(self, path):
+            raise PanicException("index out of bounds")
+
+    monkeypatch.setattr(aedat4.aedat, "Decoder", Panicking)
+    with pytest.raises(EventFileError, match="PanicException: index out of bounds") as info:
+        aedat4.open_events(davis)
+    assert info.value.position == "byte 14 (IOHeader)"
+    assert isinstance(info.value.__cause__, PanicException)
