@@ -16,6 +16,7 @@ _OPTION_FLAGS = {
     "noise_on_fraction": "noise_on_fraction", "hot_pixels": "hot_pixel_fraction",
     "hot_pixel_rate": "hot_pixel_rate_hz", "leak_rate": "leak_rate_hz",
     "jitter_us": "timestamp_jitter_us", "tick_us": "timestamp_tick_us",
+    "speed_scale": "motion_speed_scale",
 }
 
 
@@ -44,8 +45,12 @@ def add_parser(sub) -> None:
                    choices=["checkerboard", "shapes", "natural", "stripes"],
                    help="texture on the plane, or the paper's two-stripes lifetime scene "
                         "(default: %(default)s)")
-    p.add_argument("--motion", default="6dof", choices=["translation", "rotation", "6dof"],
-                   help="camera motion preset (ignored by --scene stripes; default: %(default)s)")
+    p.add_argument("--motion", default="6dof", choices=["translation", "rotation", "6dof", "forward"],
+                   help="camera motion preset; forward = along the optical axis (expansion); "
+                        "ignored by --scene stripes (default: %(default)s)")
+    p.add_argument("--speed-scale", type=float, dest="speed_scale",
+                   help="multiplies the motion's frequencies and so every image speed (median "
+                        "~170 px/s at 1 on 240x180; 0.05: a few px/s; 15: thousands of px/s)")
     p.add_argument("--duration", type=float, default=2.0, help="seconds (default: %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default: %(default)s)")
     g = p.add_argument_group("camera (default: 240x180 pinhole, fx = fy = 200 px * width / 240)")

@@ -27,7 +27,7 @@ import numpy as np
 from pcaflow._jit import njit
 from pcaflow.errors import ConfigError
 
-MOTIONS = ("translation", "rotation", "6dof")
+MOTIONS = ("translation", "rotation", "6dof", "forward")
 
 #: Gravity acceleration in the world frame, m/s^2 (z up).
 GRAVITY_W = np.array([0.0, 0.0, -9.81])
@@ -55,6 +55,14 @@ _PRESETS = {
         pos_freq=[[0.50, 1.30], [0.60, 1.50], [0.40, 1.10]],
         rot_amp=[[0.07, 0.02], [0.09, 0.02], [0.18, 0.04]],
         rot_freq=[[0.65, 1.70], [0.75, 1.55], [0.45, 1.35]]),
+    # along the optical axis: the image expands and contracts about the focus of expansion
+    # (near the image centre); a little sideways motion and rotation keep edges of every
+    # orientation moving
+    "forward": dict(
+        pos_amp=[[0.02, 0.0], [0.02, 0.0], [0.30, 0.05]],
+        pos_freq=[[0.5, 0.0], [0.6, 0.0], [0.50, 1.30]],
+        rot_amp=[[0.01, 0.0], [0.01, 0.0], [0.02, 0.0]],
+        rot_freq=[[0.5, 0.0], [0.6, 0.0], [0.4, 0.0]]),
 }
 
 

@@ -84,8 +84,10 @@ class SimulatorOptions:
     Scene and motion:
       ``scene``: ``checkerboard``, ``shapes``, ``natural`` (textured plane) or ``stripes``
         (two bands of stripes moving at 166.7 and 83.3 px/s, static camera).
-      ``motion``: ``translation``, ``rotation`` or ``6dof`` (ignored by ``stripes``).
-      ``motion_speed_scale``: multiplies the preset's frequencies (image speeds scale with it).
+      ``motion``: ``translation``, ``rotation`` (pure rotation but for 2 cm of translation),
+        ``6dof`` or ``forward`` (along the optical axis: expansion); ignored by ``stripes``.
+      ``motion_speed_scale``: multiplies the preset's frequencies (image speeds scale with it:
+        6dof on 240x180 has a median of ~170 px/s at 1, a few px/s at 0.05, ~2500 px/s at 15).
       ``plane_depth_m``: nominal distance of the camera from the plane, 2.0 m.
       ``duration_s``: 2.0 s; ``seed``: 0; ``t0_us``: time of the first sample, 1_000_000 us
         (non-zero on purpose: code must not assume time starts at 0).

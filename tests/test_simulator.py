@@ -200,7 +200,7 @@ def test_events_are_well_formed(sim_6dof):
     assert np.all(np.diff(ev.t[sig][order])[same] >= opt.refractory_us)
 
 
-@pytest.mark.parametrize("motion", sim_motion.MOTIONS)
+@pytest.mark.parametrize("motion", ["translation", "rotation", "6dof"])  # fast enough to adapt
 def test_samples_never_move_more_than_the_bound(motion):
     # a narrow field of view (fx = 200 px on 48 px) gives full-size image speeds
     res = simulate(small(motion=motion, fx=200.0, fy=200.0, duration_s=0.04, noise_rate_hz=0.0))
@@ -214,6 +214,24 @@ def test_samples_never_move_more_than_the_bound(motion):
     # adaptive: every interval (but the shortened last one) moves some pixel by most of the bound
     assert len(ts) > 20
     assert np.all(disp[:-1] > 0.6 * opt.max_px_per_sample)
+
+
+def test_forward_motion_expands_and_speed_scale_sets_image_speeds():
+    fwd = simulate(small(motion="forward", noise_rate_hz=0.0, duration_s=0.2))
+    ev, opt = fwd.events, fwd.options
+    r = np.stack([ev.x - opt.cx, ev.y - opt.cy], axis=1)
+    far = np.hypot(*r.T) > 8
+    radial = np.einsum("ni,ni->n", fwd.flow_px_s[far], r[far]) / np.hypot(*r[far].T)
+    # the flow points away from (or towards) the image centre: expansion and contraction
+    assert np.median(np.abs(radial) / np.hypot(*fwd.flow_px_s[far].T)) > 0.95
+    speeds = {}
+    for scale in (0.05, 1.0, 15.0):
+        res = simulate(small(motion="6dof", motion_speed_scale=scale, noise_rate_hz=0.0,
+                             fx=200.0, fy=200.0, duration_s=0.1 / scale))  # the same poses
+        speeds[scale] = float(np.median(np.hypot(*res.flow_px_s.T)))
+    assert 1.0 < speeds[0.05] < 10.0           # slow: a few px/s
+    assert speeds[15.0] > 1000.0               # fast: thousands of px/s
+    assert speeds[15.0] / speeds[1.0] == pytest.approx(15.0, rel=0.1)
 
 
 def test_polarity_follows_log_intensity_change(sim_6dof):
