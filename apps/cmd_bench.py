@@ -56,6 +56,6 @@ def run(args) -> int:
     return 0
 
 
-QUICK = {"io": {"size_mb": 20, "repeats": 3, "rss_size_mb": 0},
+QUICK = {"io": {"size_mb": 20, "repeats": 3, "rss_size_mb": 0, "aedat2_events": 1_000_000},
          "flow": {"duration_s": 0.2, "repeats": 2, "memory_events": 0},
          "vo": {"duration_s": 0.4, "repeats": 1}}

@@ -235,9 +235,6 @@ def test_imu_axes_agree_with_gravity_and_the_visual_rotation(real, tmp_path):
     assert np.sign(mean_vis[1]) == np.sign(w_gyro[:, 1].mean()) == -1
 
 
-@pytest.mark.xfail(reason="vo/imu_fusion.py _linear_init/_least_squares raises numpy's LinAlgError "
-                   "(a traceback) when the windows' translations are all zero, as on this "
-                   "file; the fix belongs in vo/ (a not-observable VoError)", strict=False)
 def test_vo_runs_visual_and_visual_inertial(real, tmp_path):
     """Visual VO with the nominal DAVIS240C camera, and VO with the file's IMU. The camera
     hardly accelerates (the accelerometer stays at gravity within 0.02 m/s^2), so the metric
@@ -254,6 +251,9 @@ def test_vo_runs_visual_and_visual_inertial(real, tmp_path):
     status = [line for line in res.stderr.splitlines() if line.startswith("IMU ")]
     assert len(status) == 1
     assert status[0].startswith("IMU fused") or "scale is not observable" in status[0]
+    # default options: the IMU fusion reports the unobservable scale and keeps the visual result
+    res = pcaflow("vo", real, "--out", tmp_path / "d.txt")
+    assert "Traceback" not in res.stderr and "scale is not observable" in res.stderr
 
 
 def test_convert_to_text_and_h5_and_back_is_lossless(real, tmp_path):

@@ -82,9 +82,16 @@ def test_info_on_every_real_format(shared_data, rel, extra, events):
     assert info["events"] == events and info["duration_s"] > 0
 
 
-def test_raw_without_sensor_size_is_a_clear_error(shared_data):
-    res = pcaflow("info", shared_data / "prophesee" / "evt3_sample.raw", check=False)
-    assert res.returncode == 2 and "Traceback" not in res.stderr and "evt3_sample.raw" in res.stderr
+def test_raw_without_sensor_size_is_a_clear_error(shared_data, tmp_path):
+    # a header that names an unknown plugin and no size: one line asking for --sensor
+    raw = (shared_data / "prophesee" / "evt3_sample.raw").read_bytes()
+    assert b"hal_plugin_gen41_evk3" in raw
+    bad = tmp_path / "unknown_plugin.raw"
+    raw = raw.replace(b"hal_plugin_gen41_evk3", b"hal_plugin_unknown_x", 1)
+    bad.write_bytes(raw.replace(b"system_ID 48", b"system_ID 99", 1))
+    res = pcaflow("info", bad, check=False)
+    assert res.returncode == 2 and "Traceback" not in res.stderr and "unknown_plugin.raw" in res.stderr
+    assert "--sensor" in res.stderr
 
 
 @pytest.mark.parametrize("which", ["io", "flow", "vo"])

@@ -261,7 +261,13 @@ def _linear_init(pims, R_w_b, c, d, G: float, scale: float | None, path):
             if basis is not None:
                 b = b - gcoef @ g_fixed
             rows.append(A), rhs.append(b)
-        x = _least_squares(np.concatenate(rows), np.concatenate(rhs))
+        try:
+            x = _least_squares(np.concatenate(rows), np.concatenate(rhs))
+        except np.linalg.LinAlgError as exc:
+            # a singular system: no visual translation at all (rotation-only or failed windows)
+            raise TrajectoryError(path, "the visual scale is not observable: the visual-inertial "
+                                  "initialisation is singular (no visual translation to scale)"
+                                  ) from exc
         g = x[3 * K:3 * K + ng] if basis is None else g_fixed + basis @ x[3 * K:3 * K + ng]
         return x[:3 * K].reshape(K, 3), g, (scale if scale is not None else float(x[-1]))
 
