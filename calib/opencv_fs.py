@@ -114,46 +114,52 @@ def load_opencv_calib(
     except (cv2.error, SystemError) as exc:
         raise _cv_error(p, exc) from None
     try:
-        if not fs.isOpened():
-            raise CalibrationError(p, "OpenCV FileStorage cannot open this file")
-        kkey, knode = _find(fs, CAMERA_MATRIX_KEYS)
-        if kkey is None:
-            raise CalibrationError(p, f"missing key '{CAMERA_MATRIX_KEYS[0]}' (or {', '.join(CAMERA_MATRIX_KEYS[1:])})")
-        k = _numbers(p, kkey, knode)
-        if k.size != 9:
-            raise CalibrationError(p, f"{kkey} must have 9 values (3x3), got {k.size}", position=f"key '{kkey}'")
-        if not np.all(np.isfinite(k)):
-            raise CalibrationError(p, f"{kkey} must be finite", position=f"key '{kkey}'")
-        fx, skew, cx, z1, fy, cy, z2, z3, one = k
-        if skew != 0.0 or z1 != 0.0 or z2 != 0.0 or z3 != 0.0 or one != 1.0:
-            raise CalibrationError(
-                p, f"{kkey} must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (no skew), got {k.tolist()}",
-                position=f"key '{kkey}'",
-            )
-        dkey, dnode = _find(fs, DISTORTION_KEYS)
-        if dkey is None:
-            raise CalibrationError(p, f"missing key '{DISTORTION_KEYS[0]}' (or {', '.join(DISTORTION_KEYS[1:])})")
-        d = _numbers(p, dkey, dnode)
-        mnode = fs.getNode("distortion_model")
-        if mnode.isNone():
-            mname = "plumb_bob"
-        elif mnode.isString() and mnode.string() in OPENCV_DISTORTIONS:
-            mname = mnode.string()
-        else:
-            raise CalibrationError(
-                p, f"distortion_model must be one of {', '.join(OPENCV_DISTORTIONS)}", position="key 'distortion_model'"
-            )
-        distortion = OPENCV_DISTORTIONS[mname] if d.size else "none"
-        if distortion == "radtan" and d.size in (12, 14):
-            if np.any(d[8:] != 0.0):
-                raise CalibrationError(
-                    p, f"{dkey}: thin-prism/tilt coefficients (beyond 8) are not supported", position=f"key '{dkey}'"
-                )
-            d = d[:8]
-        w = _size(p, fs, "image_width", width)
-        h = _size(p, fs, "image_height", height)
+        return _read_storage(p, fs, width, height)
+    except (cv2.error, SystemError) as exc:  # an accessor on a node of the wrong kind
+        raise _cv_error(p, exc) from None
     finally:
         fs.release()
+
+
+def _read_storage(p: Path, fs, width: int | None, height: int | None) -> CameraModel:
+    if not fs.isOpened():
+        raise CalibrationError(p, "OpenCV FileStorage cannot open this file")
+    kkey, knode = _find(fs, CAMERA_MATRIX_KEYS)
+    if kkey is None:
+        raise CalibrationError(p, f"missing key '{CAMERA_MATRIX_KEYS[0]}' (or {', '.join(CAMERA_MATRIX_KEYS[1:])})")
+    k = _numbers(p, kkey, knode)
+    if k.size != 9:
+        raise CalibrationError(p, f"{kkey} must have 9 values (3x3), got {k.size}", position=f"key '{kkey}'")
+    if not np.all(np.isfinite(k)):
+        raise CalibrationError(p, f"{kkey} must be finite", position=f"key '{kkey}'")
+    fx, skew, cx, z1, fy, cy, z2, z3, one = k
+    if skew != 0.0 or z1 != 0.0 or z2 != 0.0 or z3 != 0.0 or one != 1.0:
+        raise CalibrationError(
+            p, f"{kkey} must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (no skew), got {k.tolist()}",
+            position=f"key '{kkey}'",
+        )
+    dkey, dnode = _find(fs, DISTORTION_KEYS)
+    if dkey is None:
+        raise CalibrationError(p, f"missing key '{DISTORTION_KEYS[0]}' (or {', '.join(DISTORTION_KEYS[1:])})")
+    d = _numbers(p, dkey, dnode)
+    mnode = fs.getNode("distortion_model")
+    if mnode.isNone():
+        mname = "plumb_bob"
+    elif mnode.isString() and mnode.string() in OPENCV_DISTORTIONS:
+        mname = mnode.string()
+    else:
+        raise CalibrationError(
+            p, f"distortion_model must be one of {', '.join(OPENCV_DISTORTIONS)}", position="key 'distortion_model'"
+        )
+    distortion = OPENCV_DISTORTIONS[mname] if d.size else "none"
+    if distortion == "radtan" and d.size in (12, 14):
+        if np.any(d[8:] != 0.0):
+            raise CalibrationError(
+                p, f"{dkey}: thin-prism/tilt coefficients (beyond 8) are not supported", position=f"key '{dkey}'"
+            )
+        d = d[:8]
+    w = _size(p, fs, "image_width", width)
+    h = _size(p, fs, "image_height", height)
     try:
         return CameraModel(w, h, fx, fy, cx, cy, distortion, tuple(d.tolist()))
     except ConfigError as exc:

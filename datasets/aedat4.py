@@ -426,14 +426,19 @@ def _imu_samples(path: str, packets: list[tuple[int, np.ndarray]]) -> ImuSamples
             before += len(p)
         return f"{_packet_position(path, index)}, IMU sample #{k - before} of that packet"
 
-    try:
-        raw_t = np.concatenate([p["t"] for _, p in packets])
-        cat = np.concatenate([p for _, p in packets])
-        gyro_deg_s = np.stack([cat[f"gyroscope_{a}"] for a in "xyz"], axis=1).astype(np.float64)
-        accel_g = np.stack([cat[f"accelerometer_{a}"] for a in "xyz"], axis=1).astype(np.float64)
+    try:  # a garbage value is reported by imu.check below, not as a numpy warning
+        with np.errstate(invalid="ignore", over="ignore"):
+            return _imu_arrays(path, packets, where)
     except (KeyError, ValueError, TypeError, IndexError) as err:
         raise TrajectoryError(path, f"IMU packet lacks a field ({relayed(err)})",
                               position=_packet_position(path, packets[0][0])) from err
+
+
+def _imu_arrays(path: str, packets, where) -> ImuSamples:
+    raw_t = np.concatenate([p["t"] for _, p in packets])
+    cat = np.concatenate([p for _, p in packets])
+    gyro_deg_s = np.stack([cat[f"gyroscope_{a}"] for a in "xyz"], axis=1).astype(np.float64)
+    accel_g = np.stack([cat[f"accelerometer_{a}"] for a in "xyz"], axis=1).astype(np.float64)
     if len(raw_t) and (int(raw_t.min()) < 0 or int(raw_t.max()) > np.iinfo(np.int64).max):
         k = int(np.argmin(raw_t)) if int(raw_t.min()) < 0 else int(np.argmax(raw_t))
         raise TrajectoryError(path, f"IMU timestamp {int(raw_t[k])} us is outside 0 .. 2**63-1",

@@ -162,13 +162,14 @@ def read_motive_csv(path: str | os.PathLike, *, t0_us: int, body: str | None = N
     meta_i = next((i for i, r in enumerate(rows) if r and r[0] == "Format Version"), None)
     if meta_i is None:
         raise TrajectoryError(path, "no 'Format Version' line: not a Motive CSV export, or "
-                              "exported without header information")
+                              "exported without header information", position="line 1")
     meta_row = rows[meta_i]
     meta = {meta_row[k]: meta_row[k + 1] for k in range(0, len(meta_row) - 1, 2) if meta_row[k]}
     axis_i = next((i for i in range(meta_i + 1, len(rows)) if len(rows[i]) >= 2
                    and rows[i][0].lower() == "frame" and rows[i][1].lower().startswith("time")), None)
     if axis_i is None:
-        raise TrajectoryError(path, "no 'Frame,Time (Seconds),...' column header row")
+        raise TrajectoryError(path, "no 'Frame,Time (Seconds),...' column header row",
+                              position=f"lines {meta_i + 1}-{len(rows)}")
     where = f"line {axis_i + 1}"
     head = [i for i in range(meta_i + 1, axis_i) if not _blank(rows[i])]
     labelled = {rows[i][1]: i for i in head if len(rows[i]) > 1 and rows[i][1] in _MOTIVE_LABELS}

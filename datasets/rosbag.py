@@ -255,7 +255,8 @@ class RosbagSource(EventSource):
                     self.declared_size = head[1][1], head[1][2]
                 if self.declared_size is None:
                     raise EventFileError(path, f"topic {self.topic!r} has no messages, so the "
-                                         f"sensor size is unknown: give width and height")
+                                         f"sensor size is unknown: give width and height",
+                                         position=f"topic {self.topic} message #0")
                 if min(self.declared_size) <= 0 or max(self.declared_size) > 65535:
                     raise EventFileError(path, f"the first message declares sensor size "
                                          f"{self.declared_size[0]}x{self.declared_size[1]}: give "

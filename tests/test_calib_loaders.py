@@ -244,8 +244,8 @@ def test_loaded_models_agree_across_formats(tmp_path):
 
 # ----------------------------------------------------------------------------- bad files
 ECD_BAD = [
-    ("", "empty file", None),
-    ("\n\n", "empty file", None),
+    ("", "empty file", "line 1"),
+    ("\n\n", "empty file", "line 1"),
     ("199 198 132", "got 3", "line 1"),
     (" ".join(["1"] * 10), "got 10", "line 1"),
     ("199 198 132 110 -0.36 0.15 abc -0.0007 0.0", "p1 must be a number", "line 1, field 7"),
@@ -283,7 +283,7 @@ KALIBR_BAD = [
     (_kalibr_edit("resolution: [752, 480]", "resolution: [752, -480]"), "must be a positive integer", "line 12"),
     (_kalibr_edit("intrinsics: [461.629,", "intrinsics: [-461.629,"), "focal lengths must be positive", "line 2"),
     ("- cam0\n- cam1\n", "the top level must be a mapping", "line 1"),
-    (KALIBR.replace("cam0:", "camA:").replace("cam1:", "camB:"), "no camera 'cam0'", None),
+    (KALIBR.replace("cam0:", "camA:").replace("cam1:", "camB:"), "no camera 'cam0'", "line 1 (top level)"),
 ]
 
 
