@@ -75,7 +75,7 @@ def resolve_options(method: str, config_path: str | None, cli: dict) -> dict:
 def run(args) -> int:
     from pcaflow.datasets.flow_file import FlowFileWriter
     from pcaflow.datasets.registry import open_sequence
-    from pcaflow.flow.run import iter_flow
+    from pcaflow.flow.run import run_flow
 
     out = Path(args.out)
     if out.suffix != ".npz":
@@ -96,12 +96,12 @@ def run(args) -> int:
             from pcaflow.vo.rerun_bridge import FlowRecording
             rec = stack.enter_context(FlowRecording(args.rerun))
         w = stack.enter_context(FlowFileWriter(out, src.width, src.height, args.method))
-        for events, cols in iter_flow(src, args.method, options=options, camera=camera,
-                                      chunk_events=args.chunk_events, progress=bar):
-            w.append(events, cols)
-            n_valid += int(cols["valid"].sum())
+        for chunk in run_flow(src, args.method, options=options, camera=camera,
+                              chunk_events=args.chunk_events, progress=bar):
+            w.append(chunk.events, chunk.columns())
+            n_valid += int(chunk.flow.valid.sum())
             if rec is not None:
-                rec.log_all(events, cols["vx"], cols["vy"], cols["lifetime_s"], cols["valid"])
+                rec.log_chunk(chunk)
         n = w.rows
     bar.close()
     from pcaflow.atomic import atomic_open

@@ -70,16 +70,17 @@ def run(args) -> int:
             builder = LifetimeImageBuilder(seq.events.width, seq.events.height)
             last = {}
 
-            def on_flow(events, cols):
-                builder.add(events, cols["vx"], cols["vy"], cols["lifetime_s"], cols["valid"])
-                last["ev"], last["cols"] = events, cols
+            def on_flow(chunk):
+                f = chunk.flow
+                builder.add(chunk.events, f.vx, f.vy, f.lifetime_s, f.valid)
+                last["chunk"] = chunk
 
             def on_window(k, t_end_us, est):
                 T = t_end_us - 1          # the window is [start, end): every event <= T is in
                 rec.log_image(T, builder.image_at(T).image)
-                ev, cols = last["ev"], last["cols"]
-                ok = cols["valid"] & (ev.t <= T) & (ev.t > T - cfg["vo"].window_us)
-                rec.log_flow(T, ev.x[ok], ev.y[ok], cols["vx"][ok], cols["vy"][ok])
+                ev, f = last["chunk"].events, last["chunk"].flow
+                ok = f.valid & (ev.t <= T) & (ev.t > T - cfg["vo"].window_us)
+                rec.log_flow(T, ev.x[ok], ev.y[ok], f.vx[ok], f.vy[ok])
         result = run_vo(seq, cfg, progress=bar, on_flow=on_flow, on_window=on_window)
         bar.close()
         if rec is not None:

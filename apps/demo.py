@@ -37,7 +37,8 @@ def run_demo(outdir: Path, duration_s: float = 2.0, seed: int = 0, progress_fact
     traj_path = outdir / "trajectory.txt"
     bar = progress_factory("flow + vo") if progress_factory else None
     with FlowFileWriter(flow_path, seq.events.width, seq.events.height, "pca") as w:
-        result = run_vo(seq, cfg, progress=bar, on_flow=w.append)
+        result = run_vo(seq, cfg, progress=bar,
+                        on_flow=lambda chunk: w.append(chunk.events, chunk.columns()))
     if bar:
         bar.close()
     write_tum(traj_path, result.trajectory)

@@ -99,7 +99,7 @@ def sharpness_rows(sources: list[tuple[str, object]], window_us: int = 10_000, n
                    log=print) -> list[dict]:
     """Mean variance and gradient energy of each image kind over ``n_queries`` times spread
     over the middle of each sequence (PCA flow, count images, 1 px smoothing)."""
-    from pcaflow.flow.estimator import estimate_flow
+    from pcaflow.flow.run import estimate_flow
     from pcaflow.vo.sharpness import compare_sharpness
 
     rows = []

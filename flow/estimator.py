@@ -1,5 +1,5 @@
-"""Public API of per-event flow: the streaming estimator base, the PCA estimators, a registry of
-methods and :func:`estimate_flow`.
+"""Per-event flow estimators: the streaming estimator base, the PCA estimators and a registry
+of methods (streaming a sequence through one: :func:`pcaflow.flow.run.run_flow`).
 
 Every estimator is streaming: :meth:`FlowEstimator.process` takes consecutive chunks of one
 stream and carries its state (bounded by the sensor size) between calls, so that any chunking
@@ -13,11 +13,10 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
-from collections.abc import Callable
 
 import numpy as np
 
-from pcaflow.datasets.events import DEFAULT_CHUNK_EVENTS, EventArray, EventSource
+from pcaflow.datasets.events import EventArray
 from pcaflow.errors import ConfigError
 from pcaflow.flow.filters import NEVER, EventFilter, check_events
 from pcaflow.flow.options import (ActivityOptions, LevelsOptions, PcaFlowOptions,
@@ -225,48 +224,6 @@ def make_estimator(method: str, width: int, height: int, **options) -> FlowEstim
         return METHODS[method](width, height, **options)
     except TypeError as exc:
         raise ConfigError(f"bad options for flow method {method!r}: {exc}") from None
-
-
-def estimate_flow(source: EventSource | EventArray, method: str = "pca",
-                  chunk_events: int = DEFAULT_CHUNK_EVENTS,
-                  progress: Callable[[int], None] | None = None, camera=None,
-                  **options) -> FlowResult:
-    """Flow of a whole stream, one row per event in stream order, streamed through one estimator
-    in chunks of ``chunk_events`` events (the result does not depend on the chunk size).
-
-    ``progress(events_done)`` is called after each chunk. ``camera``: a calibration
-    (:class:`pcaflow.calib.CameraModel`); when given, the result also holds ``vx_n``, ``vy_n``,
-    the flow in normalized camera coordinates (1/s).
-    """
-    if chunk_events <= 0:
-        raise ConfigError(f"chunk size must be positive, got {chunk_events}")
-    if isinstance(source, EventArray):
-        width, height = source.width, source.height
-        chunks = (source[i:i + chunk_events] for i in range(0, len(source), chunk_events))
-    elif isinstance(source, EventSource):
-        width, height = source.width, source.height
-        chunks = source.chunks(chunk_events)
-    else:
-        raise ConfigError(f"expected an EventSource or EventArray, got {type(source).__name__}")
-    est = make_estimator(method, width, height, **options)
-    if camera is not None and (camera.width, camera.height) != (width, height):
-        raise ConfigError(f"calibration is for a {camera.width}x{camera.height} sensor, the "
-                          f"events are from a {width}x{height} sensor")
-    parts = []
-    done = 0
-    for chunk in chunks:
-        part = est.process(chunk)
-        if camera is not None:
-            part = with_normalized_flow(part, chunk, camera)
-        parts.append(part)
-        done += len(chunk)
-        if progress is not None:
-            progress(done)
-    if not parts:
-        empty = EventArray.empty(width, height)
-        part = est.process(empty)
-        parts.append(part if camera is None else with_normalized_flow(part, empty, camera))
-    return FlowResult.concatenate(parts)
 
 
 def with_normalized_flow(result: FlowResult, events: EventArray, camera) -> FlowResult:

@@ -1,12 +1,12 @@
-"""Streaming a sequence through a flow method: chunks of events in, chunks of flow out."""
+"""Streaming a sequence through a flow method: chunks of events in, :class:`FlowChunk` out."""
 
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
 
-import numpy as np
-
 from pcaflow.datasets.events import DEFAULT_CHUNK_EVENTS, EventArray, EventSource
+from pcaflow.errors import ConfigError
+from pcaflow.flow.chunk import FlowChunk
 from pcaflow.flow.estimator import make_estimator, with_normalized_flow
 from pcaflow.flow.result import FlowResult
 
@@ -16,39 +16,55 @@ def default_options(method: str) -> dict:
     return make_estimator(method, 16, 16).options()
 
 
-def flow_columns(events: EventArray, result: FlowResult, camera=None) -> dict[str, np.ndarray]:
-    """Per-event output columns of a chunk: ``vx``, ``vy`` (px/s), ``lifetime_s``, ``valid``,
-    ``reason``; with a calibration ``vx_n``, ``vy_n``: the flow in normalized camera coordinates
-    (1/s), through the per-pixel Jacobian d(normalized)/d(pixel); for the PCA methods
-    ``t_ref_us``: the time the flow describes (centroid of its support, int64 µs); for ``pca``
-    ``planarity``: the ``l_min / l_mid`` its planarity test saw (NaN where no fit reached it)."""
-    if camera is not None:
-        result = with_normalized_flow(result, events, camera)
-    cols = {"vx": result.vx, "vy": result.vy, "lifetime_s": result.lifetime_s,
-            "valid": result.valid, "reason": result.reason}
-    if camera is not None:
-        cols["vx_n"], cols["vy_n"] = result.vx_n, result.vy_n
-    if result.t_ref_us is not None:
-        cols["t_ref_us"] = result.t_ref_us
-    if result.planarity is not None:
-        cols["planarity"] = result.planarity
-    return cols
-
-
-def iter_flow(source: EventSource, method: str = "pca", *, options: dict | None = None,
-              camera=None, chunk_events: int = DEFAULT_CHUNK_EVENTS,
-              progress: Callable[[int], None] | None = None
-              ) -> Iterator[tuple[EventArray, dict[str, np.ndarray]]]:
-    """Yield ``(events, columns)`` chunk by chunk (see :func:`flow_columns`), in stream order.
+def run_flow(source: EventSource | EventArray, method: str = "pca", *,
+             options: dict | None = None, camera=None,
+             chunk_events: int = DEFAULT_CHUNK_EVENTS,
+             progress: Callable[[int], None] | None = None) -> Iterator[FlowChunk]:
+    """Flow of a stream, one :class:`FlowChunk` per chunk of ``chunk_events`` events, in stream
+    order: the one entry point behind ``pcaflow flow``, :func:`estimate_flow` and the VO.
 
     ``options``: component name -> options dataclass (defaults from :func:`default_options`).
-    One estimator carries its state across chunks, so the output does not depend on
+    ``camera``: a calibration (:class:`pcaflow.calib.CameraModel`); with it each chunk's flow
+    also holds ``vx_n``, ``vy_n``, the normal flow in normalized coordinates (1/s). One
+    estimator carries its state across chunks, so the output does not depend on
     ``chunk_events``. ``progress(events_done)`` is called after each chunk.
     """
+    if chunk_events <= 0:
+        raise ConfigError(f"chunk size must be positive, got {chunk_events}")
+    if isinstance(source, EventArray):
+        chunks = (source[i:i + chunk_events] for i in range(0, len(source), chunk_events))
+    elif isinstance(source, EventSource):
+        chunks = source.chunks(chunk_events)
+    else:
+        raise ConfigError(f"expected an EventSource or EventArray, got {type(source).__name__}")
+    if camera is not None and (camera.width, camera.height) != (source.width, source.height):
+        raise ConfigError(f"calibration is for a {camera.width}x{camera.height} sensor, the "
+                          f"events are from a {source.width}x{source.height} sensor")
     est = make_estimator(method, source.width, source.height, **(options or {}))
     done = 0
-    for chunk in source.chunks(chunk_events):
-        yield chunk, flow_columns(chunk, est.process(chunk), camera)
+    for chunk in chunks:
+        flow = est.process(chunk)
+        if camera is not None:
+            flow = with_normalized_flow(flow, chunk, camera)
+        yield FlowChunk(chunk, flow, method)
         done += len(chunk)
         if progress is not None:
             progress(done)
+
+
+def estimate_flow(source: EventSource | EventArray, method: str = "pca",
+                  chunk_events: int = DEFAULT_CHUNK_EVENTS,
+                  progress: Callable[[int], None] | None = None, camera=None,
+                  **options) -> FlowResult:
+    """Flow of a whole stream in memory: :func:`run_flow`'s chunks joined into one
+    :class:`FlowResult` (one row per event, stream order). ``options``: components by name
+    (``pca=PcaFlowOptions(...)``)."""
+    parts = [c.flow for c in run_flow(source, method, options=options, camera=camera,
+                                      chunk_events=chunk_events, progress=progress)]
+    if not parts:
+        width, height = source.width, source.height
+        flow = make_estimator(method, width, height, **options).process(EventArray.empty(width, height))
+        if camera is not None:
+            flow = with_normalized_flow(flow, EventArray.empty(width, height), camera)
+        parts = [flow]
+    return FlowResult.concatenate(parts)

@@ -11,7 +11,8 @@ import pytest
 from naive_flow import merge, moving_edges, naive_pca, rotating_bar, uniform_noise
 from pcaflow.datasets.events import ArraySource, EventArray
 from pcaflow.errors import ConfigError, EventFileError
-from pcaflow.flow.estimator import METHODS, FlowEstimator, estimate_flow, make_estimator
+from pcaflow.flow.estimator import METHODS, FlowEstimator, make_estimator
+from pcaflow.flow.run import estimate_flow
 from pcaflow.flow.options import ActivityOptions, PcaFlowOptions, RefractoryOptions
 from pcaflow.flow.pca import _smallest_eigvec
 from pcaflow.flow.result import FlowResult, Reason

@@ -406,7 +406,7 @@ def test_smoothing_tells_a_line_from_scattered_events():
 # -- real data ----------------------------------------------------------------------------------
 def test_real_recording_robust_facts(shared_data):
     from pcaflow.datasets import open_events
-    from pcaflow.flow.estimator import estimate_flow
+    from pcaflow.flow.run import estimate_flow
 
     ev = open_events(shared_data / "ecd_windows" / "shapes_translation" / "events.txt").read()
     flow = estimate_flow(ev, method="pca")

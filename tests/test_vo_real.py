@@ -11,8 +11,8 @@ import pytest
 from scipy.spatial.transform import Rotation, Slerp
 
 from pcaflow.datasets import open_sequence
-from pcaflow.vo.pipeline import (VoOptions, _planar_events, _window_length, default_vo_options,
-                                 run_vo)
+from pcaflow.vo.frontend import VoOptions, _planar_events, _window_length
+from pcaflow.vo.pipeline import default_vo_options, run_vo
 
 
 def _window(ratios):

@@ -99,6 +99,11 @@ class FlowRecording(_Recording):
             self.rec.log("lifetime", rr.Points2D(xy[ok], colors=lifetime_colors(lifetime_s[ok]),
                                                  radii=0.5))
 
+    def log_chunk(self, chunk) -> None:
+        """Log a :class:`pcaflow.flow.chunk.FlowChunk`, cut into windows of ``window_us``."""
+        f = chunk.flow
+        self.log_all(chunk.events, f.vx, f.vy, f.lifetime_s, f.valid)
+
     def log_all(self, events: EventArray, vx, vy, lifetime_s, valid) -> None:
         """Log a whole stream, cut into windows of ``window_us``."""
         if len(events) == 0:

@@ -1,0 +1,527 @@
+"""The VO front-end: flow chunks in, one relative-pose measurement per keyframe window out.
+
+:class:`VoFrontend` cuts the per-event flow (normalized coordinates, needs a calibration) into
+windows whose boundaries are the keyframes, estimates each window's camera twist with a tracker
+that keeps one scale across windows (:class:`~pcaflow.vo.egomotion.PlanarTracker` or
+:class:`~pcaflow.vo.egomotion.DepthScaleTracker`), and turns it into relative poses over several
+baselines (k -> k+1 from each window; k -> k+b from windows b times as long). Its fallbacks live
+here: a window whose estimate fails is bridged with the windows before it, its rotation is taken
+from the rotation-only model where that is well posed, and the rest of its twist is the previous
+one (constant velocity) with a large covariance, so the pose graph stays connected. The fusion
+(:mod:`pcaflow.vo.fusion`, :mod:`pcaflow.vo.imu_fusion`) is outside, in
+:func:`pcaflow.vo.pipeline.run_vo`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections import deque
+from collections.abc import Callable
+
+import numpy as np
+
+from pcaflow.errors import ConfigError
+from pcaflow.flow.chunk import FlowChunk
+from pcaflow.vo.egomotion import (DepthScaleTracker, EgoMotionEstimate, EgoMotionOptions,
+                                  PlanarTracker, estimate_window, relative_pose)
+from pcaflow.vo.fusion import RelativePoseMeasurement
+from pcaflow.vo.motion_field import se3_exp
+
+
+@dataclasses.dataclass(frozen=True)
+class VoOptions:
+    """Options of :func:`run_vo` (the ``[vo]`` table of a configuration).
+
+    ``flow_method``: per-event flow method (``pca`` and its variants); ``window_us``: keyframe
+    spacing and ego-motion window, µs; ``solver``: ``planar`` (one scene plane; tracks its
+    distance as the scale), ``general`` (unknown depths, per-cell inverse depth map carries the
+    scale) or ``rotation`` (pure rotation); ``baselines``: measured keyframe gaps (1 = k -> k+1;
+    2 adds k -> k+2 from windows of twice the length, ...); ``max_events_per_window``: valid-flow
+    events used per window (an evenly spaced, deterministic subsample); ``robust``: kernel of the
+    pose-graph factors (``huber``, ``cauchy``, ``none``); ``fusion``: ``batch`` or ``isam2``;
+    ``use_imu``: fuse the sequence's IMU when it has one; ``anchor``: ``groundtruth`` puts the
+    first keyframe at the ground-truth pose when the sequence has one (so that the estimate is in
+    the sequence's world frame), ``identity`` at the origin; ``initial_scale``: the plane
+    distance (planar) or the first speed (general) in the output's units (1: the run is off from
+    the truth by one global scale); ``degenerate_sigma``: standard deviation (rad/s, units/s)
+    of the constant-velocity stand-in for a failed window; ``min_speed_px_s``: events with a
+    slower normal flow (px/s) are not used by the ego-motion (slow edges have long lifetimes,
+    few supporting events in the PCA neighbourhood and over-estimated speeds);
+    ``flow_delay_lifetimes``, ``max_flow_delay_us``: an event's flow describes the edge over the
+    support behind it, so it is assigned to the window of its flow's time, not of ``t``: the
+    PCA methods report that time (``t_ref_us``, the centroid of the fit's support; median 1.66
+    lifetimes before ``t`` on the checkerboard); for the baselines it is estimated as
+    ``t - min(k lifetime, max)``. Measured with the estimate on the 6-DoF simulation (seed 0):
+    per-window angular-velocity error 15.3 % without the delay, 10.7 % with k = 1, 8.6 % with
+    k = 1.5, 12.2 % with k = 2. The delay is capped at ``max_flow_delay_us`` either way.
+    ``max_eigen_ratio``, ``min_planar_events``: the planarity test of the PCA flow, applied per
+    window by the VO (the flow runs with its own test off and reports each estimate's
+    ``planarity``, ``l_min / l_mid``): a window uses its events with a ratio of at most
+    ``max_eigen_ratio``, or, where fewer than ``min_planar_events`` pass, its
+    ``min_planar_events`` most planar ones (if it has that many). A fixed 0.05 keeps 77-85 %
+    of the estimates on the simulator and 73 % / 55 % on the real ECD shapes_rotation /
+    boxes_translation windows, but 0.01 % on the real IMU_translBoxes recording, whose sparse,
+    dotted edges make every plane thick; the budget keeps the test where it costs little and
+    relaxes it where it would leave a window without events. Flow methods without a planarity
+    (the baselines) are not gated.
+    ``min_window_flow_events``, ``max_window_us``, ``window_probe_us``: the keyframe spacing is
+    the smallest multiple of ``window_us`` that holds ``min_window_flow_events`` valid-flow
+    events at the flow rate of the recording's first ``window_probe_us`` (at most
+    ``max_window_us``); a recording with enough flow keeps ``window_us``. The simulator gives
+    ~10,000 flow events per 20 ms, the real ECD windows ~700-900, the real IMU_translBoxes
+    (DAVIS240C, sparse edges) ~130, which a 20 ms window cannot solve.
+    ``plane_normal_gain``: planar solver, the tracker's ``normal_gain``: the smallest gain with
+    which the tracked plane normal moves towards each window's own (a Kalman gain from the two
+    normals' variances when larger); the k -> k+1 twist, the long baselines and the bridges are
+    fitted with the tracked plane. 0: each window's own 8-parameter fit, no tracked plane.
+    Measured on the 6-DoF simulation: ``docs/algorithms.md``, "Tracked plane normal" and "The
+    plane, once known, everywhere".
+    """
+
+    flow_method: str = "pca"
+    window_us: int = 20_000
+    solver: str = "planar"
+    baselines: tuple[int, ...] = (1, 2)
+    max_events_per_window: int = 4000
+    robust: str = "huber"
+    fusion: str = "batch"
+    use_imu: bool = True
+    anchor: str = "groundtruth"
+    initial_scale: float = 1.0
+    degenerate_sigma: float = 1.0
+    min_speed_px_s: float = 0.0
+    flow_delay_lifetimes: float = 1.5
+    max_flow_delay_us: int = 50_000
+    bridge_windows: int = 3
+    plane_normal_gain: float = 0.1
+    max_eigen_ratio: float = 0.05
+    min_planar_events: int = 150
+    min_window_flow_events: int = 400
+    max_window_us: int = 200_000
+    window_probe_us: int = 200_000
+
+    def validate(self) -> "VoOptions":
+        def bad(name, expected):
+            raise ConfigError(f"option vo.{name}={getattr(self, name)!r} is invalid: expected {expected}")
+        if self.flow_method not in ("pca", "pca-weighted", "pca-levels", "plane", "plane-sg", "lk"):
+            bad("flow_method", "a flow method name")
+        if not (isinstance(self.window_us, int) and self.window_us >= 500):
+            bad("window_us", "an integer >= 500 µs")
+        if self.solver not in ("planar", "general", "rotation"):
+            bad("solver", "planar, general or rotation")
+        if not (isinstance(self.baselines, tuple) and self.baselines and self.baselines[0] == 1
+                and all(isinstance(b, int) and b >= 1 for b in self.baselines)
+                and list(self.baselines) == sorted(set(self.baselines))):
+            bad("baselines", "increasing integers starting with 1")
+        if not (isinstance(self.max_events_per_window, int) and self.max_events_per_window >= 100):
+            bad("max_events_per_window", "an integer >= 100")
+        if self.robust not in ("huber", "cauchy", "none"):
+            bad("robust", "huber, cauchy or none")
+        if self.fusion not in ("batch", "isam2"):
+            bad("fusion", "batch or isam2")
+        if self.anchor not in ("groundtruth", "identity"):
+            bad("anchor", "groundtruth or identity")
+        if not (self.initial_scale > 0 and np.isfinite(self.initial_scale)):
+            bad("initial_scale", "a positive number")
+        if not (self.degenerate_sigma > 0):
+            bad("degenerate_sigma", "a positive number")
+        if not (0 <= self.flow_delay_lifetimes < 10):
+            bad("flow_delay_lifetimes", "a number in [0, 10)")
+        if not (isinstance(self.max_flow_delay_us, int) and self.max_flow_delay_us >= 0):
+            bad("max_flow_delay_us", "an integer >= 0")
+        if not (isinstance(self.bridge_windows, int) and 1 <= self.bridge_windows <= 8):
+            bad("bridge_windows", "an integer in [1, 8]")
+        if not (isinstance(self.plane_normal_gain, (int, float)) and 0 <= self.plane_normal_gain < 1):
+            bad("plane_normal_gain", "a number in [0, 1)")
+        if not (isinstance(self.max_eigen_ratio, (int, float)) and 0 < self.max_eigen_ratio <= 1):
+            bad("max_eigen_ratio", "a ratio in (0, 1]")
+        if not (isinstance(self.min_planar_events, int) and self.min_planar_events >= 0):
+            bad("min_planar_events", "an integer >= 0")
+        if not (isinstance(self.min_window_flow_events, int) and self.min_window_flow_events >= 0):
+            bad("min_window_flow_events", "an integer >= 0")
+        if not (isinstance(self.max_window_us, int) and self.max_window_us > 0):
+            bad("max_window_us", "an integer > 0 µs (never below window_us in effect)")
+        if not (isinstance(self.window_probe_us, int) and self.window_probe_us > 0):
+            bad("window_probe_us", "an integer > 0 µs")
+        return self
+
+
+@dataclasses.dataclass(frozen=True)
+class WindowRecord:
+    """One window's ego-motion, for reports: times in µs, twist in the camera frame."""
+
+    k: int
+    t_start_us: int
+    t_end_us: int
+    n_flow_events: int
+    valid: bool
+    reason: str
+    omega_rad_s: tuple[float, float, float]
+    v_units_s: tuple[float, float, float]
+    n_inliers: int
+
+
+#: Share of planar estimates below which a window's planarity test is relaxed to its budget:
+#: 77-85 % pass on the simulator, 55-73 % on the real ECD windows, 0.01 % on IMU_translBoxes.
+_THICK_SHARE = 0.1
+
+
+def _planar_events(data, max_ratio: float, budget: int):
+    """The events of a window ``(t, xn, yn, vxn, vyn, planarity)`` that the ego-motion uses:
+    planarity at most ``max_ratio``; or, where fewer than ``budget`` and fewer than
+    :data:`_THICK_SHARE` of the window pass (a recording whose planes are all thick) and the
+    window holds at least ``budget``, its ``budget`` most planar. A window with little flow
+    (the surfaces filling at the start) or with a normal share of planar estimates gains only
+    corners from relaxing: on 6-DoF seed 3 relaxing every window below 150 planar events
+    started the trajectory 0.1 s earlier on poor windows (rotation 0.32 -> 0.97 deg). NaN
+    planarity is not gated. Returns the 5 arrays without the planarity, in window order."""
+    *arrs, ratio = data
+    keep = ~(ratio > max_ratio)
+    if keep.sum() < min(budget, _THICK_SHARE * len(ratio)) and budget <= len(ratio):
+        order = np.argsort(np.where(np.isnan(ratio), -np.inf, ratio), kind="stable")
+        keep = np.zeros(len(ratio), bool)
+        keep[order[:budget]] = True
+    if keep.all():
+        return tuple(arrs)
+    return tuple(a[keep] for a in arrs)
+
+
+class _Windows:
+    """Buffers valid-flow events by window: window k holds flow times in [t0 + k w, t0 + (k+1) w).
+
+    Flow times are at most ``max_delay_us`` before the event times, so window k is complete once
+    the stream has reached ``t0 + (k+1) w + max_delay_us``. ``t0`` is the time of the first
+    event with flow (set by the caller, else the first flow time); events whose flow time falls
+    before it are not used and are counted in ``dropped``.
+    """
+
+    def __init__(self, window_us: int, max_delay_us: int):
+        self.w = window_us
+        self.max_delay = max_delay_us
+        self.t0 = None
+        self.parts: dict[int, list] = {}
+        self.dropped = 0
+
+    def add(self, t_flow, xn, yn, vxn, vyn, planarity, t_now: int) -> list[int]:
+        """Add events (any order of ``t_flow``); returns the windows completed once the stream
+        has reached ``t_now`` (in order)."""
+        if len(t_flow):
+            if self.t0 is None:
+                self.t0 = int(t_flow.min())
+            k = (t_flow - self.t0) // self.w
+            keep = k >= 0
+            self.dropped += int((~keep).sum())
+            order = np.argsort(k, kind="stable")
+            order = order[keep[order]]
+            ks = k[order]
+            bounds = np.flatnonzero(np.diff(ks)) + 1
+            for s, e in zip(np.r_[0, bounds], np.r_[bounds, len(ks)]):
+                if e > s:
+                    sel = order[s:e]
+                    self.parts.setdefault(int(ks[s]), []).append(
+                        (t_flow[sel], xn[sel], yn[sel], vxn[sel], vyn[sel], planarity[sel]))
+        if self.t0 is None:
+            return []
+        last_complete = (t_now - self.max_delay - self.t0) // self.w - 1
+        return sorted(j for j in self.parts if j <= last_complete)
+
+    def pop(self, j: int):
+        parts = self.parts.pop(j, [])
+        if not parts:
+            return tuple(np.empty(0) for _ in range(6))
+        return tuple(np.concatenate([p[i] for p in parts]) for i in range(6))
+
+    def remaining(self) -> list[int]:
+        return sorted(self.parts)
+
+
+def _subsample(arrs, n_max: int):
+    n = len(arrs[0])
+    if n <= n_max:
+        return arrs
+    idx = np.linspace(0, n - 1, n_max).round().astype(np.int64)
+    return tuple(a[idx] for a in arrs)
+
+
+class VoFrontend:
+    """Flow chunks in (:meth:`add`, in stream order, then :meth:`finish`), window estimates and
+    relative-pose measurements out.
+
+    After :meth:`finish`: ``records`` (one :class:`WindowRecord` per window, from the first
+    window), ``measurements`` (k -> k+1 of every window, bridges and long baselines, in keyframe
+    indices from window 0), ``t0_us`` and ``window_us`` (keyframe k is at ``t0 + k w``),
+    ``degenerate`` (windows with a constant-velocity stand-in), ``bridged``, ``n_events``.
+    ``on_window(k, t_end_us, estimate)`` is called for each window as it is solved.
+    """
+
+    def __init__(self, camera, vo: VoOptions, ego: EgoMotionOptions,
+                 on_window: Callable[[int, int, EgoMotionEstimate], None] | None = None):
+        self.camera = camera
+        self.vo = vo
+        self.on_window = on_window
+        if vo.solver == "planar":
+            self.tracker = PlanarTracker(ego, distance=vo.initial_scale,
+                                         normal_gain=vo.plane_normal_gain)
+        elif vo.solver == "general":
+            self.tracker = DepthScaleTracker(ego, initial_speed=vo.initial_scale)
+        else:
+            self.tracker = None
+        self.ego_solver = dataclasses.replace(ego, solver=vo.solver)
+        self.rotation_solver = dataclasses.replace(ego, solver="rotation")
+        self.history: deque = deque(maxlen=max(max(vo.baselines), vo.bridge_windows))
+        self.measurements: list[RelativePoseMeasurement] = []
+        self.records: list[WindowRecord] = []
+        self.degenerate = 0
+        self.bridged = 0
+        self.n_events = 0
+        self._windows: _Windows | None = None     # made once the probe has chosen its length
+        self._pending: list = []                   # flow not yet in windows (the probe's)
+        self._t_first = None                       # time of the first event with flow
+        self._t_last = None
+        self._last_twist = (np.zeros(3), np.zeros(3))
+        # planar tracker: update index -> (index in measurements, index in records) of the
+        # k -> k+1 measurement taken from it, so that a later branch decision revises it
+        self._planar_taken: dict[int, tuple[int, int]] = {}
+
+    @property
+    def t0_us(self) -> int | None:
+        return None if self._windows is None else self._windows.t0
+
+    @property
+    def window_us(self) -> int | None:
+        return None if self._windows is None else self._windows.w
+
+    # ------------------------------------------------------------------ stream
+    def add(self, chunk: FlowChunk) -> None:
+        """Add one chunk of flow; solves the windows it completes."""
+        vo, events, f = self.vo, chunk.events, chunk.flow
+        self.n_events += len(events)
+        if len(events):
+            self._t_last = int(events.t[-1])
+        if f.vx_n is None:
+            raise ConfigError("the VO front-end needs normalized flow (run_flow with a camera)")
+        ok = f.valid
+        if vo.min_speed_px_s > 0:
+            ok = ok & (np.hypot(f.vx, f.vy) >= vo.min_speed_px_s)
+        if not ok.any():
+            return
+        xy = self.camera.normalize_events(events.x[ok], events.y[ok])
+        if self._t_first is None:
+            self._t_first = int(events.t[ok][0])   # keyframes start with the first flow event
+        if f.t_ref_us is not None:   # PCA methods: the centroid time of each estimate's support
+            t_flow = np.maximum(f.t_ref_us[ok], events.t[ok] - vo.max_flow_delay_us)
+        else:                        # baselines: the geometric estimate of that delay
+            t_flow = events.t[ok] - np.minimum(vo.flow_delay_lifetimes * f.lifetime_s[ok] * 1e6,
+                                               vo.max_flow_delay_us).astype(np.int64)
+        planarity = f.planarity[ok] if f.planarity is not None else np.full(int(ok.sum()), np.nan)
+        self._pending.append((t_flow, xy[:, 0], xy[:, 1], f.vx_n[ok], f.vy_n[ok], planarity,
+                              self._t_last))
+        if self._windows is None:
+            if self._t_last - self._t_first < vo.window_probe_us:
+                return
+            self._start()
+        self._feed()
+
+    def finish(self) -> None:
+        """Solve the windows the stream covers and apply the planar tracker's last revisions."""
+        if self._windows is None:
+            if self._t_first is None:
+                return
+            self._start()
+            self._feed()
+        wins = self._windows
+        for j in wins.remaining():
+            # the stream ended inside the last window: keep it only if the stream covers it
+            if wins.t0 + (j + 1) * wins.w - 1 > self._t_last:
+                break
+            self._fill_gaps(j)
+            self._solve(j, wins.pop(j))
+        if self.vo.solver == "planar":
+            self._revise(self.tracker.finish())
+
+    def _start(self) -> None:
+        n = sum(len(q[0]) for q in self._pending)
+        w_us = _window_length(n, self._t_last - self._t_first, self.vo)
+        vo = self.vo
+        self._windows = _Windows(w_us, vo.max_flow_delay_us if vo.flow_delay_lifetimes > 0 else 0)
+        self._windows.t0 = self._t_first
+        self._dt = w_us * 1e-6
+        self._big = np.diag([vo.degenerate_sigma ** 2 * self._dt * self._dt] * 6)
+
+    def _feed(self) -> None:
+        for item in self._pending:
+            for j in self._windows.add(*item):
+                self._fill_gaps(j)
+                self._solve(j, self._windows.pop(j))
+        self._pending = []
+
+    def _fill_gaps(self, j: int) -> None:
+        """Windows without any valid-flow event before ``j`` get an (empty, degenerate) estimate."""
+        while len(self.records) < j:
+            self._solve(len(self.records), self._windows.pop(len(self.records)))
+
+    # ------------------------------------------------------------------ one window
+    def _revise(self, revisions: dict) -> None:
+        for u, new in revisions.items():
+            m_i, r_i = self._planar_taken[u]
+            R, tr, cov = relative_pose(new, self._dt)
+            old = self.measurements[m_i]
+            self.measurements[m_i] = RelativePoseMeasurement(old.i, old.j, R, tr, _graph_cov(cov))
+            self.records[r_i] = dataclasses.replace(
+                self.records[r_i], omega_rad_s=tuple(float(a) for a in new.omega_rad_s),
+                v_units_s=tuple(float(a) for a in new.v))
+
+    def _solve(self, j: int, data) -> None:
+        vo, tracker, dt, big = self.vo, self.tracker, self._dt, self._big
+        wins = self._windows
+        n_flow = len(data[0])
+        data = _planar_events(data, vo.max_eigen_ratio, vo.min_planar_events)
+        sub = _subsample(data, vo.max_events_per_window)
+        if tracker is not None:
+            est = tracker.update(sub[1], sub[2], sub[3], sub[4], sub[0].astype(np.int64))
+            if vo.solver == "planar" and est.valid:
+                self._planar_taken[tracker.n_updates - 1] = (len(self.measurements),
+                                                             len(self.records))
+        else:
+            est = estimate_window(sub[1], sub[2], sub[3], sub[4], sub[0].astype(np.int64),
+                                  self.ego_solver)
+        if self.on_window is not None:
+            self.on_window(j, int(wins.t0 + (j + 1) * wins.w), est)
+        if est.valid:
+            R, tr, cov = relative_pose(est, dt)   # (planar: its index is in _planar_taken)
+            if vo.solver == "rotation":
+                cov = cov + np.diag([0, 0, 0] + [vo.degenerate_sigma ** 2 * dt * dt] * 3)
+            omega, v = est.omega_rad_s, est.v if vo.solver != "rotation" else np.zeros(3)
+            self._last_twist = (omega.copy(), v.copy())
+        else:
+            # the window's own events failed: estimate it together with the windows before it
+            # (the measurement j+1-b -> j+1 keeps its real covariance); the k -> k+1 stand-in
+            # below keeps the graph connected either way
+            bridge = _bridge(data, self.history, vo, self.ego_solver, tracker, dt)
+            if bridge is not None:
+                self.bridged += 1
+                b, R_b, t_b, cov_b, self._last_twist = bridge
+                self.measurements.append(RelativePoseMeasurement(j + 1 - b, j + 1, R_b, t_b, cov_b))
+            else:
+                self.degenerate += 1
+            cov = big.copy()
+            if est.omega_valid:
+                omega = est.omega_rad_s
+                cov[:3, :3] = _rotation_cov(est.omega_covariance, dt, big[:3, :3])
+            elif bridge is not None:
+                omega = self._last_twist[0]
+            else:
+                # the full model failed (no plane, parallel directions, ...): the rotation-only
+                # model on the same events still measures omega whenever it is well posed (its
+                # translational flow then adds to its residual scale and covariance)
+                rot = estimate_window(sub[1], sub[2], sub[3], sub[4], sub[0].astype(np.int64),
+                                      self.rotation_solver)
+                if rot.valid:
+                    omega = rot.omega_rad_s
+                    cov[:3, :3] = _rotation_cov(rot.covariance, dt, big[:3, :3])
+                else:
+                    omega = self._last_twist[0]
+            v = self._last_twist[1]
+            R, tr = se3_exp(omega, v, dt)
+        self.measurements.append(RelativePoseMeasurement(j, j + 1, R, tr, _graph_cov(cov)))
+        self.records.append(WindowRecord(j, int(wins.t0 + j * wins.w), int(wins.t0 + (j + 1) * wins.w),
+                                         n_flow, bool(est.valid), est.reason.name,
+                                         tuple(float(a) for a in omega), tuple(float(a) for a in v),
+                                         int(est.n_inliers)))
+        # longer baselines: one window over the last b windows, scaled like the tracker
+        self.history.append(data)
+        for b in vo.baselines[1:]:
+            # (an open planar branch choice: which candidate of the long window would match it
+            # is not known yet, so the long baselines wait for a resolved tracker)
+            if len(self.history) < b or not est.valid or vo.solver == "rotation" or est.ambiguous:
+                continue
+            span = _span_pose(list(self.history)[-b:], tracker, vo, self.ego_solver, dt)
+            if span is not None:
+                _, R, tr, cov = span
+                self.measurements.append(RelativePoseMeasurement(j + 1 - b, j + 1, R, tr, cov))
+        if vo.solver == "planar":
+            self._revise(tracker.take_revisions())
+
+
+def _window_length(n_flow: int, span_us: int, vo: VoOptions) -> int:
+    """Keyframe spacing, µs: the smallest multiple of ``vo.window_us`` that holds
+    ``vo.min_window_flow_events`` at ``n_flow`` valid-flow events per ``span_us``, at most
+    ``vo.max_window_us``."""
+    if n_flow <= 0 or span_us <= 0:
+        return vo.window_us
+    per_window = n_flow * vo.window_us / span_us
+    k = max(1, math.ceil(vo.min_window_flow_events / per_window))
+    return int(min(k, max(1, vo.max_window_us // vo.window_us)) * vo.window_us)
+
+
+def _bridge(data, history: deque, vo: VoOptions, ego_solver: EgoMotionOptions, tracker,
+            dt: float):
+    """A failed window ``j`` estimated together with the windows before it.
+
+    The events of windows ``j+1-b .. j`` (``history`` holds the windows before ``j``), for
+    ``b = 2 .. bridge_windows``, the shortest that gives a valid estimate: over a longer window
+    the flow directions spread more (a checkerboard moving along one of its axes fires one edge
+    orientation at a time). Returns the measurement ``j+1-b -> j+1`` (:func:`_span_pose`: with
+    the tracked plane when it is known) with the estimate's own covariance in the tracker's
+    scale, as ``(b, R, t, cov)``, and the twist ``(omega rad/s, v units/s)``; None when no span
+    works (or the solver has no scale to carry: rotation-only)."""
+    past = list(history)
+    for b in range(2, vo.bridge_windows + 1):
+        if len(past) < b - 1:
+            break
+        span = _span_pose(past[len(past) - (b - 1):] + [data], tracker, vo, ego_solver, dt)
+        if span is not None:
+            est, R, tr, cov = span
+            return b, R, tr, cov, (est.omega_rad_s.copy(), est.v.copy())
+    return None
+
+
+def _span_pose(parts, tracker, vo: VoOptions, ego_solver, dt: float):
+    """One estimate over the consecutive windows ``parts`` (each ``(t, xn, yn, vxn, vyn)``):
+    with the planar tracker's plane when it is known (:meth:`PlanarTracker.span_estimate`),
+    else the solver's own fit with its translation scaled like the tracker's. Returns
+    ``(estimate, R, t, cov)`` of the ``len(parts)``-window relative pose, or None when there is
+    no valid estimate (or no scale to carry: rotation-only)."""
+    joined = tuple(np.concatenate([h[i] for h in parts]) for i in range(5))
+    sub = _subsample(joined, vo.max_events_per_window)
+    args = (sub[1], sub[2], sub[3], sub[4], sub[0].astype(np.int64))
+    est = tracker.span_estimate(*args) if vo.solver == "planar" else None
+    if est is None:
+        scale = _tracker_scale(tracker, vo.solver)
+        if scale is None:
+            return None
+        est = estimate_window(*args, ego_solver)
+        if not est.valid:
+            return None
+        est = dataclasses.replace(est, v=est.v * scale, covariance=_scale_cov(est.covariance, scale))
+    R, tr, cov = relative_pose(est, len(parts) * dt)
+    return est, R, tr, _graph_cov(cov)
+
+
+def _graph_cov(cov: np.ndarray) -> np.ndarray:
+    """A measurement covariance as the pose graph takes it: symmetric, with a 1e-12 floor."""
+    return 0.5 * (cov + cov.T) + 1e-12 * np.eye(6)
+
+
+def _rotation_cov(cov_omega: np.ndarray, dt: float, cap: np.ndarray) -> np.ndarray:
+    """Covariance (rad^2) of the rotation ``dt omega`` of a window, no larger than ``cap``."""
+    c = cov_omega * dt * dt
+    if not np.all(np.isfinite(c)) or np.trace(c) > np.trace(cap):
+        return cap.copy()
+    return c
+
+
+def _tracker_scale(tracker, solver: str) -> float | None:
+    """Factor from the single-window solver's translation units to the tracker's scale."""
+    if solver == "planar":
+        return tracker.distance
+    if solver == "general":
+        return tracker.speed
+    return None
+
+
+def _scale_cov(cov: np.ndarray, s: float) -> np.ndarray:
+    T = np.eye(cov.shape[0])
+    T[3:, 3:] *= s
+    return T @ cov @ T.T
