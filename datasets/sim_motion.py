@@ -26,6 +26,7 @@ import numpy as np
 
 from pcaflow._jit import njit
 from pcaflow.errors import ConfigError
+from pcaflow.geometry import so3_exp, so3_right_jacobian
 
 MOTIONS = ("translation", "rotation", "6dof", "forward")
 
@@ -64,44 +65,6 @@ _PRESETS = {
         rot_amp=[[0.01, 0.0], [0.01, 0.0], [0.02, 0.0]],
         rot_freq=[[0.5, 0.0], [0.6, 0.0], [0.4, 0.0]]),
 }
-
-
-def hat(v: np.ndarray) -> np.ndarray:
-    """Skew-symmetric matrices (N, 3, 3) of vectors (N, 3): ``hat(a) b = a x b``."""
-    v = np.asarray(v, np.float64)
-    out = np.zeros(v.shape[:-1] + (3, 3))
-    out[..., 0, 1], out[..., 0, 2] = -v[..., 2], v[..., 1]
-    out[..., 1, 0], out[..., 1, 2] = v[..., 2], -v[..., 0]
-    out[..., 2, 0], out[..., 2, 1] = -v[..., 1], v[..., 0]
-    return out
-
-
-def _so3_coefficients(theta: np.ndarray):
-    """``sin(a)/a``, ``(1-cos a)/a^2``, ``(a-sin a)/a^3`` of ``a = |theta|`` (series near 0)."""
-    a2 = np.einsum("...i,...i->...", theta, theta)
-    a = np.sqrt(a2)
-    small = a < 1e-4
-    safe = np.where(small, 1.0, a)
-    A = np.where(small, 1.0 - a2 / 6.0, np.sin(safe) / safe)
-    B = np.where(small, 0.5 - a2 / 24.0, (1.0 - np.cos(safe)) / safe ** 2)
-    C = np.where(small, 1.0 / 6.0 - a2 / 120.0, (safe - np.sin(safe)) / safe ** 3)
-    return A, B, C
-
-
-def so3_exp(theta: np.ndarray) -> np.ndarray:
-    """Rotation matrices (N, 3, 3) of rotation vectors (N, 3), rad (Rodrigues)."""
-    theta = np.asarray(theta, np.float64)
-    A, B, _ = _so3_coefficients(theta)
-    K = hat(theta)
-    return np.eye(3) + A[..., None, None] * K + B[..., None, None] * (K @ K)
-
-
-def so3_right_jacobian(theta: np.ndarray) -> np.ndarray:
-    """Right Jacobians (N, 3, 3): ``Exp(theta + d) ~ Exp(theta) Exp(J_r(theta) d)``."""
-    theta = np.asarray(theta, np.float64)
-    _, B, C = _so3_coefficients(theta)
-    K = hat(theta)
-    return np.eye(3) - B[..., None, None] * K + C[..., None, None] * (K @ K)
 
 
 def _sinusoids(t, amp, freq, phase, order: int) -> np.ndarray:

@@ -16,47 +16,10 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from pcaflow.errors import TrajectoryError
+from pcaflow.geometry import se3_log
 
 #: ``outside=`` choices of :meth:`Trajectory.interpolate` and the velocity methods.
 OUTSIDE_CHOICES = ("error", "clip", "nan")
-
-
-# -- SO(3) / SE(3) helpers ----------------------------------------------------------------------
-def _hat(w: np.ndarray) -> np.ndarray:
-    """(N, 3) -> (N, 3, 3) skew-symmetric matrices, ``hat(w) x = w x x``."""
-    out = np.zeros(w.shape[:-1] + (3, 3))
-    out[..., 0, 1], out[..., 0, 2] = -w[..., 2], w[..., 1]
-    out[..., 1, 0], out[..., 1, 2] = w[..., 2], -w[..., 0]
-    out[..., 2, 0], out[..., 2, 1] = -w[..., 1], w[..., 0]
-    return out
-
-
-def so3_left_jacobian_inv(phi: np.ndarray) -> np.ndarray:
-    """Inverse left Jacobian of SO(3) at rotation vectors ``phi`` (N, 3) -> (N, 3, 3).
-
-    ``J^-1 = I - W/2 + c W^2`` with ``W = hat(phi)``, ``c = (1 - (t/2) cot(t/2)) / t^2``,
-    ``t = |phi|`` (Barfoot, *State Estimation for Robotics*, eq. 7.45); series
-    ``c = 1/12 + t^2/720`` below 1e-4 rad. Valid for t < 2 pi; at t = pi, c = 1/pi^2.
-    """
-    phi = np.asarray(phi, dtype=np.float64).reshape(-1, 3)
-    th = np.linalg.norm(phi, axis=1)
-    small = th < 1e-4
-    ts = np.where(small, 1.0, th)
-    c = np.where(small, 1.0 / 12.0 + th ** 2 / 720.0,
-                 (1.0 - (ts / 2.0) / np.tan(ts / 2.0)) / ts ** 2)
-    W = _hat(phi)
-    return np.eye(3) - 0.5 * W + c[:, None, None] * (W @ W)
-
-
-def se3_log(rot: Rotation, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Logarithm of SE(3) elements ``(R, t)``: returns ``(rho, phi)``, each (N, 3).
-
-    ``phi`` is the rotation vector of ``R`` (angle in [0, pi]); ``rho = J^-1(phi) t`` so that
-    ``exp([rho, phi]^) = [[R, t], [0, 1]]``.
-    """
-    phi = rot.as_rotvec().reshape(-1, 3)
-    rho = np.einsum("nij,nj->ni", so3_left_jacobian_inv(phi), np.asarray(t).reshape(-1, 3))
-    return rho, phi
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -249,7 +212,8 @@ class Trajectory:
         """se(3) logs ``(rho, phi)`` of ``T_w_bi^-1 T_w_bj`` for index arrays i, j."""
         Ri = Rotation.from_quat(self.quat_xyzw[i])
         Rj = Rotation.from_quat(self.quat_xyzw[j])
-        return se3_log(Ri.inv() * Rj, Ri.inv().apply(self.p_w_b[j] - self.p_w_b[i]))
+        phi, rho = se3_log(Ri.inv() * Rj, Ri.inv().apply(self.p_w_b[j] - self.p_w_b[i]))
+        return rho, phi
 
     def _sample_twists(self) -> tuple[np.ndarray, np.ndarray]:
         """Body twists ``(omega_b, v_b)`` at the samples, each (N, 3): see :meth:`velocities`."""

@@ -7,9 +7,6 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
-from scipy.spatial.transform import Rotation
 
 from naive_simulator import (bilinear_periodic, events_between_samples, max_displacement,
                              plane_point, pose_P, project, render_plane, render_stripes, twist_c)
@@ -85,19 +82,6 @@ def test_state_kernel_matches_definition():
     # the numpy methods give the same values as the compiled pass
     np.testing.assert_allclose(motion.angular_velocity_c(t), w, atol=1e-13)
     np.testing.assert_allclose(motion.linear_velocity_c(t), v, atol=1e-13)
-
-
-@settings(max_examples=60, deadline=None)
-@given(st.lists(st.floats(-2.5, 2.5), min_size=3, max_size=3),
-       st.lists(st.floats(-1.0, 1.0), min_size=3, max_size=3))
-def test_so3_exp_and_right_jacobian(theta, direction):
-    theta, d = np.array([theta]), 1e-6 * np.array([direction])
-    R = sim_motion.so3_exp(theta)[0]
-    np.testing.assert_allclose(R, Rotation.from_rotvec(theta[0]).as_matrix(), atol=1e-12)
-    # Exp(theta + d) = Exp(theta) Exp(J_r(theta) d) to first order
-    lhs = sim_motion.so3_exp(theta + d)[0]
-    rhs = R @ Rotation.from_rotvec(sim_motion.so3_right_jacobian(theta)[0] @ d[0]).as_matrix()
-    np.testing.assert_allclose(lhs, rhs, atol=1e-11)
 
 
 @pytest.mark.parametrize("scene", sim_scene.PLANE_SCENES)

@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 from scipy.linalg import expm
 from scipy.spatial.transform import Rotation
 
-from pcaflow.datasets.trajectory import Trajectory, se3_log
+from pcaflow.datasets.trajectory import Trajectory
 from pcaflow.errors import TrajectoryError
 
 T0_US = 1_468_940_145_000_000
@@ -207,18 +207,6 @@ def test_two_poses_give_one_twist_and_one_pose_is_an_error():
     np.testing.assert_allclose(v_w, T[:, :3, :3] @ [1.0, 0, 0], atol=1e-12)
     with pytest.raises(TrajectoryError, match="at least 2"):
         tr[:1].velocities()
-
-
-def test_se3_log_inverts_the_matrix_exponential():
-    rng = np.random.default_rng(8)
-    for angle in (0.0, 1e-7, 1e-3, 1.0, 3.0, np.pi - 1e-9):
-        axis = rng.normal(size=3)
-        phi = angle * axis / np.linalg.norm(axis)
-        rho = rng.normal(size=3)
-        T = expm(twist_matrix(rho, phi))
-        r, p = se3_log(Rotation.from_matrix(T[:3, :3]), T[:3, 3])
-        np.testing.assert_allclose(p[0], phi, atol=1e-9)
-        np.testing.assert_allclose(r[0], rho, atol=1e-7 if angle > 3 else 1e-11)
 
 
 # -- matrices, relative poses, offsets --------------------------------------------------------

@@ -29,6 +29,7 @@ import numpy as np
 from scipy import stats
 
 from pcaflow._jit import njit
+from pcaflow.geometry import tangent_basis, vee
 from pcaflow.vo.motion_field import normal_flow_rows, planar_flow_rows
 
 #: Tuning constants (in units of the robust residual scale) for 95 % Gaussian efficiency.
@@ -394,10 +395,6 @@ class PlaneCandidate:
     positive_fraction: float
 
 
-def vee(K: np.ndarray) -> np.ndarray:
-    return np.array([K[2, 1], K[0, 2], K[1, 0]])
-
-
 def decompose_planar(M: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """All ``(omega, w, N)`` with ``-([omega]x + w N^T) = M + lambda I``, unit ``N``.
 
@@ -427,21 +424,6 @@ def decompose_planar(M: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, np.nda
             w, Nn = sign * w_norm * a, sign * N
             out.append((vee((H - np.outer(w, Nn) - (H - np.outer(w, Nn)).T) / 2.0), w, Nn))
     return out
-
-
-def tangent_basis(n: np.ndarray) -> np.ndarray:
-    """3x2 orthonormal basis of the plane orthogonal to the unit vector ``n``."""
-    e = np.eye(3)[int(np.argmin(np.abs(n)))]
-    t1 = _cross3(n, e)
-    t1 /= np.linalg.norm(t1)
-    return np.stack([t1, _cross3(n, t1)], axis=1)
-
-
-def _cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``np.cross`` of two 3-vectors (same operations, without its per-call overhead)."""
-    a0, a1, a2 = float(a[0]), float(a[1]), float(a[2])
-    b0, b1, b2 = float(b[0]), float(b[1]), float(b[2])
-    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
 
 
 def planar_jacobian(x, y, c, b, omega, w, N) -> np.ndarray:

@@ -45,6 +45,7 @@ from gtsam.symbol_shorthand import B, V, X
 
 from pcaflow.datasets.imu import ImuSamples
 from pcaflow.errors import ConfigError, TrajectoryError
+from pcaflow.geometry import tangent_basis
 from pcaflow.vo.fusion import (FusionResult, PoseGraph, RelativePoseMeasurement,
                                levenberg_marquardt, pose3, robust_noise)
 
@@ -220,10 +221,9 @@ def _gyro_bias(pims, R_w_b: np.ndarray, iterations: int = 3) -> np.ndarray:
 
 
 def _tangent_basis(u: np.ndarray) -> np.ndarray:
-    a = np.array([1.0, 0.0, 0.0]) if abs(u[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    b1 = np.cross(u, a)
-    b1 /= np.linalg.norm(b1)
-    return np.stack([b1, np.cross(u, b1)], axis=1)
+    """3x2 basis of the plane orthogonal to the unit gravity direction ``u`` (crossed with x,
+    or with y where ``u`` is near x)."""
+    return tangent_basis(u, axis=0 if abs(u[0]) < 0.9 else 1)
 
 
 def _linear_init(pims, R_w_b, c, d, G: float, scale: float | None, path):

@@ -36,6 +36,8 @@ import dataclasses
 
 import numpy as np
 
+from pcaflow.geometry import hat, se3_exp, se3_log  # noqa: F401  (re-exported)
+
 
 # -- the model -------------------------------------------------------------------------------
 def A_matrices(xn, yn) -> np.ndarray:
@@ -134,51 +136,6 @@ def plane_inverse_depth(xn, yn, normal, distance) -> np.ndarray:
     """Inverse depth ``rho = N . xbar / d`` (1/m) of the plane ``N . X = d`` along the rays."""
     nx, ny, nz = np.asarray(normal, float)
     return (nx * np.asarray(xn, float) + ny * np.asarray(yn, float) + nz) / float(distance)
-
-
-# -- rigid motion ----------------------------------------------------------------------------
-def hat(w) -> np.ndarray:
-    """Skew matrix ``[w]x`` of a 3-vector, so that ``hat(a) @ b = a x b``."""
-    x, y, z = np.asarray(w, float)
-    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
-
-
-def _so3_exp_and_V(phi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``Exp(phi)`` and the left Jacobian ``V(phi)`` of SO(3) (Barfoot 2017, eqs. 7.14, 7.77)."""
-    th = float(np.linalg.norm(phi))
-    K = hat(phi)
-    if th < 1e-5:
-        # Taylor series to third order: exact to rounding for |phi| < 1e-5.
-        R = np.eye(3) + K + K @ K / 2.0
-        V = np.eye(3) + K / 2.0 + K @ K / 6.0
-        return R, V
-    a = np.sin(th) / th
-    b = (1.0 - np.cos(th)) / th ** 2
-    c = (th - np.sin(th)) / th ** 3
-    return np.eye(3) + a * K + b * K @ K, np.eye(3) + b * K + c * K @ K
-
-
-def se3_exp(omega, v, dt: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
-    """``Exp(dt (omega, v))``: rotation (3, 3) and translation (3,) of the SE(3) exponential.
-
-    For a camera moving with the constant body twist ``(omega, v)`` (rad/s, units/s) for ``dt``
-    seconds this is ``T_start_end``, the end pose in the start frame.
-    """
-    phi = np.asarray(omega, float) * float(dt)
-    rho = np.asarray(v, float) * float(dt)
-    R, V = _so3_exp_and_V(phi)
-    return R, V @ rho
-
-
-def se3_log(R, t) -> tuple[np.ndarray, np.ndarray]:
-    """Inverse of :func:`se3_exp` with ``dt = 1``: ``(phi, rho)`` for rotation angle < pi."""
-    R = np.asarray(R, float)
-    cos_th = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
-    th = float(np.arccos(cos_th))
-    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    phi = w / 2.0 if th < 1e-5 else w * (th / (2.0 * np.sin(th)))
-    _, V = _so3_exp_and_V(phi)
-    return phi, np.linalg.solve(V, np.asarray(t, float))
 
 
 # -- synthetic data for tests and simulations ------------------------------------------------
