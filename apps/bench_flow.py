@@ -17,9 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-from pcaflow.datasets.bench_io import environment_line
+from pcaflow.apps.bench_io import environment_line
 from pcaflow.datasets.events import EventArray, EventSource
-from pcaflow.datasets.simulator import SimulatorOptions, simulate
+from pcaflow.datasets.sim.simulator import SimulatorOptions, simulate
 from pcaflow.flow.experiments import ALL_METHODS, run_method
 
 
@@ -65,7 +65,7 @@ def bench_flow(duration_s: float = 1.0, repeats: int = 5, methods=ALL_METHODS,
 
 
 def _memory_run(ev: EventArray, n_events: int, workdir, log) -> dict:
-    from pcaflow.datasets.hdf5 import write_h5
+    from pcaflow.datasets.formats.hdf5 import write_h5
 
     reps = max(1, int(np.ceil(n_events / len(ev))))
     with tempfile.TemporaryDirectory(dir=workdir) as d:

@@ -15,9 +15,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from pcaflow.datasets.bench_io import environment_line
+from pcaflow.apps.bench_io import environment_line
 from pcaflow.datasets.registry import open_sequence
-from pcaflow.datasets.simulator import run_simulation
+from pcaflow.datasets.sim.simulator import run_simulation
 from pcaflow.vo.pipeline import default_vo_options, run_vo
 
 

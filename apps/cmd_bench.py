@@ -8,7 +8,7 @@ from pathlib import Path
 
 
 BENCHES = {
-    "io": ("pcaflow.datasets.bench_io", "bench_text_parse",
+    "io": ("pcaflow.apps.bench_io", "bench_text_parse",
            "ECD text parse rate, and peak RSS while streaming a large events.txt"),
     "flow": ("pcaflow.apps.bench_flow", "bench_flow",
              "us/event of every flow method in one process (medians, ratios to PCA), and peak "

@@ -73,7 +73,7 @@ def resolve_options(method: str, config_path: str | None, cli: dict) -> dict:
 
 
 def run(args) -> int:
-    from pcaflow.datasets.flow_file import FlowFileWriter
+    from pcaflow.datasets.formats.flow_file import FlowFileWriter
     from pcaflow.datasets.registry import open_sequence
     from pcaflow.flow.run import run_flow
 

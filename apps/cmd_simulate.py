@@ -80,7 +80,7 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
-    from pcaflow.datasets.simulator import run_simulation
+    from pcaflow.datasets.sim.simulator import run_simulation
 
     extra = {field: getattr(args, flag) for flag, field in _OPTION_FLAGS.items()
              if getattr(args, flag) is not None}

@@ -40,7 +40,7 @@ def add_parser(sub) -> None:
 def run(args) -> int:
     from pcaflow.atomic import atomic_open
     from pcaflow.datasets.registry import open_sequence
-    from pcaflow.datasets.trajectory_io import write_tum
+    from pcaflow.datasets.formats.trajectory_io import write_tum
     from pcaflow.vo.pipeline import default_vo_options, run_vo
 
     out = Path(args.out)

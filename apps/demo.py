@@ -9,12 +9,12 @@ import numpy as np
 
 from pcaflow.config import to_toml
 from pcaflow.atomic import atomic_open
-from pcaflow.datasets.flow_file import FlowFileWriter
+from pcaflow.datasets.formats.flow_file import FlowFileWriter
 from pcaflow.datasets.registry import open_sequence
-from pcaflow.datasets.simulator import read_groundtruth_flow, run_simulation
+from pcaflow.datasets.sim.simulator import read_groundtruth_flow, run_simulation
 from pcaflow.flow.metrics import flow_errors, lifetime_errors
 from pcaflow.apps.eval_report import write_report
-from pcaflow.datasets.trajectory_io import write_tum
+from pcaflow.datasets.formats.trajectory_io import write_tum
 from pcaflow.vo.pipeline import default_vo_options, run_vo
 from pcaflow.vo.trajectory_metrics import evaluate_trajectory
 

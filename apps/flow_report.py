@@ -14,9 +14,9 @@ from pathlib import Path
 import numpy as np
 
 from pcaflow.atomic import atomic_open, atomic_path
-from pcaflow.datasets.bench_io import environment_line
+from pcaflow.apps.bench_io import environment_line
 from pcaflow.datasets.registry import read_events
-from pcaflow.datasets.simulator import SimulatorOptions, simulate
+from pcaflow.datasets.sim.simulator import SimulatorOptions, simulate
 from pcaflow.flow import experiments as X
 
 

@@ -21,9 +21,9 @@ import numpy as np
 
 from pcaflow.apps.cmd_vo_eval import DEFAULT_SEEDS
 from pcaflow.atomic import atomic_open
-from pcaflow.datasets.bench_io import environment_line
+from pcaflow.apps.bench_io import environment_line
 from pcaflow.datasets.registry import open_sequence
-from pcaflow.datasets.simulator import run_simulation
+from pcaflow.datasets.sim.simulator import run_simulation
 from pcaflow.vo.pipeline import default_vo_options, run_vo
 from pcaflow.vo.trajectory_metrics import evaluate_trajectory
 
@@ -124,7 +124,7 @@ def run_vo_eval(out_md: Path, data_dir: Path | None, seeds=DEFAULT_SEEDS, durati
     sim = simulated_rows(seeds=seeds, duration_s=duration_s, log=log)
     real = ecd_rows(data_dir, log=log) if data_dir is not None and Path(data_dir).is_dir() else []
     from pcaflow.datasets.events import ArraySource
-    from pcaflow.datasets.simulator import SimulatorOptions, simulate
+    from pcaflow.datasets.sim.simulator import SimulatorOptions, simulate
     sharp_sources = [(f"simulated {m}", ArraySource(simulate(SimulatorOptions(motion=m, duration_s=0.5)).events))
                      for m in ("6dof", "translation")]
     if data_dir is not None and Path(data_dir).is_dir():

@@ -30,9 +30,9 @@ def convert(src_path: str | os.PathLike, dst_path: str | os.PathLike, *, progres
         raise ConfigError(f"{dst}: output would overwrite the input")
     src = open_events(src_path, **open_options)
     if kind == ".txt":
-        from pcaflow.datasets.ecd import write_events_txt
+        from pcaflow.datasets.formats.ecd import write_events_txt
         write_events_txt(dst, src, progress=progress)
     else:
-        from pcaflow.datasets.hdf5 import write_h5
+        from pcaflow.datasets.formats.hdf5 import write_h5
         write_h5(dst, src)
     return src

@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 
 from pcaflow.atomic import atomic_open
-from pcaflow.datasets.trajectory_io import _euroc_table, _order, _whitespace_table, _write_rows
+from pcaflow.datasets.formats.trajectory_io import _euroc_table, _order, _whitespace_table, _write_rows
 from pcaflow.errors import TrajectoryError
 
 #: Largest plausible angular velocity, rad/s per axis (about 5,700 deg/s, beyond the widest

@@ -11,11 +11,11 @@ PEAK_BIN_US = 10_000
 
 #: Where the sensor size comes from, for readers whose metadata does not say (by module).
 _SENSOR_SOURCE_BY_READER = {
-    "pcaflow.datasets.ecd": "default 240x180 (ECD text stores no size)",
-    "pcaflow.datasets.aedat4": "stream header (sizeX x sizeY)",
-    "pcaflow.datasets.hdf5": "file attributes width/height, else the DSEC default 640x480",
-    "pcaflow.datasets.rosbag": "first event message (width, height)",
-    "pcaflow.datasets.matlab": "default 128x128 (DVS128; .mat stores no size)",
+    "pcaflow.datasets.formats.ecd": "default 240x180 (ECD text stores no size)",
+    "pcaflow.datasets.formats.aedat4": "stream header (sizeX x sizeY)",
+    "pcaflow.datasets.formats.hdf5": "file attributes width/height, else the DSEC default 640x480",
+    "pcaflow.datasets.formats.rosbag": "first event message (width, height)",
+    "pcaflow.datasets.formats.matlab": "default 128x128 (DVS128; .mat stores no size)",
 }
 
 #: Keys of ``Sequence.extra`` summarized by a count instead of printed.

@@ -63,7 +63,7 @@ def format_module(path: str | os.PathLike):
             raise EventFileError(p, f"unknown event file type {p.suffix!r}; readable: {SUPPORTED}")
         if name == "aedat":
             name = _aedat_version(p)
-    return importlib.import_module(f"pcaflow.datasets.{name}")
+    return importlib.import_module(f"pcaflow.datasets.formats.{name}")
 
 
 _AEDAT_VERSIONS = {b"#!AER-DAT2.0": "aedat2", b"#!AER-DAT3.1": "aedat3", b"#!AER-DAT4.0": "aedat4"}

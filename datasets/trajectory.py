@@ -31,7 +31,7 @@ class Trajectory:
     ``quat_xyzw``: float64 (N, 4) unit quaternion of the rotation world <- body (Hamilton, x y z w).
 
     ``repairs``: counted changes a reader made ({"dropped_missing": n, ...}, see
-    :mod:`pcaflow.datasets.trajectory_io`); ``info``: where the poses came from ("path",
+    :mod:`pcaflow.datasets.formats.trajectory_io`); ``info``: where the poses came from ("path",
     "format", "body", ...). Neither takes part in the math. All methods return new objects.
     """
 

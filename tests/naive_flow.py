@@ -169,21 +169,25 @@ def _spread(per_call, visited):
 
 
 def _run(events, per_event, refractory, activity, refresh_us=0, visited=None):
-    """``refresh_us``: ``PcaFlowOptions.surface_refresh_us``; an accepted event whose pixel's
-    surface time is younger than that keeps the surface as it is and gets no flow.
+    """``refresh_us``: ``PcaFlowOptions.surface_refresh_us``; an accepted event less than that
+    after its pixel's previous accepted event (same polarity) continues that passage: the
+    surface keeps the passage's first event and the event gets no flow.
     ``visited``: a list that receives the indices of the events that reached ``per_event``
     (then a sixth item ``(n_events, visited)`` is returned)."""
     filt = NaiveFilter(events.width, events.height, refractory, activity)
     surface = {}
+    fired = {}                       # (p, x, y) -> time of the previous accepted event
     n = len(events)
     out = (np.full(n, np.nan), np.full(n, np.nan), np.full(n, np.nan), np.zeros(n, np.uint8),
            events.t.copy())
     for i, (t, x, y, p) in enumerate(zip(events.t.tolist(), events.x.tolist(),
                                          events.y.tolist(), events.p.tolist())):
         code = filt(x, y, p, t)
-        prev = surface.get((p, x, y))
-        if code == OK and refresh_us > 0 and prev is not None and t - prev < refresh_us:
-            code = int(Reason.FILTERED_REFRACTORY)          # a re-fire: the surface keeps prev
+        if code == OK:
+            prev = fired.get((p, x, y))
+            fired[(p, x, y)] = t
+            if refresh_us > 0 and prev is not None and t - prev < refresh_us:
+                code = int(Reason.FILTERED_REFRACTORY)      # the passage goes on: keep its first
         if code == OK:
             surface[(p, x, y)] = t
             if visited is not None:

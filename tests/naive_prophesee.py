@@ -2,7 +2,7 @@
 
 The decoders take the binary part of a file (the bytes after the ``%`` header and, for DAT, the
 two type/size bytes) and walk it one word at a time with plain Python integers. They follow the
-conventions of ``pcaflow.datasets.prophesee_kernels`` (drop and count events that come before a
+conventions of ``pcaflow.datasets.formats.prophesee_kernels`` (drop and count events that come before a
 time base / row / vector base; a time counter that steps back by more than half its range has
 wrapped). They return a :class:`Decoded` with the byte offset (relative to the start of ``data``)
 of the word behind each event, and the first error, if any, as ``(relative byte offset, reason)``.

@@ -1,7 +1,7 @@
 """Slow, obviously-correct references for the simulator's kernels (pure Python / numpy).
 
-Each function mirrors one kernel of :mod:`pcaflow.datasets.sim_render`,
-:mod:`pcaflow.datasets.sim_events` or :mod:`pcaflow.datasets.sim_motion` with the plainest
+Each function mirrors one kernel of :mod:`pcaflow.datasets.sim.render`,
+:mod:`pcaflow.datasets.sim.events` or :mod:`pcaflow.datasets.sim.motion` with the plainest
 formulation available (scipy rotations, explicit loops, finite differences) so that the two
 can be compared on tiny inputs.
 """

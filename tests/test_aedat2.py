@@ -12,8 +12,9 @@ import numpy as np
 import pytest
 
 import naive_aedat as N
-from pcaflow.datasets import aedat2, registry
-from pcaflow.datasets import aedat_kernels as K
+from pcaflow.datasets import registry
+from pcaflow.datasets.formats import aedat2
+from pcaflow.datasets.formats import aedat_kernels as K
 from pcaflow.errors import ConfigError, EventFileError
 
 REAL = ("aedat2", "IMU_translBoxes.aedat")

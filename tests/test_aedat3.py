@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 import naive_aedat as N
-from pcaflow.datasets import aedat3, registry
+from pcaflow.datasets import registry
+from pcaflow.datasets.formats import aedat3
 from pcaflow.errors import EventFileError
 
 

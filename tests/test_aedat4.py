@@ -9,7 +9,9 @@ import aedat
 import numpy as np
 import pytest
 
-from pcaflow.datasets import aedat4, registry
+from pcaflow.datasets import registry
+
+from pcaflow.datasets.formats import aedat4
 from pcaflow.datasets.events import EventArray
 from pcaflow.errors import EventFileError
 

@@ -12,7 +12,7 @@ from hypothesis import given, settings, strategies as st
 
 from naive_ecd import format_line, parse_lines
 from pcaflow.datasets import open_events, open_sequence, read_events
-from pcaflow.datasets.ecd import format_events_txt, write_events_txt
+from pcaflow.datasets.formats.ecd import format_events_txt, write_events_txt
 from pcaflow.datasets.events import EventArray
 from pcaflow.errors import EventFileError
 

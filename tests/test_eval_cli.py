@@ -8,7 +8,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from pcaflow.datasets.trajectory import Trajectory
-from pcaflow.datasets.trajectory_io import write_ecd_groundtruth, write_tum
+from pcaflow.datasets.formats.trajectory_io import write_ecd_groundtruth, write_tum
 from pcaflow.vo.trajectory_metrics import evaluate_trajectory
 
 

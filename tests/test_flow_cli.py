@@ -10,7 +10,7 @@ import pytest
 
 from pcaflow.config import load_toml
 from pcaflow.datasets import read_events
-from pcaflow.datasets.flow_file import read_flow_npz
+from pcaflow.datasets.formats.flow_file import read_flow_npz
 from pcaflow.vo.rerun_bridge import read_entities
 
 SEQ = "ecd_windows/shapes_translation"

@@ -163,7 +163,7 @@ def test_noise_rejection_on_moving_edges_with_uniform_noise():
 
 
 def test_noise_rejection_on_the_simulator():
-    sim = pytest.importorskip("pcaflow.datasets.simulator")
+    sim = pytest.importorskip("pcaflow.datasets.sim.simulator")
     res = sim.simulate(sim.SimulatorOptions(scene="shapes", motion="6dof", duration_s=0.4,
                                             noise_rate_hz=1.0, width=120, height=90, seed=1))
     r = EventFilter(120, 90).apply(res.events)

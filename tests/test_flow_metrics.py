@@ -48,7 +48,7 @@ def test_accuracy_table_scores_pca_also_at_its_reference_time():
     """With ``gt_normal_at``, the PCA family is scored against the ground truth at ``t_ref_us``
     too; a ground truth that does not change in time gives the same errors at both times, and a
     method without a reference time (lk) gets none."""
-    from pcaflow.datasets.simulator import SimulatorOptions, simulate
+    from pcaflow.datasets.sim.simulator import SimulatorOptions, simulate
     from pcaflow.flow.experiments import accuracy_table
     sim = simulate(SimulatorOptions(scene="checkerboard", motion="translation", duration_s=0.15,
                                     seed=0, width=120, height=90))

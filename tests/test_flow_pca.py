@@ -233,7 +233,7 @@ def test_adaptive_time_scale_makes_the_flow_independent_of_the_time_unit():
 def test_stripes_lifetimes_on_the_simulator():
     """The paper's lifetime benchmark (Table 1) on the simulated two-stripes scene: the two
     modes of the estimated lifetime are the two stripes' 1 / speed."""
-    sim = pytest.importorskip("pcaflow.datasets.simulator")
+    sim = pytest.importorskip("pcaflow.datasets.sim.simulator")
     res = sim.simulate(sim.SimulatorOptions(scene="stripes", duration_s=0.6, seed=2))
     r = make_estimator("pca", res.events.width, res.events.height).process(res.events)
     ok = r.valid & ~res.is_noise & np.isfinite(res.lifetime_s)

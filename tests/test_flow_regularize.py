@@ -141,7 +141,7 @@ def test_weighted_narrows_the_stripes_lifetime_distribution():
     """Paper §5.3: weighted PCA gives the thinnest lifetime distribution. Measured on the
     simulated stripes (6 ms and 12 ms lifetimes): interquartile range 0.24 -> 0.17 ms and
     2.4 -> 1.6 ms."""
-    sim = pytest.importorskip("pcaflow.datasets.simulator")
+    sim = pytest.importorskip("pcaflow.datasets.sim.simulator")
     res = sim.simulate(sim.SimulatorOptions(scene="stripes", duration_s=0.6, seed=2))
     ev = res.events
     lives = {m: make_estimator(m, ev.width, ev.height).process(ev) for m in ("pca", "pca-weighted")}

@@ -70,9 +70,9 @@ def _ecd_lines(n=SEED_EVENTS) -> bytes:
 def build_seeds(folder: Path) -> dict[str, Path]:
     """Seed files of every input kind, written into ``folder`` from the real recordings."""
     from pcaflow.config import to_toml
-    from pcaflow.datasets import aedat4, ecd, hdf5
+    from pcaflow.datasets.formats import aedat4, ecd, hdf5
     from pcaflow.datasets.imu import write_ecd_imu
-    from pcaflow.datasets.trajectory_io import read_ecd_groundtruth, write_tum
+    from pcaflow.datasets.formats.trajectory_io import read_ecd_groundtruth, write_tum
     from pcaflow.flow.run import default_options
 
     folder.mkdir(parents=True, exist_ok=True)
@@ -101,7 +101,7 @@ def build_seeds(folder: Path) -> dict[str, Path]:
         f.write(b"MATLAB 7.3 MAT-file".ljust(116, b" ") + bytes(8) + b"\x00\x02IM")
     seeds["mat_v73"] = folder / "stripes_v73.mat"
     # Prophesee, AEDAT 2: the header and about 64 kB of whole 8-byte records of the real files
-    from pcaflow.datasets import aedat2, prophesee
+    from pcaflow.datasets.formats import aedat2, prophesee
     for kind, src, header in (("evt2", SHARED / "prophesee" / "evt2_sample.raw", prophesee),
                               ("evt3", SHARED / "prophesee" / "evt3_sample.raw", prophesee),
                               ("dat", SHARED / "prophesee" / "ncars_sample.dat", prophesee),
@@ -245,7 +245,7 @@ def _read_sized(width: int, height: int):
 def _read_module(module: str):
     def read(path: Path) -> None:
         import importlib
-        seq = importlib.import_module(f"pcaflow.datasets.{module}").open_sequence(path)
+        seq = importlib.import_module(f"pcaflow.datasets.formats.{module}").open_sequence(path)
         _check_events(seq.events)
         _check_imu(seq.imu)
         _check_traj(seq.groundtruth)
@@ -259,7 +259,7 @@ def _read_calib(path: Path) -> None:
 
 def _read_traj(fmt: str):
     def read(path: Path) -> None:
-        from pcaflow.datasets.trajectory_io import read_trajectory
+        from pcaflow.datasets.formats.trajectory_io import read_trajectory
         _check_traj(read_trajectory(path, fmt=fmt, t0_us=1_000_000))
     return read
 

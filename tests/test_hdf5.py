@@ -9,7 +9,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from pcaflow.datasets import aedat4, hdf5, registry
+from pcaflow.datasets import registry
+
+from pcaflow.datasets.formats import aedat4, hdf5
 from pcaflow.datasets.events import ArraySource, EventArray
 from pcaflow.errors import ConfigError, EventFileError
 

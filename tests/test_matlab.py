@@ -7,7 +7,9 @@ import numpy as np
 import pytest
 import scipy.io
 
-from pcaflow.datasets import matlab, registry
+from pcaflow.datasets import registry
+
+from pcaflow.datasets.formats import matlab
 from pcaflow.datasets.events import EventArray
 from pcaflow.errors import EventFileError
 

@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 import naive_prophesee as N
 from pcaflow.datasets import registry
-from pcaflow.datasets.prophesee import (PropheseeDatSource, PropheseeRawSource, open_events,
+from pcaflow.datasets.formats.prophesee import (PropheseeDatSource, PropheseeRawSource, open_events,
                                         open_sequence, read_header)
 from pcaflow.datasets.sequence import Sequence
 from pcaflow.errors import ConfigError, EventFileError

@@ -11,7 +11,9 @@ from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2 import Writer as Writer2
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
-from pcaflow.datasets import registry, rosbag
+from pcaflow.datasets import registry
+
+from pcaflow.datasets.formats import rosbag
 from pcaflow.datasets.events import EventArray
 from pcaflow.datasets.imu import ImuSamples
 from pcaflow.datasets.trajectory import Trajectory

@@ -11,8 +11,12 @@ import pytest
 from naive_simulator import (bilinear_periodic, events_between_samples, max_displacement,
                              plane_point, pose_P, project, render_plane, render_stripes, twist_c)
 from pcaflow.calib import CameraModel
-from pcaflow.datasets import sim_events, sim_motion, sim_render, sim_scene, simulator
-from pcaflow.datasets.simulator import SimulatorOptions, simulate
+from pcaflow.datasets.sim import events as sim_events
+from pcaflow.datasets.sim import motion as sim_motion
+from pcaflow.datasets.sim import render as sim_render
+from pcaflow.datasets.sim import scene as sim_scene
+from pcaflow.datasets.sim import simulator
+from pcaflow.datasets.sim.simulator import SimulatorOptions, simulate
 from pcaflow.errors import ConfigError
 
 # A small sensor keeps the pure-Python references fast; fx scales with the width (40 px).

@@ -12,8 +12,11 @@ from naive_simulator import (bilinear_periodic, lens_max_displacement, lens_plan
                              lens_render_plane, opencv_project, opencv_ray, pose_P)
 from pcaflow.calib import CameraModel, load_kalibr_camchain
 from pcaflow.calib.distortion import distort
-from pcaflow.datasets import sim_motion, sim_render, sim_scene, simulator
-from pcaflow.datasets.simulator import SimulatorOptions, simulate
+from pcaflow.datasets.sim import motion as sim_motion
+from pcaflow.datasets.sim import render as sim_render
+from pcaflow.datasets.sim import scene as sim_scene
+from pcaflow.datasets.sim import simulator
+from pcaflow.datasets.sim.simulator import SimulatorOptions, simulate
 from pcaflow.errors import ConfigError
 
 # The ECD DAVIS240C lens (calib.txt) scaled to a 48x36 sensor, and a fisheye of the same size.

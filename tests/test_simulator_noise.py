@@ -14,8 +14,10 @@ import numpy as np
 import pytest
 
 from naive_simulator import events_between_samples
-from pcaflow.datasets import sim_events, sim_scene, simulator
-from pcaflow.datasets.simulator import SimulatorOptions, preset_options, simulate
+from pcaflow.datasets.sim import events as sim_events
+from pcaflow.datasets.sim import scene as sim_scene
+from pcaflow.datasets.sim import simulator
+from pcaflow.datasets.sim.simulator import SimulatorOptions, preset_options, simulate
 from pcaflow.errors import ConfigError
 
 QUIET = dict(noise_rate_hz=0.0, contrast_sigma=0.0, refractory_us=0)

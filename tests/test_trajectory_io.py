@@ -10,10 +10,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pcaflow.datasets import trajectory_io as tio
+from pcaflow.datasets.formats import trajectory_io as tio
 from pcaflow.datasets.trajectory import Trajectory
-from pcaflow.datasets.mocap_io import read_motive_csv, read_vicon_csv
-from pcaflow.datasets.trajectory_io import (decimal_text_to_int, read_ecd_groundtruth,
+from pcaflow.datasets.formats.mocap_io import read_motive_csv, read_vicon_csv
+from pcaflow.datasets.formats.trajectory_io import (decimal_text_to_int, read_ecd_groundtruth,
                                             read_euroc_groundtruth, read_tum,
                                             seconds_text_to_us, us_to_seconds_text,
                                             write_ecd_groundtruth, write_tum)

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from pcaflow.config import load_toml
-from pcaflow.datasets.ecd import write_events_txt
-from pcaflow.datasets.simulator import run_simulation
-from pcaflow.datasets.trajectory_io import read_tum
+from pcaflow.datasets.formats.ecd import write_events_txt
+from pcaflow.datasets.sim.simulator import run_simulation
+from pcaflow.datasets.formats.trajectory_io import read_tum
 from pcaflow.vo.rerun_bridge import read_entities
 
 

@@ -65,7 +65,7 @@ def test_A_B_matrices_reproduce_the_motion_field_and_the_normal_flow_rows():
 
 
 def test_agrees_with_the_simulator_motion_field():
-    from pcaflow.datasets.sim_motion import motion_field_px_s
+    from pcaflow.datasets.sim.motion import motion_field_px_s
     rng = np.random.default_rng(3)
     x, y = mf.random_image_points(rng, 50)
     z = rng.uniform(1, 4, 50)

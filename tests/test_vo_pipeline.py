@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from pcaflow.datasets import open_sequence
-from pcaflow.datasets.simulator import run_simulation
+from pcaflow.datasets.sim.simulator import run_simulation
 from pcaflow.vo.pipeline import default_vo_options, run_vo
 from pcaflow.vo.trajectory_metrics import evaluate_trajectory
 

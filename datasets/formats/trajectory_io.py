@@ -408,10 +408,10 @@ def read_trajectory(path: str | os.PathLike, *, fmt: str | None = None, t0_us: i
     if fmt == "euroc":
         return read_euroc_groundtruth(p, sort=sort)
     if fmt in ("motive", "vicon"):
-        from pcaflow.datasets.mocap_io import read_motive_csv, read_vicon_csv
+        from pcaflow.datasets.formats.mocap_io import read_motive_csv, read_vicon_csv
         reader = read_motive_csv if fmt == "motive" else read_vicon_csv
         return reader(p, t0_us=t0_us, body=body, sort=sort)
-    from pcaflow.datasets.rosbag import open_sequence as open_bag
+    from pcaflow.datasets.formats.rosbag import open_sequence as open_bag
     seq = open_bag(p)
     if seq.groundtruth is None:
         raise TrajectoryError(p, "bag has no geometry_msgs/PoseStamped topic")

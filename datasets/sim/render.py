@@ -6,7 +6,7 @@ undistortion table, :meth:`pcaflow.calib.CameraModel.undistortion_lut`; for a pi
 ``xn = (x - cx) / fx``, ``yn = (y - cy) / fy``), meets the plane ``z_P = 0`` at ``c + s d``,
 ``s = -c_z / d_z`` (which is also the point's depth ``Z`` in the camera); its texture
 coordinates ``(a, b) = (c_x + s d_x, c_y + s d_y)`` (metres) are looked up bilinearly in the
-periodic log-intensity texture (:mod:`pcaflow.datasets.sim_scene`). Through a lens the image is
+periodic log-intensity texture (:mod:`pcaflow.datasets.sim.scene`). Through a lens the image is
 thus rendered in distorted pixels: every sensor pixel sees the scene along its own ray.
 
 The gradient of the rendered log intensity is analytic: the bilinear interpolant's derivative
@@ -20,7 +20,7 @@ arithmetic, so its output does not depend on the table.
 Stripes scene: ``L(x, y, t) = ln(lo + (hi - lo) (1/2 + 1/2 tanh(k sin(2 pi u / P))))`` with
 ``u = x - speed(y) t - offset(y)``, gradient ``(dL/du, 0)``.
 
-All kernels are private and take arrays and scalars only; :mod:`pcaflow.datasets.simulator`
+All kernels are private and take arrays and scalars only; :mod:`pcaflow.datasets.sim.simulator`
 validates and allocates.
 """
 
@@ -262,7 +262,7 @@ _GT_CHUNK = 1 << 18
 
 
 class PlaneRenderer:
-    """Renders a :class:`~pcaflow.datasets.sim_scene.PlaneTexture` along a camera motion.
+    """Renders a :class:`~pcaflow.datasets.sim.scene.PlaneTexture` along a camera motion.
 
     ``camera``: a :class:`~pcaflow.calib.CameraModel` (pinhole or with a lens). :meth:`render`
     draws the image at a time and measures the largest displacement of any pixel's scene point
@@ -317,7 +317,7 @@ class PlaneRenderer:
 
     def speed_bound_px_s(self, t_s: float) -> float:
         """Largest motion-field speed (px/s) over a 9x7 grid of the image at ``t_s``."""
-        from pcaflow.datasets.sim_motion import motion_field_px_s, plane_depth_along_rays
+        from pcaflow.datasets.sim.motion import motion_field_px_s, plane_depth_along_rays
 
         R, c, v, w = self.motion.state(np.array([t_s]))
         xn, yn = self._grid_n
@@ -362,14 +362,14 @@ class PlaneRenderer:
 
 
 class StripesRenderer:
-    """Renders the :class:`~pcaflow.datasets.sim_scene.StripesScene` (static camera).
+    """Renders the :class:`~pcaflow.datasets.sim.scene.StripesScene` (static camera).
 
     The scene is a 2-D image: no lens; ``fx``, ``fy`` (px) only convert its ground truth to
     normalized coordinates of a pinhole camera.
     """
 
     def __init__(self, scene, width, height, fx=1.0, fy=1.0):
-        from pcaflow.datasets.sim_scene import INTENSITY_HI, INTENSITY_LO
+        from pcaflow.datasets.sim.scene import INTENSITY_HI, INTENSITY_LO
 
         self.scene = scene
         self.width, self.height = int(width), int(height)

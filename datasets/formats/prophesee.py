@@ -1,7 +1,7 @@
 """Prophesee event files: ``.dat`` (decoded CD records) and ``.raw`` (EVT 2.0 / EVT 3.0).
 
 Both start with an ASCII header of ``% key value`` lines; the binary part is decoded in byte
-blocks by the numba kernels of :mod:`pcaflow.datasets.prophesee_kernels`, with the decoder state
+blocks by the numba kernels of :mod:`pcaflow.datasets.formats.prophesee_kernels`, with the decoder state
 carried from block to block, so a file of any size streams in bounded memory and decodes to the
 same events for any block size. Layouts, conventions and repairs: ``docs/formats.md``.
 
@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from pcaflow.datasets import prophesee_kernels as K
+from pcaflow.datasets.formats import prophesee_kernels as K
 from pcaflow.datasets.events import (DEFAULT_CHUNK_EVENTS, P_DTYPE, T_DTYPE, XY_DTYPE, EventArray,
                                      EventSource)
 from pcaflow.datasets.sequence import Sequence

@@ -15,7 +15,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from pcaflow.datasets.trajectory import Trajectory
-from pcaflow.datasets.trajectory_io import (_DECIMAL, _parse_float, _parse_time_s, _read_text,
+from pcaflow.datasets.formats.trajectory_io import (_DECIMAL, _parse_float, _parse_time_s, _read_text,
                                             _trajectory)
 from pcaflow.errors import TrajectoryError
 

@@ -4,7 +4,7 @@ A plane texture is a periodic raster of **log intensity** (natural log of an int
 (0, 1]), sampled at ``(a, b) = (i * texel_m, j * texel_m)`` for column ``i``, row ``j`` of
 :attr:`PlaneTexture.log_intensity`, where ``a``, ``b`` are metres along the plane-frame axes
 ``x_P`` (right in the first image) and ``y_P`` (down in the first image). The renderer
-interpolates it bilinearly (:mod:`pcaflow.datasets.sim_render`) and wraps around, so the plane
+interpolates it bilinearly (:mod:`pcaflow.datasets.sim.render`) and wraps around, so the plane
 is infinite and always fills the view. Every texture is band-limited to about a pixel at the
 nominal 2 m depth (edges ~1 px wide, finest noise ~2 px) so point sampling at pixel centres does
 not alias and the log-intensity gradient is well defined where events happen.

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pcaflow.datasets.ecd import format_events_txt, open_events
+from pcaflow.datasets.formats.ecd import format_events_txt, open_events
 from pcaflow.datasets.events import EventArray
 
 
@@ -63,7 +63,7 @@ def _stream(path: str) -> int:
 def write_synthetic_aedat2(path: Path, n_events: int, seed=0) -> int:
     """Write a DAVIS240C AEDAT 2.0 file: ``n_events`` DVS events with one 7-word IMU sample
     every 50 events (as in real recordings, ~2 kHz at 100 k events/s); returns the events."""
-    from pcaflow.datasets.aedat2 import MAGIC
+    from pcaflow.datasets.formats.aedat2 import MAGIC
     rng = np.random.default_rng(seed)
     per = 1_000_000
     with open(path, "wb") as f:
@@ -87,7 +87,7 @@ def write_synthetic_aedat2(path: Path, n_events: int, seed=0) -> int:
 
 
 def _stream_aedat2(path: str) -> int:
-    from pcaflow.datasets.aedat2 import open_events as open_aedat2
+    from pcaflow.datasets.formats.aedat2 import open_events as open_aedat2
     return sum(len(c) for c in open_aedat2(path).chunks())
 
 
@@ -139,7 +139,7 @@ def bench_text_parse(size_mb: float = 200, repeats: int = 5, rss_size_mb: float 
         if rss_size_mb:
             big = Path(d) / "big.txt"
             nb = write_synthetic_txt(big, rss_size_mb, seed=100)
-            code = ("import resource,sys;from pcaflow.datasets.bench_io import _stream;"
+            code = ("import resource,sys;from pcaflow.apps.bench_io import _stream;"
                     "n=_stream(sys.argv[1]);"
                     "print(n, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)")
             res = subprocess.run([sys.executable, "-c", code, str(big)], capture_output=True,

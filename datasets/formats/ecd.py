@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pcaflow.datasets import ecd_text
+from pcaflow.datasets.formats import ecd_text
 from pcaflow.atomic import atomic_path
 from pcaflow.datasets.events import DEFAULT_CHUNK_EVENTS, EventArray, EventSource
 from pcaflow.datasets.sequence import Sequence
@@ -173,7 +173,7 @@ def open_sequence(path, *, width=None, height=None, sort=False, drop_off_sensor=
         from pcaflow.datasets.imu import read_ecd_imu
         seq.imu = read_ecd_imu(folder / "imu.txt")
     if (folder / "groundtruth.txt").is_file():
-        from pcaflow.datasets.trajectory_io import read_ecd_groundtruth
+        from pcaflow.datasets.formats.trajectory_io import read_ecd_groundtruth
         seq.groundtruth = read_ecd_groundtruth(folder / "groundtruth.txt")
         seq.extra["groundtruth_frame"] = "camera"
     if (folder / "images.txt").is_file():

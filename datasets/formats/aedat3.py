@@ -4,7 +4,7 @@ Layout: ASCII header lines starting with ``#`` (``#Source 1: DAVIS240C``, ``#Sta
 up to ``#!END-HEADER\\r\\n``, then event packets: a 28-byte little-endian header (int16
 eventType, int16 eventSource, int32 eventSize, eventTSOffset, eventTSOverflow, eventCapacity,
 eventNumber, eventValid) followed by eventCapacity * eventSize bytes of events. Polarity packets
-(type 1) are decoded by :func:`pcaflow.datasets.aedat_kernels._aedat3_polarity_kernel`, one
+(type 1) are decoded by :func:`pcaflow.datasets.formats.aedat_kernels._aedat3_polarity_kernel`, one
 packet at a time (bounded memory); special (0), frame (2) and IMU6 (3) packets are read by
 :func:`open_sequence`; other types are skipped and counted. Layouts and conventions:
 ``docs/formats.md``. No real AEDAT 3.1 recording is in the shared data: the tests write files
@@ -26,8 +26,8 @@ from typing import Any
 
 import numpy as np
 
-from pcaflow.datasets import aedat_kernels as K
-from pcaflow.datasets.aedat2 import STANDARD_GRAVITY_M_S2, chip_geometry
+from pcaflow.datasets.formats import aedat_kernels as K
+from pcaflow.datasets.formats.aedat2 import STANDARD_GRAVITY_M_S2, chip_geometry
 from pcaflow.datasets.events import (DEFAULT_CHUNK_EVENTS, P_DTYPE, T_DTYPE, XY_DTYPE, EventArray,
                                      EventSource)
 from pcaflow.datasets.imu import ImuSamples

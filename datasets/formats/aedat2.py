@@ -3,7 +3,7 @@
 Layout: ASCII header lines starting with ``#`` (among them ``# AEChip: <Java class>`` and the
 chip's preferences as XML), then 8-byte records, each a big-endian int32 address and an int32
 timestamp in µs. The records are decoded in byte blocks by
-:func:`pcaflow.datasets.aedat_kernels._aedat2_kernel` with its state carried from block to block
+:func:`pcaflow.datasets.formats.aedat_kernels._aedat2_kernel` with its state carried from block to block
 (bounded memory, the same events for any block size). Address layouts, the coordinate flip, time
 wrap-around and resets, IMU scaling and axes: ``docs/formats.md``.
 
@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from pcaflow.datasets import aedat_kernels as K
+from pcaflow.datasets.formats import aedat_kernels as K
 from pcaflow.datasets.events import (DEFAULT_CHUNK_EVENTS, P_DTYPE, T_DTYPE, XY_DTYPE, EventArray,
                                      EventSource)
 from pcaflow.datasets.imu import ImuSamples

@@ -1,15 +1,15 @@
 """The built-in simulated sequence: an event camera over a textured plane (ESIM-style).
 
 A camera (pinhole, or with a radial-tangential or equidistant lens) moves along a smooth
-analytic 6-DoF trajectory in front of a textured plane (:mod:`~pcaflow.datasets.sim_motion`,
-:mod:`~pcaflow.datasets.sim_scene`), or watches the paper's two-stripes scene. The log
+analytic 6-DoF trajectory in front of a textured plane (:mod:`~pcaflow.datasets.sim.motion`,
+:mod:`~pcaflow.datasets.sim.scene`), or watches the paper's two-stripes scene. The log
 intensity of every sensor pixel is rendered along that pixel's ray (so through a lens the
 events are in distorted pixels) at adaptively chosen times so that no pixel's scene point moves
 more than ``max_px_per_sample`` pixels between consecutive samples
-(:mod:`~pcaflow.datasets.sim_render`); events are the threshold crossings of the
+(:mod:`~pcaflow.datasets.sim.render`); events are the threshold crossings of the
 piecewise-linear log intensity, with per-pixel threshold mismatch, a refractory period and leak
 events, plus background activity, hot pixels, timestamp jitter and readout quantization
-(:mod:`~pcaflow.datasets.sim_events`); :data:`SENSOR_PRESETS` holds a DAVIS240C.
+(:mod:`~pcaflow.datasets.sim.events`); :data:`SENSOR_PRESETS` holds a DAVIS240C.
 Everything is drawn from one seed: the same options give identical output.
 
 Ground truth, all from the same analytic trajectory:
@@ -36,7 +36,10 @@ import numpy as np
 
 from pcaflow.calib import CameraModel, write_ecd_calib
 from pcaflow.calib.distortion import COEFF_COUNTS
-from pcaflow.datasets import sim_events, sim_motion, sim_render, sim_scene
+from pcaflow.datasets.sim import events as sim_events
+from pcaflow.datasets.sim import motion as sim_motion
+from pcaflow.datasets.sim import render as sim_render
+from pcaflow.datasets.sim import scene as sim_scene
 from pcaflow.atomic import atomic_dir, atomic_open
 from pcaflow.datasets.events import EventArray
 from pcaflow.datasets.imu import ImuSamples, write_ecd_imu
@@ -573,7 +576,7 @@ def options_to_toml(options: SimulatorOptions, sensor_info: dict[str, Any] | Non
     if sensor_info is not None:
         tables["sensor"] = sensor_info
     return to_toml(tables, header="pcaflow simulator options (see "
-                   "pcaflow.datasets.simulator.SimulatorOptions); [sensor]: what they produced")
+                   "pcaflow.datasets.sim.simulator.SimulatorOptions); [sensor]: what they produced")
 
 
 def load_options(path: str | os.PathLike) -> SimulatorOptions:
@@ -606,8 +609,8 @@ def write_simulation(outdir: str | os.PathLike, result: SimulationResult,
     appears whole or not at all; an existing ``outdir`` must be empty or an earlier simulation
     (it has ``simulation.toml``), which is replaced whole.
     """
-    from pcaflow.datasets.ecd import write_events_txt
-    from pcaflow.datasets.trajectory_io import write_ecd_groundtruth
+    from pcaflow.datasets.formats.ecd import write_events_txt
+    from pcaflow.datasets.formats.trajectory_io import write_ecd_groundtruth
 
     out = Path(outdir)
     n = max(len(result.events), 1)

@@ -31,7 +31,7 @@ import scipy.io
 from scipy.io.matlab import matfile_version
 
 from pcaflow.datasets.events import DEFAULT_CHUNK_EVENTS, EventArray, EventSource
-from pcaflow.datasets.hdf5 import H5PY_ERRORS, h5_error
+from pcaflow.datasets.formats.hdf5 import H5PY_ERRORS, h5_error
 from pcaflow.datasets.sequence import Sequence
 from pcaflow.errors import ConfigError, EventFileError, PcaflowError, relayed
 
