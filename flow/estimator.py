@@ -101,6 +101,9 @@ class _PcaBase(FlowEstimator):
         self.filter.reset()
         self.surface = np.full((2, self.height + 2 * PAD, self.width + 2 * PAD), NEVER,
                                dtype=np.int64)
+        #: µs, time of every accepted event per polarity and pixel (the surface keeps a
+        #: passage's first: ``PcaFlowOptions.surface_refresh_us``)
+        self.fire = np.full_like(self.surface, NEVER)
 
     def options(self) -> dict:
         return {"pca": self.pca, "refractory": self.filter.refractory,
@@ -114,7 +117,7 @@ class _PcaBase(FlowEstimator):
     def _common_args(self, events: EventArray) -> tuple:
         f = self.filter
         return (events.t, events.x, events.y, events.p, f.last_t, f.rate, f.clock, *f.params,
-                self.surface)
+                self.surface, self.fire)
 
 
 class PcaFlow(_PcaBase):

@@ -121,29 +121,23 @@ class PcaFlowOptions:
     * ``refit_inliers``: the flow is that of a second PCA on the consensus inliers only (the
       paper uses the first fit); mean AAE 5.87 -> 4.81 deg alone, no coverage cost. Off by
       default: it moves the 12 ms stripe's median lifetime from +2.4 % to -3.2 %.
-    * ``surface_refresh_us``: an event that passed both filters at a pixel whose surface time
-      (same polarity) is less than this old is a re-fire of the same edge passage (the contrast
-      crossing of a slow, blurred edge spans several thresholds, and the pixel fires again once
-      the 20 ms refractory period is over): the surface keeps the burst's first event (the edge's
-      arrival) and the event gets no flow (``FILTERED_REFRACTORY``). Must exceed the
-      refractory period to have any effect. Stripes (0.6 s, seed 2), with planarity 0.05 +
-      refit, valid events of the 6 / 12 ms stripe and their median lifetime error: off 68 204 /
-      598 (-0.4 % / -20.7 %); 30 ms 68 461 / 19 682; 40 ms 68 464 / 32 140 (-0.36 % / -0.31 %);
-      60 ms 68 464 / 32 195 (today's defaults: 68 872 / 33 466, -0.34 % / +2.4 %). With
-      40 ms the checkerboard/shapes gains of planarity + refit stay (checkerboard translation
-      seed 0, pca: rel. AEPE 0.163 -> 0.084 without, 0.088 with refresh; AAE 5.87 -> 2.24 / 2.24
-      deg; coverage 0.189 -> 0.145 / 0.154). Off by default: on the real ``stripes.mat`` it
-      moves the fullest 0.1 ms bin of the 12 ms stripe from 12.45 to 11.35 ms (-5.4 %, outside
-      the 5 % of the real-data test; the 10-14.5 ms band is a plateau whose bins differ by
-      ~5 %, its median moves 12.33 -> 12.10 ms), with or without planarity + refit; and
-      planarity 0.05 + refit without any refresh already gives 11.35 ms (refit alone 11.65,
-      planarity alone 11.45, refresh 25 ms alone 11.95). A window relative to the local
-      lifetime, ``max(20 ms, k L)`` with ``L`` the first-fit lifetime stored at the pixel's
-      previous written event, was measured and not kept: with planarity + refit, k = 3 / 4 equal
-      the fixed 40 ms on the checkerboard and shapes (within 0.002 rel. AEPE, 0.03 deg) and keep
-      both simulated stripes (12 ms: 28 586 / 30 461 valid, -0.27 % / -0.20 %), but the real
-      12 ms mode stays at 11.35 ms; k = 2 gives 11.85 ms but drops the simulated 12 ms stripe
-      (8 655 valid) and the real valid events to 75 002.
+    * ``surface_refresh_us``: an event that passed both filters less than this after its
+      pixel's previous accepted event (same polarity) continues that edge passage (the
+      contrast crossing of a slow, blurred edge spans several thresholds, and the pixel fires
+      again once the 20 ms refractory period is over): the surface keeps the passage's first
+      event (the edge's arrival) and the event gets no flow (``FILTERED_REFRACTORY``). A
+      passage lasts as long as the pixel keeps firing with gaps below this, however slow the
+      edge; must exceed the refractory period to have any effect. Measured with planarity 0.05
+      + refit at 40 ms: simulated stripes (0.6 s, seed 2), valid events of the 6 / 12 ms stripe
+      68 490 / 32 173 and their median lifetime error -0.33 % / -0.33 % (without refresh: 598
+      valid on the 12 ms stripe, -20.7 %); checkerboard 6-DoF seed 0: coverage 0.146, AAE
+      2.22 deg, the same as a refresh window counted from the passage's first event; a slow
+      checkerboard translation (``--speed-scale 0.2``, median normal speed 16 px/s, seed 0):
+      median speed ratio 1.00 (counted from the first event: 1.26; no refresh: 1.81). Off by
+      default: on the real ``stripes.mat`` it moves the fullest 0.1 ms bin of the 12 ms stripe
+      from 12.45 to 11.35 ms (-5.4 %, outside the 5 % of the real-data test; the 10-14.5 ms
+      band is a plateau whose bins differ by ~5 %), with or without planarity + refit; and
+      planarity 0.05 + refit without any refresh already gives 11.35 ms.
     * ``horizon_lifetimes``: refit with the events at most ``max(k / |v|, min_horizon_us)`` old
       (a time horizon relative to the local lifetime). Measured worse (k = 3, 4, 6 with
       ``max_age_us`` = 100 ms: AAE 5.2-5.9 deg, q90 speed ratio 1.53 against 1.44), so off.

@@ -347,12 +347,16 @@ def _ref_time(t, lag_us):
 
 
 @njit
-def _write_surface(flat, centre, t, refresh_us):
+def _write_surface(flat, fire, centre, t, refresh_us):
     """Write the accepted event at flat index ``centre``, time ``t`` µs, into the surface and
-    return True, unless the pixel's surface time (same polarity) is less than ``refresh_us`` old
-    (``PcaFlowOptions.surface_refresh_us``): then the event is a re-fire of the same edge passage,
-    the surface keeps the first event's time and False is returned (the event gets no flow)."""
-    if refresh_us > 0 and t - flat[centre] < refresh_us:
+    return True, unless the pixel's previous accepted event (same polarity, ``fire``) is less
+    than ``refresh_us`` old (``PcaFlowOptions.surface_refresh_us``): then the event continues
+    the same edge passage, the surface keeps the passage's first event and False is returned
+    (the event gets no flow). ``fire`` holds every accepted event's time, so a passage lasts as
+    long as its pixel keeps firing with gaps below ``refresh_us``, however slow the edge."""
+    prev = fire[centre]
+    fire[centre] = t
+    if refresh_us > 0 and t - prev < refresh_us:
         return False
     flat[centre] = t
     return True
@@ -360,7 +364,7 @@ def _write_surface(flat, centre, t, refresh_us):
 
 @njit
 def _pca_flow_kernel(t, x, y, p, last_t, rate, clock, ref_on, ref_same, ref_opp, act_on, min_nb,
-                     t_min, t_max, inv_ln_lo, inv_ln_hi, tau, area, surface, r, prm,
+                     t_min, t_max, inv_ln_lo, inv_ln_hi, tau, area, surface, fire, r, prm,
                      vx, vy, life, reason, t_ref, planarity):
     """Filters (§4.1) + PCA flow (§4.2) for a chunk; state arrays updated in place.
 
@@ -372,6 +376,7 @@ def _pca_flow_kernel(t, x, y, p, last_t, rate, clock, ref_on, ref_same, ref_opp,
     hp = surface.shape[1]
     wp = surface.shape[2]
     flat = surface.reshape(surface.size)
+    fire_flat = fire.reshape(fire.size)
     max_age = np.int64(prm[P_MAX_AGE])
     refresh = np.int64(prm[P_REFRESH])
     # The filter/surface prologue below is repeated in the kernels of flow/regularize.py on
@@ -392,7 +397,7 @@ def _pca_flow_kernel(t, x, y, p, last_t, rate, clock, ref_on, ref_same, ref_opp,
             planarity[i] = nan
             continue
         centre = (pi * hp + yi + PAD) * wp + xi + PAD
-        if not _write_surface(flat, centre, ti, refresh):
+        if not _write_surface(flat, fire_flat, centre, ti, refresh):
             reason[i] = _REFRACTORY
             vx[i] = nan
             vy[i] = nan

@@ -59,8 +59,8 @@ def _finish(code, sx, sy, prm):
 
 @njit
 def _weighted_flow_kernel(t, x, y, p, last_t, rate, clock, ref_on, ref_same, ref_opp, act_on,
-                          min_nb, t_min, t_max, inv_ln_lo, inv_ln_hi, tau, area, surface, r, prm,
-                          flow_vx, flow_vy, flow_t, flow_tref, rw, min_dt_us, max_age_w_us,
+                          min_nb, t_min, t_max, inv_ln_lo, inv_ln_hi, tau, area, surface, fire,
+                          r, prm, flow_vx, flow_vy, flow_t, flow_tref, rw, min_dt_us, max_age_w_us,
                           fill, orient_pow, vx, vy, life, reason, t_ref):
     """Filters + PCA + weighted regularization (eq. (13)) for a chunk; state updated in place.
     ``t_ref`` int64 µs: the flow's weights applied to the neighbours' stored ``flow_tref``."""
@@ -68,6 +68,7 @@ def _weighted_flow_kernel(t, x, y, p, last_t, rate, clock, ref_on, ref_same, ref
     hp = surface.shape[1]
     wp = surface.shape[2]
     flat = surface.reshape(surface.size)
+    fire_flat = fire.reshape(fire.size)
     fvx = flow_vx.reshape(flow_vx.size)
     fvy = flow_vy.reshape(flow_vy.size)
     ft = flow_t.reshape(flow_t.size)
@@ -89,7 +90,7 @@ def _weighted_flow_kernel(t, x, y, p, last_t, rate, clock, ref_on, ref_same, ref
             t_ref[i] = ti
             continue
         centre = (pi * hp + yi + PAD) * wp + xi + PAD
-        if not _write_surface(flat, centre, ti, refresh):
+        if not _write_surface(flat, fire_flat, centre, ti, refresh):
             reason[i] = _REFRACTORY
             vx[i] = nan
             vy[i] = nan
@@ -149,8 +150,8 @@ def _weighted_flow_kernel(t, x, y, p, last_t, rate, clock, ref_on, ref_same, ref
 
 @njit
 def _levels_flow_kernel(t, x, y, p, last_t, rate, clock, ref_on, ref_same, ref_opp, act_on,
-                        min_nb, t_min, t_max, inv_ln_lo, inv_ln_hi, tau, area, surface, sizes, base,
-                        min_valid, prm, vx, vy, life, reason, t_ref):
+                        min_nb, t_min, t_max, inv_ln_lo, inv_ln_hi, tau, area, surface, fire,
+                        sizes, base, min_valid, prm, vx, vy, life, reason, t_ref):
     """Filters + PCA at the neighbourhood ``sizes`` (ascending, odd) averaged over accepted
     levels, for a chunk; ``base``: index of the level whose reason is reported on failure.
     ``t_ref`` int64 µs: the mean of the accepted levels' centroid times.
@@ -159,6 +160,7 @@ def _levels_flow_kernel(t, x, y, p, last_t, rate, clock, ref_on, ref_same, ref_o
     hp = surface.shape[1]
     wp = surface.shape[2]
     flat = surface.reshape(surface.size)
+    fire_flat = fire.reshape(fire.size)
     max_age = np.int64(prm[P_MAX_AGE])
     refresh = np.int64(prm[P_REFRESH])
     n_levels = sizes.shape[0]
@@ -177,7 +179,7 @@ def _levels_flow_kernel(t, x, y, p, last_t, rate, clock, ref_on, ref_same, ref_o
             t_ref[i] = ti
             continue
         centre = (pi * hp + yi + PAD) * wp + xi + PAD
-        if not _write_surface(flat, centre, ti, refresh):
+        if not _write_surface(flat, fire_flat, centre, ti, refresh):
             reason[i] = _REFRACTORY
             vx[i] = nan
             vy[i] = nan
