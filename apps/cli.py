@@ -33,6 +33,7 @@ COMMANDS = {
     "eval": "cmd_eval",
     "demo": "cmd_demo",
     "bench": "cmd_bench",
+    "batch": "cmd_batch",
 }
 
 

@@ -1,0 +1,397 @@
+"""The work of one batch job, run inside a Ray worker (or any process): flow, VO, evaluation,
+and per-event flow on time shards whose concatenation equals the single-process run.
+
+Nothing here imports Ray: :mod:`pcaflow.batch` wraps these functions in Ray tasks. Every
+output is written atomically (:mod:`pcaflow.atomic`) into the job's folder; the functions
+return small dicts of numbers for the job's status file and the report.
+
+Time shards (:func:`flow_shard`, :func:`merge_shards`): shard ``k`` owns the events with
+``a_k <= t < b_k``. Its worker streams the events from ``a_k - warmup_us`` through a fresh
+estimator and keeps the rows of its own range. The flow of an event is a deterministic
+function of the estimator state before it and the event, so shard ``k``'s rows equal the
+single run's exactly when its state at ``a_k`` does. That is checked, not assumed: each shard
+returns a digest of its state at ``a_k`` (after the warm-up) and at ``b_k`` (after its range),
+both reduced by :func:`state_digest` to what can still influence a later event; the merge
+compares shard ``k``'s start digest with shard ``k-1``'s end digest, and recomputes a shard
+whose seam does not match with twice the warm-up (at most back to the start of the recording,
+where the state is the single run's by construction). Shard 0 is exact by construction.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import importlib
+import os
+import time
+import traceback
+from pathlib import Path
+
+import numpy as np
+
+from pcaflow.atomic import atomic_open, atomic_path
+from pcaflow.config import to_toml
+from pcaflow.errors import ConfigError, one_line
+
+#: Flow methods whose streaming state :func:`state_digest` knows (others are never sharded).
+SHARDABLE_METHODS = ("pca", "pca-weighted", "pca-levels")
+#: Warm-up factor on the longest memory horizon of the options (see :func:`default_warmup_us`).
+HORIZON_FACTOR = 4
+#: Warm-up in time constants of the activity filter's event-rate smoothing: after 40 tau the
+#: start value weighs exp(-40) = 4e-18 of the rate, below float64 rounding (2^-53 = 1.1e-16).
+RATE_TAU_FACTOR = 40
+#: Events per chunk inside a job.
+CHUNK_EVENTS = 500_000
+
+
+def datasets_module(name: str):
+    """``pcaflow.datasets.<name>``, wherever the datasets package keeps it (formats/, sim/ or
+    top level)."""
+    for prefix in ("pcaflow.datasets.formats.", "pcaflow.datasets.sim.", "pcaflow.datasets."):
+        try:
+            return importlib.import_module(prefix + name)
+        except ModuleNotFoundError as exc:
+            if exc.name is not None and not (prefix + name).startswith(exc.name):
+                raise
+    raise ModuleNotFoundError(f"pcaflow.datasets has no module {name!r}")
+
+
+# -- flow -----------------------------------------------------------------------------------------
+def flow_columns(events, result, camera) -> dict[str, np.ndarray]:
+    """The flow file's columns of a chunk (the same as ``pcaflow flow`` writes)."""
+    from pcaflow.flow.estimator import with_normalized_flow
+    if camera is not None:
+        result = with_normalized_flow(result, events, camera)
+    cols = {"vx": result.vx, "vy": result.vy, "lifetime_s": result.lifetime_s,
+            "valid": result.valid, "reason": result.reason}
+    for name in ("vx_n", "vy_n", "t_ref_us", "planarity"):
+        if getattr(result, name, None) is not None:
+            cols[name] = getattr(result, name)
+    return cols
+
+
+def flow_options(method: str, overrides: dict) -> dict:
+    """Flow defaults of ``method`` with the tables of ``overrides`` that apply to it."""
+    from pcaflow.config import apply_overrides
+    from pcaflow.flow.run import default_options
+    opts = default_options(method)
+    return apply_overrides(opts, {k: v for k, v in overrides.items() if k in opts},
+                           source="configuration")
+
+
+def default_warmup_us(method: str, options: dict) -> int:
+    """Warm-up before a shard, µs: ``HORIZON_FACTOR`` times the longest memory of the options
+    (refractory periods, activity support time ``t_max_us``, PCA ``max_age_us`` and
+    ``surface_refresh_us``, weighted ``max_age_us``), and at least ``RATE_TAU_FACTOR`` time
+    constants of the event-rate smoothing when the activity filter is on. Defaults: 400 ms
+    (the rate term; the horizons give 4 x 80 ms)."""
+    h = [0]
+    ref, act, pca = options.get("refractory"), options.get("activity"), options.get("pca")
+    if ref is not None and ref.enabled:
+        h += [ref.same_polarity_us, ref.opposite_polarity_us]
+    if act is not None and act.enabled:
+        h.append(act.t_max_us)
+    if pca is not None:
+        h += [pca.max_age_us, pca.surface_refresh_us]
+    if options.get("weighted") is not None:
+        h.append(options["weighted"].max_age_us)
+    w = HORIZON_FACTOR * max(h)
+    if act is not None and act.enabled:
+        w = max(w, RATE_TAU_FACTOR * act.rate_tau_us)
+    return int(w)
+
+
+def state_digest(est, t_us: int) -> str:
+    """SHA-256 of the part of a PCA estimator's state that can change the flow of an event at
+    or after ``t_us``: a stored time older than the longest horizon that reads it (the
+    refractory periods and activity support for the filter's ``last_t``; ``max_age_us`` and
+    ``surface_refresh_us`` for the surface; the weighted ``max_age_us`` for the flow buffer)
+    is compared only as "too old" by every kernel, so it is replaced by "never" first; the
+    event-rate estimate and its clock are hashed bit for bit when the activity filter is on."""
+    from pcaflow.flow.filters import NEVER
+    f = est.filter
+    ref, act, pca = f.refractory, f.activity, est.pca
+    h_filter = max((ref.same_polarity_us, ref.opposite_polarity_us) if ref.enabled else (0,))
+    if act.enabled:
+        h_filter = max(h_filter, act.t_max_us)
+    h_surface = max(pca.max_age_us, pca.surface_refresh_us)
+    sha = hashlib.sha256()
+
+    def add(a, horizon):
+        a = np.where(t_us - a > horizon + 1, NEVER, a)
+        sha.update(np.ascontiguousarray(a).tobytes())
+        return a
+
+    add(f.last_t, h_filter)
+    add(est.surface, h_surface)
+    if act.enabled:
+        sha.update(f.rate.tobytes() + f.clock.tobytes())
+    if hasattr(est, "flow_t"):
+        live = ~(t_us - est.flow_t > est.weighted.max_age_us + 1)
+        for a in (est.flow_t, est.flow_tref, est.flow_vx, est.flow_vy):
+            sha.update(np.ascontiguousarray(np.where(live, a, 0)).tobytes())
+    return sha.hexdigest()
+
+
+def _flow_pass(seq, method, options, camera, t_from, t_begin, t_end, progress=None):
+    """Stream ``seq`` from ``t_from`` through a fresh estimator; returns (rows of
+    ``t_begin <= t < t_end`` as (events, columns) parts, digest at ``t_begin``, digest at
+    ``t_end``, events processed). ``None`` bounds are open."""
+    from pcaflow.flow.estimator import make_estimator
+    src = seq.events
+    est = make_estimator(method, src.width, src.height, **options)
+    digest = method in SHARDABLE_METHODS
+    parts, d_start, n = [], None, 0
+    for chunk in src.chunks(CHUNK_EVENTS):
+        if t_end is not None and len(chunk) and chunk.t[0] >= t_end:
+            break
+        if t_from is not None:
+            chunk = chunk[chunk.t >= t_from]
+        if t_end is not None:
+            chunk = chunk[chunk.t < t_end]
+        if not len(chunk):
+            continue
+        cut = 0 if t_begin is None else int(np.searchsorted(chunk.t, t_begin, side="left"))
+        if cut and len(chunk[:cut]):
+            est.process(chunk[:cut])
+        if d_start is None and cut < len(chunk) and digest and t_begin is not None:
+            d_start = state_digest(est, t_begin)
+        own = chunk[cut:]
+        if len(own):
+            parts.append((own, flow_columns(own, est.process(own), camera)))
+        n += len(chunk)
+        if progress is not None:
+            progress(n)
+    if digest and t_begin is not None and d_start is None:
+        d_start = state_digest(est, t_begin)
+    d_end = state_digest(est, t_end) if digest and t_end is not None else None
+    return parts, d_start, d_end, n
+
+
+def _write_flow(path: Path, width, height, method, parts_iter) -> tuple[int, int]:
+    writer_cls = datasets_module("flow_file").FlowFileWriter
+    n = n_valid = 0
+    with writer_cls(path, width, height, method) as w:
+        for events, cols in parts_iter:
+            w.append(events, cols)
+            n += len(events)
+            n_valid += int(cols["valid"].sum())
+    return n, n_valid
+
+
+def _write_flow_config(job_dir: Path, method, seq_path, options) -> None:
+    with atomic_open(job_dir / "flow.npz.toml") as f:
+        f.write(to_toml({"run": {"method": method, "sequence": str(seq_path)}, **options},
+                        header=f"pcaflow batch: flow --method {method} {seq_path}"))
+
+
+def run_flow_task(seq_path: str, job_dir: str, method: str, overrides: dict,
+                  progress=None) -> dict:
+    """Flow of the whole sequence into ``job_dir/flow.npz`` (+ ``flow.npz.toml``)."""
+    from pcaflow.datasets import open_sequence
+    job = Path(job_dir)
+    options = flow_options(method, overrides)
+    seq = open_sequence(seq_path)
+    t0 = time.monotonic()
+    parts, _, _, n_read = _flow_pass(seq, method, options, seq.camera, None, None, None, progress)
+    n, n_valid = _write_flow(job / "flow.npz", seq.events.width, seq.events.height, method, parts)
+    _write_flow_config(job, method, seq_path, options)
+    return {"events": n, "flow_valid": n_valid, "flow_coverage": n_valid / n if n else 0.0,
+            "wall_s": time.monotonic() - t0}
+
+
+def time_range(seq_path: str) -> tuple[int, int, int]:
+    """(first t, last t, count) of a sequence's events, µs (one pass over the stream)."""
+    from pcaflow.datasets import open_sequence
+    first = last = None
+    n = 0
+    for chunk in open_sequence(seq_path).events.chunks(CHUNK_EVENTS):
+        if len(chunk):
+            first = int(chunk.t[0]) if first is None else first
+            last = int(chunk.t[-1])
+            n += len(chunk)
+    if first is None:
+        raise ConfigError(f"{seq_path}: no events to shard")
+    return first, last, n
+
+
+def shard_bounds(first_us: int, last_us: int, shard_us: int) -> list[tuple[int, int]]:
+    """[a_k, b_k) of shards of ``shard_us`` covering ``first_us..last_us`` (the first shard
+    starts at the first event)."""
+    if shard_us <= 0:
+        raise ConfigError(f"shard length must be positive, got {shard_us} us")
+    edges = list(range(first_us, last_us + 1, shard_us)) + [last_us + 1]
+    edges = sorted(set(edges))
+    return list(zip(edges[:-1], edges[1:]))
+
+
+def flow_shard(seq_path: str, job_dir: str, method: str, overrides: dict, k: int,
+               bounds: tuple[int, int], first_us: int, warmup_us: int, progress=None) -> dict:
+    """Flow rows of shard ``k`` (``bounds`` = [a, b) µs) into ``job_dir/shards/k.npz``, after
+    a warm-up from ``a - warmup_us`` (shard 0 starts at the first event, no warm-up)."""
+    from pcaflow.datasets import open_sequence
+    a, b = bounds
+    options = flow_options(method, overrides)
+    seq = open_sequence(seq_path)
+    t0 = time.monotonic()
+    t_from = None if k == 0 else max(first_us, a - warmup_us)
+    parts, d_start, d_end, n_read = _flow_pass(seq, method, options, seq.camera, t_from,
+                                               None if k == 0 else a, b, progress)
+    if k == 0:
+        d_start = "exact"
+    if t_from is not None and t_from <= first_us:
+        d_start = "exact"           # the warm-up started at the recording's first event
+    path = Path(job_dir) / "shards" / f"{k:05d}.npz"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            np.savez(f, **_stack(parts, seq.events.width, seq.events.height))
+    return {"k": k, "path": str(path), "start": d_start, "end": d_end, "warmup_us": warmup_us,
+            "t_from": t_from, "events_read": n_read, "wall_s": time.monotonic() - t0,
+            "width": seq.events.width, "height": seq.events.height}
+
+
+def _stack(parts, width, height) -> dict[str, np.ndarray]:
+    from pcaflow.datasets import EventArray
+    if not parts:
+        return {"t_us": np.empty(0, np.int64)}
+    ev = EventArray.concatenate([p[0] for p in parts], width, height)
+    out = {"t_us": ev.t, "x": ev.x, "y": ev.y, "p": ev.p}
+    for name in parts[0][1]:
+        out["col_" + name] = np.concatenate([p[1][name] for p in parts])
+    return out
+
+
+def _read_shard(path: str, width: int, height: int):
+    from pcaflow.datasets import EventArray
+    with np.load(path, allow_pickle=False) as z:
+        if len(z["t_us"]) == 0:
+            return None
+        ev = EventArray.from_arrays(z["t_us"], z["x"], z["y"], z["p"], width, height)
+        cols = {k[4:]: z[k] for k in z.files if k.startswith("col_")}
+    return ev, cols
+
+
+def merge_shards(seq_path: str, job_dir: str, method: str, overrides: dict, shards: list[dict],
+                 bounds: list[tuple[int, int]], first_us: int) -> dict:
+    """Check every seam (see the module docstring), recompute a shard with twice the warm-up
+    until its start state matches the previous shard's end state, then concatenate the shards
+    into ``job_dir/flow.npz``. Returns the counts and, per seam, the warm-up that made it
+    exact and how many recomputations it took."""
+    t0 = time.monotonic()
+    shards = sorted(shards, key=lambda s: s["k"])
+    seams = []
+    for k in range(1, len(shards)):
+        s, recomputed = shards[k], 0
+        while s["start"] != "exact" and s["start"] != shards[k - 1]["end"]:
+            wider = 2 * s["warmup_us"]
+            s = flow_shard(seq_path, job_dir, method, overrides, k, bounds[k], first_us, wider)
+            recomputed += 1
+        shards[k] = s
+        seams.append({"k": k, "warmup_us": s["warmup_us"], "recomputed": recomputed,
+                      "from_start": s["start"] == "exact"})
+    w, h = shards[0]["width"], shards[0]["height"]
+    options = flow_options(method, overrides)
+
+    def parts():
+        for s in shards:
+            part = _read_shard(s["path"], w, h)
+            if part is not None:
+                yield part
+
+    n, n_valid = _write_flow(Path(job_dir) / "flow.npz", w, h, method, parts())
+    _write_flow_config(Path(job_dir), method, seq_path, options)
+    for s in shards:
+        Path(s["path"]).unlink(missing_ok=True)
+    with __import__("contextlib").suppress(OSError):
+        (Path(job_dir) / "shards").rmdir()
+    return {"events": n, "flow_valid": n_valid, "flow_coverage": n_valid / n if n else 0.0,
+            "shards": len(shards), "seams": seams,
+            "shard_wall_s": sum(s["wall_s"] for s in shards), "merge_wall_s": time.monotonic() - t0}
+
+
+# -- VO and evaluation ----------------------------------------------------------------------------
+def omega_error(result, gt) -> float:
+    """Median over the valid windows of |omega_est - omega_gt| / |omega_gt| (the ground truth's
+    body angular velocity at each window's middle)."""
+    t_mid = np.array([(w.t_start_us + w.t_end_us) // 2 for w in result.windows], np.int64)
+    if not len(t_mid):
+        return float("nan")
+    om_gt = gt.velocities(t_mid, outside="clip")[0]
+    om = np.array([w.omega_rad_s for w in result.windows])
+    ok = np.array([w.valid for w in result.windows])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        err = np.linalg.norm(om - om_gt, axis=1)[ok] / np.linalg.norm(om_gt, axis=1)[ok]
+    err = err[np.isfinite(err)]
+    return float(np.median(err)) if err.size else float("nan")
+
+
+def run_vo_task(seq_path: str, job_dir: str, vo_config: dict, eval_options: dict | None,
+                progress=None) -> dict:
+    """VO into ``job_dir/traj.txt`` (+ ``traj.visual.txt`` with an IMU); with
+    ``eval_options`` also the errors against the sequence's ground truth into ``eval.json``."""
+    import json
+
+    from pcaflow.datasets import open_sequence
+    from pcaflow.vo.pipeline import run_vo
+    job = Path(job_dir)
+    tio = datasets_module("trajectory_io")
+    seq = open_sequence(seq_path)
+    t0 = time.monotonic()
+    result = run_vo(seq, dict(vo_config), progress=progress)
+    wall = time.monotonic() - t0
+    tio.write_tum(job / "traj.txt", result.trajectory)
+    if result.imu is not None:
+        tio.write_tum(job / "traj.visual.txt", result.visual.as_trajectory())
+    out = {"events": int(result.n_events), "keyframes": len(result.trajectory),
+           "windows": len(result.windows), "degenerate_windows": int(result.degenerate),
+           "imu": result.imu_status, "vo_wall_s": wall}
+    if eval_options is None:
+        return out
+    if seq.groundtruth is None:
+        raise ConfigError(f"{seq_path}: eval needs ground truth; the sequence has none")
+    from pcaflow.vo.trajectory_metrics import evaluate_trajectory
+    t1 = time.monotonic()
+    e = evaluate_trajectory(result.trajectory, seq.groundtruth, **eval_options)
+    rpe = e.rpe_time
+    metrics = {
+        "ate_m": float(e.ate_trans.rmse),
+        "ate_percent": float(100 * e.ate_trans.rmse / e.path_length_m)
+        if e.path_length_m > 0 else float("nan"),
+        "rot_deg": float(e.ate_rot.rmse),
+        "rpe_trans_m": float(np.sqrt(np.mean(rpe.trans_m ** 2)))
+        if rpe is not None and len(rpe.trans_m) else float("nan"),
+        "rpe_rot_deg": float(np.sqrt(np.mean(rpe.rot_deg ** 2)))
+        if rpe is not None and len(rpe.rot_deg) else float("nan"),
+        "omega_err": omega_error(result, seq.groundtruth),
+        "drift_percent": float(e.drift_percent),
+        "poses_compared": int(len(e.t_us)), "path_length_m": float(e.path_length_m),
+        "scale": float(e.alignment.scale), "alignment": e.alignment.method,
+    }
+    with atomic_open(job / "eval.json") as f:
+        json.dump({k: (None if isinstance(v, float) and not np.isfinite(v) else v)
+                   for k, v in metrics.items()}, f, indent=1)
+    return {**out, **metrics, "eval_wall_s": time.monotonic() - t1}
+
+
+def guarded(fn, *args, **kwargs) -> dict:
+    """``{"ok": True, "result": fn(...)}``, or ``{"ok": False, "error": one line,
+    "traceback": text}`` for an exception a job raises (a job's failure is data, not a Ray
+    retry: Ray retries only a lost worker)."""
+    try:
+        return {"ok": True, "result": fn(*args, **kwargs)}
+    except Exception as exc:  # noqa: BLE001 -- every failure of one job is recorded, others go on
+        return {"ok": False, "error": f"{type(exc).__name__}: {one_line(exc, 400)}"
+                if not _is_user_error(exc) else one_line(exc, 400),
+                "traceback": traceback.format_exc(), "pid": os.getpid()}
+
+
+def _is_user_error(exc: BaseException) -> bool:
+    from pcaflow.errors import PcaflowError
+    return isinstance(exc, PcaflowError)
+
+
+def asdict_options(cfg: dict) -> dict:
+    """``{component: {field: value}}`` of a configuration of option dataclasses."""
+    return {k: dataclasses.asdict(v) if dataclasses.is_dataclass(v) else dict(v)
+            for k, v in cfg.items()}
