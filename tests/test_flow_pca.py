@@ -143,6 +143,23 @@ def test_surface_refresh_keeps_the_first_event_of_a_burst(filters):
     assert not np.array_equal(off.vx[src == 0], alone.vx, equal_nan=True)
 
 
+def test_surface_refresh_keeps_a_passage_that_outlasts_the_refresh_time():
+    """A slow, blurred edge: every pixel fires four times, 25 ms apart (each re-fire passes the
+    20 ms refractory), so its passage lasts 75 ms, longer than the 40 ms refresh time. The gaps
+    stay below 40 ms, so all three re-fires continue the passage: the surface keeps the first
+    event, and the first events get exactly the flow of the stream without re-fires."""
+    ev, _, _ = moving_edges(36, 28, 20, 100, spacing_px=14, duration_s=0.3, jitter_us=150, seed=1)
+    late = [EventArray(ev.t + k * 25_000, ev.x, ev.y, ev.p, ev.width, ev.height) for k in (1, 2, 3)]
+    all4, src = merge(ev, *late)
+    o = PcaFlowOptions(surface_refresh_us=40_000)
+    alone = make_estimator("pca", ev.width, ev.height, pca=o, **NO_FILTERS).process(ev)
+    r = make_estimator("pca", ev.width, ev.height, pca=o, **NO_FILTERS).process(all4)
+    for f in ("vx", "vy", "lifetime_s", "reason"):
+        np.testing.assert_array_equal(getattr(r, f)[src == 0], getattr(alone, f))
+    assert set(r.reason[src > 0].tolist()) == {Reason.FILTERED_REFRACTORY}
+    _assert_same(r, naive_pca(all4, o, **NO_FILTERS), all4)
+
+
 def test_chunking_does_not_change_the_result():
     ev = _streams()["edges+noise"]
     est = make_estimator("pca", ev.width, ev.height)
