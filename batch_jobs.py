@@ -103,33 +103,42 @@ def default_warmup_us(method: str, options: dict) -> int:
 
 def state_digest(est, t_us: int) -> str:
     """SHA-256 of the part of a PCA estimator's state that can change the flow of an event at
-    or after ``t_us``: a stored time older than the longest horizon that reads it (the
-    refractory periods and activity support for the filter's ``last_t``; ``max_age_us`` and
-    ``surface_refresh_us`` for the surface; the weighted ``max_age_us`` for the flow buffer)
-    is compared only as "too old" by every kernel, so it is replaced by "never" first; the
-    event-rate estimate and its clock are hashed bit for bit when the activity filter is on."""
+    or after ``t_us``. Every kernel reads a stored time only through ``t - stored <= horizon``
+    (or ``<``), so a time older than the longest horizon that reads it is replaced by "never"
+    first: the filter's ``last_t`` (refractory periods, activity support ``t_max_us``), the
+    surface (``pca.max_age_us``, ``pca.surface_refresh_us``), the accepted-event times ``fire``
+    (``surface_refresh_us``), the weighted flow buffer (``weighted.max_age_us``; its flows
+    and reference times count only where its time does). The event-rate estimate and its
+    clock are hashed bit for bit when the activity filter is on. Any other state array is
+    hashed whole: an unknown array can only make a seam look different (a recomputation),
+    never equal when it is not."""
     from pcaflow.flow.filters import NEVER
     f = est.filter
     ref, act, pca = f.refractory, f.activity, est.pca
     h_filter = max((ref.same_polarity_us, ref.opposite_polarity_us) if ref.enabled else (0,))
     if act.enabled:
         h_filter = max(h_filter, act.t_max_us)
-    h_surface = max(pca.max_age_us, pca.surface_refresh_us)
+    horizons = {"filter.last_t": h_filter,
+                "surface": max(pca.max_age_us, pca.surface_refresh_us),
+                "fire": pca.surface_refresh_us}
+    weighted = {"flow_t", "flow_tref", "flow_vx", "flow_vy"}
+    skip = {"filter.rate", "filter.clock"}
     sha = hashlib.sha256()
-
-    def add(a, horizon):
-        a = np.where(t_us - a > horizon + 1, NEVER, a)
-        sha.update(np.ascontiguousarray(a).tobytes())
-        return a
-
-    add(f.last_t, h_filter)
-    add(est.surface, h_surface)
+    arrays = [(f"{prefix}{name}", v) for obj, prefix in ((est, ""), (f, "filter."))
+              for name, v in sorted(vars(obj).items()) if isinstance(v, np.ndarray)]
+    for name, a in arrays:
+        if name in skip or (name in weighted and hasattr(est, "weighted")):
+            continue
+        if name in horizons:
+            a = np.where(t_us - a > horizons[name] + 1, NEVER, a)
+        sha.update(name.encode() + np.ascontiguousarray(a).tobytes())
     if act.enabled:
         sha.update(f.rate.tobytes() + f.clock.tobytes())
-    if hasattr(est, "flow_t"):
+    if hasattr(est, "weighted") and hasattr(est, "flow_t"):
         live = ~(t_us - est.flow_t > est.weighted.max_age_us + 1)
-        for a in (est.flow_t, est.flow_tref, est.flow_vx, est.flow_vy):
-            sha.update(np.ascontiguousarray(np.where(live, a, 0)).tobytes())
+        for name in sorted(weighted):
+            sha.update(name.encode() + np.ascontiguousarray(np.where(live, getattr(est, name),
+                                                                     0)).tobytes())
     return sha.hexdigest()
 
 
