@@ -7,6 +7,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import shutil
 import subprocess
 import sys
 import threading
@@ -52,6 +53,7 @@ def cluster(tmp_path_factory):
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, _temp_dir=str(short))
     yield tmp
     ray.shutdown()
+    shutil.rmtree(short, ignore_errors=True)
 
 
 def _spec(path: Path, text: str) -> Path:
