@@ -36,7 +36,8 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
-    from pcaflow.datasets.formats.trajectory_io import read_trajectory, read_tum
+    from pcaflow.datasets.formats.trajectory_io import read_tum
+    from pcaflow.datasets.registry import read_trajectory
     from pcaflow.vo.trajectory_metrics import evaluate_trajectory
 
     est = read_tum(args.est)

@@ -4,8 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-#: Simulator seeds of the report: six, so that one lucky or unlucky sequence does not decide.
-DEFAULT_SEEDS = (0, 1, 2, 3, 4, 5)
+from pcaflow.apps.vo_report import DEFAULT_SEEDS
 DEFAULT_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "ecd_windows"
 
 

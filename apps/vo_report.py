@@ -7,6 +7,9 @@ simulator's poses: ATE after Sim(3) (visual) and without alignment (visual-inert
 rotation RMSE with the first keyframe anchored at the ground truth, the per-window
 angular-velocity error, and the Sim(3) scale of the metric result. Then run the rotation solver
 on the real ECD windows (no ground truth) and list the estimated angular velocities.
+
+The libraries (simulator, VO, metrics) are imported by the functions that run them, so that
+``pcaflow --help`` can read :data:`DEFAULT_SEEDS` without loading them.
 """
 
 from __future__ import annotations
@@ -19,14 +22,10 @@ from pathlib import Path
 
 import numpy as np
 
-from pcaflow.apps.cmd_vo_eval import DEFAULT_SEEDS
 from pcaflow.atomic import atomic_open
-from pcaflow.apps.bench_io import environment_line
-from pcaflow.datasets.registry import open_sequence
-from pcaflow.datasets.sim.simulator import run_simulation
-from pcaflow.vo.pipeline import default_vo_options, run_vo
-from pcaflow.vo.trajectory_metrics import evaluate_trajectory
 
+#: Simulator seeds of the report: six, so that one lucky or unlucky sequence does not decide.
+DEFAULT_SEEDS = (0, 1, 2, 3, 4, 5)
 ECD_WINDOWS = ("boxes_rotation", "boxes_translation", "dynamic_rotation", "dynamic_translation",
                "poster_rotation", "poster_translation", "shapes_translation")
 
@@ -42,6 +41,11 @@ def _omega_error(res, gt) -> float:
 
 def simulated_rows(motions=("6dof", "rotation", "translation"), seeds=DEFAULT_SEEDS, duration_s=2.0,
                    log=print) -> list[dict]:
+    from pcaflow.datasets.registry import open_sequence
+    from pcaflow.datasets.sim.simulator import run_simulation
+    from pcaflow.vo.pipeline import default_vo_options, run_vo
+    from pcaflow.vo.trajectory_metrics import evaluate_trajectory
+
     rows = []
     with tempfile.TemporaryDirectory() as d:
         for motion in motions:
@@ -74,6 +78,9 @@ def simulated_rows(motions=("6dof", "rotation", "translation"), seeds=DEFAULT_SE
 
 
 def ecd_rows(data_dir: Path, log=print) -> list[dict]:
+    from pcaflow.datasets.registry import open_sequence
+    from pcaflow.vo.pipeline import default_vo_options, run_vo
+
     rows = []
     for name in ECD_WINDOWS:
         path = data_dir / name
@@ -123,7 +130,9 @@ def sharpness_rows(sources: list[tuple[str, object]], window_us: int = 10_000, n
 def run_vo_eval(out_md: Path, data_dir: Path | None, seeds=DEFAULT_SEEDS, duration_s: float = 2.0, log=print) -> None:
     sim = simulated_rows(seeds=seeds, duration_s=duration_s, log=log)
     real = ecd_rows(data_dir, log=log) if data_dir is not None and Path(data_dir).is_dir() else []
+    from pcaflow.apps.bench_io import environment_line
     from pcaflow.datasets.events import ArraySource
+    from pcaflow.datasets.registry import open_sequence
     from pcaflow.datasets.sim.simulator import SimulatorOptions, simulate
     sharp_sources = [(f"simulated {m}", ArraySource(simulate(SimulatorOptions(motion=m, duration_s=0.5)).events))
                      for m in ("6dof", "translation")]

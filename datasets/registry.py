@@ -1,4 +1,4 @@
-"""Which reader opens which path.
+"""Which reader opens which path: event files and sequences, and trajectory files.
 
 Every format module (``ecd``, ``prophesee``, ``aedat2``, ``aedat3``, ``aedat4``, ``hdf5``,
 ``rosbag``, ``matlab``)
@@ -9,7 +9,10 @@ exposes the same two functions::
 
 ``width`` / ``height`` override (or, for formats that do not store it, give) the sensor size.
 This module only picks the module from the path (for ``.aedat``, from the file's first line:
-``#!AER-DAT2.0`` jAER, ``#!AER-DAT3.1`` cAER).
+``#!AER-DAT2.0`` jAER, ``#!AER-DAT3.1`` cAER). :func:`read_trajectory` does the same for
+trajectories (TUM, ECD, EuRoC, OptiTrack Motive, Vicon, bags; see :data:`TRAJECTORY_FORMATS`).
+The format modules are imported when a path needs them, so that opening one format never loads
+the others' libraries.
 """
 
 from __future__ import annotations
@@ -20,7 +23,8 @@ from pathlib import Path
 
 from pcaflow.datasets.events import EventArray, EventSource
 from pcaflow.datasets.sequence import Sequence
-from pcaflow.errors import EventFileError
+from pcaflow.datasets.trajectory import Trajectory
+from pcaflow.errors import EventFileError, TrajectoryError
 
 _BY_SUFFIX = {
     ".txt": "ecd",
@@ -99,3 +103,68 @@ def open_sequence(path: str | os.PathLike, **options) -> Sequence:
 def read_events(path: str | os.PathLike, **options) -> EventArray:
     """Read all events of ``path`` into one :class:`EventArray`."""
     return open_events(path, **options).read()
+
+
+# -- trajectories ----------------------------------------------------------------------------
+#: Trajectory formats :func:`read_trajectory` recognizes.
+TRAJECTORY_FORMATS = ("tum", "ecd", "euroc", "motive", "vicon", "bag")
+
+
+def detect_trajectory_format(path: str | os.PathLike) -> str:
+    """The format of a trajectory file, from its name and first line (see TRAJECTORY_FORMATS)."""
+    p = Path(path)
+    if not p.exists():
+        raise TrajectoryError(p, "no such file or directory")
+    if p.is_dir():
+        if (p / "groundtruth.txt").is_file():
+            return "ecd"
+        if (p / "metadata.yaml").is_file():
+            return "bag"
+        raise TrajectoryError(p, "directory has no groundtruth.txt (ECD) and is not a ROS 2 bag")
+    suffix = p.suffix.lower()
+    if suffix in (".bag", ".db3", ".mcap"):
+        return "bag"
+    if suffix == ".csv":
+        with open(p, "rb") as f:
+            first = f.readline(4096).decode("utf-8", "replace").strip().lstrip("\ufeff")
+        if first.startswith("#timestamp") or first.startswith("#time"):
+            return "euroc"
+        if first.startswith("Format Version"):
+            return "motive"
+        return "vicon"
+    return "ecd" if p.name == "groundtruth.txt" else "tum"
+
+
+def read_trajectory(path: str | os.PathLike, *, fmt: str | None = None, t0_us: int | None = None,
+                    body: str | None = None, sort: bool = False) -> Trajectory:
+    """Read a trajectory in any supported format (``fmt`` overrides detection).
+
+    ``t0_us`` is required for Motive and Vicon exports (their times are relative); ``body`` picks
+    the rigid body of a mocap export. An ECD directory gives its ``groundtruth.txt``; a bag its
+    ``geometry_msgs/PoseStamped`` topic.
+    """
+    p = Path(path)
+    fmt = fmt or detect_trajectory_format(p)
+    if fmt not in TRAJECTORY_FORMATS:
+        raise TrajectoryError(p, f"unknown trajectory format {fmt!r}; expected one of "
+                              f"{', '.join(TRAJECTORY_FORMATS)}")
+    if fmt in ("motive", "vicon") and t0_us is None:
+        raise TrajectoryError(p, f"{fmt} exports have relative times: give the time of their "
+                              f"first frame in the recording's time base (t0_us / --gt-t0)")
+    from pcaflow.datasets.formats import trajectory_io
+    if fmt == "tum":
+        return trajectory_io.read_tum(p, sort=sort)
+    if fmt == "ecd":
+        return trajectory_io.read_ecd_groundtruth(p / "groundtruth.txt" if p.is_dir() else p,
+                                                  sort=sort)
+    if fmt == "euroc":
+        return trajectory_io.read_euroc_groundtruth(p, sort=sort)
+    if fmt in ("motive", "vicon"):
+        from pcaflow.datasets.formats.mocap_io import read_motive_csv, read_vicon_csv
+        reader = read_motive_csv if fmt == "motive" else read_vicon_csv
+        return reader(p, t0_us=t0_us, body=body, sort=sort)
+    from pcaflow.datasets.formats.rosbag import open_sequence as open_bag
+    seq = open_bag(p)
+    if seq.groundtruth is None:
+        raise TrajectoryError(p, "bag has no geometry_msgs/PoseStamped topic")
+    return seq.groundtruth

@@ -71,7 +71,7 @@ def build_seeds(folder: Path) -> dict[str, Path]:
     """Seed files of every input kind, written into ``folder`` from the real recordings."""
     from pcaflow.config import to_toml
     from pcaflow.datasets.formats import aedat4, ecd, hdf5
-    from pcaflow.datasets.imu import write_ecd_imu
+    from pcaflow.datasets.formats.imu_io import write_ecd_imu
     from pcaflow.datasets.formats.trajectory_io import read_ecd_groundtruth, write_tum
     from pcaflow.flow.run import default_options
 
@@ -259,15 +259,15 @@ def _read_calib(path: Path) -> None:
 
 def _read_traj(fmt: str):
     def read(path: Path) -> None:
-        from pcaflow.datasets.formats.trajectory_io import read_trajectory
+        from pcaflow.datasets.registry import read_trajectory
         _check_traj(read_trajectory(path, fmt=fmt, t0_us=1_000_000))
     return read
 
 
 def _read_imu(reader: str):
     def read(path: Path) -> None:
-        from pcaflow.datasets import imu
-        _check_imu(getattr(imu, reader)(path))
+        from pcaflow.datasets.formats import imu_io
+        _check_imu(getattr(imu_io, reader)(path))
     return read
 
 

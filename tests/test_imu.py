@@ -7,7 +7,8 @@ import os
 import numpy as np
 import pytest
 
-from pcaflow.datasets.imu import ImuSamples, read_ecd_imu, read_euroc_imu, write_ecd_imu
+from pcaflow.datasets.formats.imu_io import read_ecd_imu, read_euroc_imu, write_ecd_imu
+from pcaflow.datasets.imu import ImuSamples
 from pcaflow.errors import TrajectoryError
 
 

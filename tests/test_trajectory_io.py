@@ -11,12 +11,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from pcaflow.datasets.formats import trajectory_io as tio
-from pcaflow.datasets.trajectory import Trajectory
 from pcaflow.datasets.formats.mocap_io import read_motive_csv, read_vicon_csv
-from pcaflow.datasets.formats.trajectory_io import (decimal_text_to_int, read_ecd_groundtruth,
-                                            read_euroc_groundtruth, read_tum,
-                                            seconds_text_to_us, us_to_seconds_text,
-                                            write_ecd_groundtruth, write_tum)
+from pcaflow.datasets.formats.text_table import (decimal_text_to_int, seconds_text_to_us,
+                                                 us_to_seconds_text)
+from pcaflow.datasets.formats.trajectory_io import (read_ecd_groundtruth, read_euroc_groundtruth,
+                                                    read_tum, write_ecd_groundtruth, write_tum)
+from pcaflow.datasets.trajectory import Trajectory
 from pcaflow.errors import TrajectoryError
 
 
@@ -134,7 +134,7 @@ def test_tum_writer_is_atomic(tmp_path, monkeypatch):
     def boom(*args, **kwargs):
         raise RuntimeError("disk full")
 
-    monkeypatch.setattr(tio, "_write_rows", boom)
+    monkeypatch.setattr(tio, "write_rows", boom)
     with pytest.raises(RuntimeError):
         write_tum(path, random_trajectory(5, seed=3))
     assert path.read_bytes() == before

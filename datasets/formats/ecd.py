@@ -18,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pcaflow.datasets.formats import ecd_text
 from pcaflow.atomic import atomic_path
+from pcaflow.datasets.formats import ecd_kernels
 from pcaflow.datasets.events import DEFAULT_CHUNK_EVENTS, EventArray, EventSource
 from pcaflow.datasets.sequence import Sequence
 from pcaflow.errors import EventFileError, relayed
@@ -110,11 +110,11 @@ class EcdTextSource(EventSource):
         x = np.empty(cap, np.uint16)
         y = np.empty(cap, np.uint16)
         p = np.empty(cap, np.int8)
-        n, status, lines, err_pos = ecd_text._parse_lines_kernel(buf, t, x, y, p)
-        if status != ecd_text.OK:
+        n, status, lines, err_pos = ecd_kernels._parse_lines_kernel(buf, t, x, y, p)
+        if status != ecd_kernels.OK:
             line_end = int(np.argmax(buf[err_pos:] == 10)) if np.any(buf[err_pos:] == 10) else buf.size - err_pos
             text = bytes(buf[err_pos:err_pos + min(line_end, 80)]).decode("utf-8", "replace")
-            raise EventFileError(self.path, f"{ecd_text.ERROR_TEXT[status]}, found {text!r}",
+            raise EventFileError(self.path, f"{ecd_kernels.ERROR_TEXT[status]}, found {text!r}",
                                  position=f"line {line_base + lines + 1} (byte {byte_base + err_pos})")
         return EventArray(t[:n].copy(), x[:n].copy(), y[:n].copy(), p[:n].copy(),
                           self.width, self.height), lines
@@ -170,7 +170,7 @@ def open_sequence(path, *, width=None, height=None, sort=False, drop_off_sensor=
         from pcaflow.calib import load_ecd_calib
         seq.camera = load_ecd_calib(folder / "calib.txt", width=events.width, height=events.height)
     if (folder / "imu.txt").is_file():
-        from pcaflow.datasets.imu import read_ecd_imu
+        from pcaflow.datasets.formats.imu_io import read_ecd_imu
         seq.imu = read_ecd_imu(folder / "imu.txt")
     if (folder / "groundtruth.txt").is_file():
         from pcaflow.datasets.formats.trajectory_io import read_ecd_groundtruth
@@ -187,7 +187,7 @@ def open_sequence(path, *, width=None, height=None, sort=False, drop_off_sensor=
 def format_events_txt(events: EventArray) -> bytes:
     """The ``events.txt`` lines of ``events`` (``t`` written as seconds with 9 decimals)."""
     out = np.empty(40 * len(events) + 1, np.uint8)
-    k = ecd_text._format_lines_kernel(events.t, events.x, events.y, events.p, out)
+    k = ecd_kernels._format_lines_kernel(events.t, events.x, events.y, events.p, out)
     return out[:k].tobytes()
 
 

@@ -14,9 +14,9 @@ from fractions import Fraction
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from pcaflow.datasets.formats.text_table import (DECIMAL, parse_float, parse_time_s, read_text,
+                                                 trajectory_from_rows)
 from pcaflow.datasets.trajectory import Trajectory
-from pcaflow.datasets.formats.trajectory_io import (_DECIMAL, _parse_float, _parse_time_s, _read_text,
-                                            _trajectory)
 from pcaflow.errors import TrajectoryError
 
 # -- motion-capture CSV exports: shared pieces --------------------------------------------------
@@ -26,7 +26,7 @@ _EULER_SEQ = re.compile(r"^(?:[XYZ]{3}|[xyz]{3})$")
 
 
 def _csv_rows(path) -> list[list[str]]:
-    lines = _read_text(path)
+    lines = read_text(path)
     reader = csv.reader(lines)
     try:
         return [[c.strip() for c in row] for row in reader]
@@ -90,7 +90,7 @@ def _mocap_rows(path, rows, first: int, stop: int, time_of, cols: list[int], n_c
         if not all(cells):
             n_missing += 1
             continue
-        v_list.append([_parse_float(path, row[c], lineno, c + 1, "value") for c in cols])
+        v_list.append([parse_float(path, row[c], lineno, c + 1, "value") for c in cols])
         t_list.append(t)
         l_list.append(lineno)
     for t, lineno in zip(t_list, l_list):
@@ -220,7 +220,7 @@ def read_motive_csv(path: str | os.PathLike, *, t0_us: int, body: str | None = N
     cols = [m[("Position", a)] for a in "XYZ"] + [m[("Rotation", a)] for a in rot_axes]
 
     def time_of(row, lineno):
-        return int(t0_us) + _parse_time_s(path, row[1], lineno, 2, "Time (Seconds)")
+        return int(t0_us) + parse_time_s(path, row[1], lineno, 2, "Time (Seconds)")
 
     t, v, lines, n_missing = _mocap_rows(path, rows, axis_i + 1, len(rows), time_of, cols, n_cols)
     p = v[:, 0:3] * scale
@@ -230,7 +230,7 @@ def read_motive_csv(path: str | os.PathLike, *, t0_us: int, body: str | None = N
             "coordinate_space": meta.get("Coordinate Space"),
             "capture_start_time": meta.get("Capture Start Time"),
             "export_frame_rate": meta.get("Export Frame Rate"), "t0_us": int(t0_us)}
-    return _trajectory(path, t, p, q, lines, sort=sort, fmt="motive",
+    return trajectory_from_rows(path, t, p, q, lines, sort=sort, fmt="motive",
                        repairs={"dropped_missing": n_missing}, info=info)
 
 
@@ -245,7 +245,7 @@ def _vicon_sections(rows) -> list[tuple[str, int]]:
     for i in range(len(rows) - 1):
         r, nxt = rows[i], rows[i + 1]
         if (r and r[0] and not any(r[1:]) and nxt and nxt[0] and not any(nxt[1:])
-                and _DECIMAL.match(nxt[0]) and not _DECIMAL.match(r[0])):
+                and DECIMAL.match(nxt[0]) and not DECIMAL.match(r[0])):
             out.append((r[0], i))
     return out
 
@@ -319,7 +319,7 @@ def read_vicon_csv(path: str | os.PathLike, *, t0_us: int, body: str | None = No
         raise TrajectoryError(path, f"section {sec_name!r} has no RX RY RZ TX TY TZ columns: it "
                               "holds positions without orientation, not poses",
                               position=f"line {cols_i + 1}")
-    if units_row and units_row[0] and _DECIMAL.match(units_row[0]):
+    if units_row and units_row[0] and DECIMAL.match(units_row[0]):
         raise TrajectoryError(path, "expected a units row (',,deg,deg,deg,mm,mm,mm') under the "
                               "column row", position=f"line {units_i + 1}")
     rate_text = rows[s0 + 1][0]
@@ -383,5 +383,5 @@ def read_vicon_csv(path: str | os.PathLike, *, t0_us: int, body: str | None = No
     info = {"body": name, "section": sec_name, "rate_hz": float(rate), "rotation": rotation,
             "length_unit": t_unit, "angle_unit": "deg" if degrees else "rad",
             "first_frame": first_frame[0] if first_frame else None, "t0_us": int(t0_us)}
-    return _trajectory(path, t, p, q, lines, sort=sort, fmt="vicon",
+    return trajectory_from_rows(path, t, p, q, lines, sort=sort, fmt="vicon",
                        repairs={"dropped_missing": n_missing}, info=info)

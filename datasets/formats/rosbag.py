@@ -38,7 +38,7 @@ from pcaflow.datasets.events import EventArray, EventSource
 from pcaflow.datasets.imu import ImuSamples
 from pcaflow.datasets.sequence import Sequence
 from pcaflow.datasets.trajectory import Trajectory
-from pcaflow.datasets.formats.trajectory_io import POSITION_LIMIT_M
+from pcaflow.datasets.formats.text_table import POSITION_LIMIT_M
 from pcaflow.errors import EventFileError, PcaflowError, TrajectoryError, relayed
 
 ROS1_MAGIC = b"#ROSBAG V2.0\n"

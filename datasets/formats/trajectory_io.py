@@ -1,6 +1,9 @@
-"""Reading and writing trajectory files: TUM, Event Camera Dataset, EuRoC, OptiTrack Motive, Vicon.
+"""Reading and writing trajectory text files: TUM, Event Camera Dataset, EuRoC.
 
-Every reader returns a :class:`~pcaflow.datasets.trajectory.Trajectory` (``t_us`` int64
+Motion-capture exports (OptiTrack Motive, Vicon) are read by
+:mod:`pcaflow.datasets.formats.mocap_io`, bags by :mod:`pcaflow.datasets.formats.rosbag`;
+:func:`pcaflow.datasets.registry.read_trajectory` picks the reader of any of them. Every reader
+returns a :class:`~pcaflow.datasets.trajectory.Trajectory` (``t_us`` int64
 microseconds in the file's own time base, ``p_w_b`` metres, ``quat_xyzw`` unit Hamilton
 quaternions world <- body) and raises :class:`~pcaflow.errors.TrajectoryError` naming the file and
 the line for anything it cannot read. Changes a reader makes are counted in
@@ -18,217 +21,27 @@ the line for anything it cannot read. Changes a reader makes are counted in
 ``dropped_missing``
     mocap CSV only: frames with an empty / occluded cell for the chosen body, dropped.
 
-Positions must be finite and within :data:`POSITION_LIMIT_M` per axis (a larger value is a
+Positions must be finite and within
+:data:`~pcaflow.datasets.formats.text_table.POSITION_LIMIT_M` per axis (a larger value is a
 corrupt file, not a pose): an error naming the line.
 
 Decimal seconds are converted to microseconds exactly from the text (no float round trip),
-rounding half to even below 1 us: see :func:`seconds_text_to_us`.
+rounding half to even below 1 us: see
+:func:`~pcaflow.datasets.formats.text_table.seconds_text_to_us`.
 """
 
 from __future__ import annotations
 
 import os
-import re
-from pathlib import Path
 
 import numpy as np
 
 from pcaflow.atomic import atomic_open
+from pcaflow.datasets.formats.text_table import (euroc_table, trajectory_from_rows, whitespace_table,
+                                                 write_rows)
 from pcaflow.datasets.trajectory import Trajectory
-from pcaflow.errors import TrajectoryError
-
-#: A quaternion whose norm differs from 1 by more than this is an error, not a rounding effect.
-QUAT_NORM_TOLERANCE = 1e-3
-#: A norm deviation above this (and within QUAT_NORM_TOLERANCE) is counted as a repair.
-QUAT_NORM_COUNT_ABOVE = 1e-6
-
-#: Largest plausible position coordinate, metres per axis: Earth-centred and UTM coordinates
-#: (a few 10**6 m) still fit; 1e300 does not.
-POSITION_LIMIT_M = 1e7
-
-_DECIMAL = re.compile(r"^([+-]?)(\d*)(?:\.(\d*))?(?:[eE]([+-]?\d{1,3}))?$")
 
 TUM_COLUMNS = ("t", "tx", "ty", "tz", "qx", "qy", "qz", "qw")
-
-
-# -- time text ------------------------------------------------------------------------------
-def decimal_text_to_int(text: str, shift: int) -> int:
-    """The decimal number ``text`` times ``10**shift``, rounded half to even, exactly.
-
-    The digits are read as an integer, never through a float: ``("1.5", 6)`` -> 1500000,
-    ``("1403636579763555584", -3)`` -> 1403636579763556 (ns -> us). Raises ValueError for
-    anything that is not a plain decimal number (``nan``, ``inf``, ``0x10``, empty) or whose
-    result does not fit an int64.
-    """
-    m = _DECIMAL.match(text.strip())
-    if m is None:
-        raise ValueError(f"{text!r} is not a decimal number")
-    sign, whole, frac, exp = m.group(1), m.group(2), m.group(3) or "", m.group(4)
-    if not whole and not frac:
-        raise ValueError(f"{text!r} is not a decimal number")
-    mantissa = int(whole + frac or "0")
-    e10 = (int(exp) if exp else 0) - len(frac) + shift
-    if e10 >= 0:
-        value = mantissa * 10 ** e10
-    else:
-        div = 10 ** (-e10)
-        value, rem = divmod(mantissa, div)
-        if 2 * rem > div or (2 * rem == div and value % 2 == 1):
-            value += 1
-    if value >= 2 ** 63:
-        raise ValueError(f"{text!r} is out of the int64 range once scaled")
-    return -value if sign == "-" else value
-
-
-def seconds_text_to_us(text: str) -> int:
-    """Decimal seconds as text (``"1468940145.123456789"``, ``"12"``, ``"1.5e-3"``) -> int us.
-
-    Exact: the digits are read as an integer, never as a float. Digits below one microsecond
-    are rounded half to even (``"0.0000005"`` -> 0, ``"0.0000015"`` -> 2,
-    ``"1468940145.123456789"`` -> 1468940145123457). Raises ValueError for anything that is
-    not a plain decimal number.
-    """
-    return decimal_text_to_int(text, 6)
-
-
-def us_to_seconds_text(t_us: int) -> str:
-    """int microseconds -> decimal seconds with exactly six decimals (``1468940145.123457``)."""
-    t = int(t_us)
-    s, u = divmod(abs(t), 1_000_000)
-    return f"{'-' if t < 0 else ''}{s}.{u:06d}"
-
-
-# -- common text-table machinery -------------------------------------------------------------
-def _read_text(path: str | os.PathLike) -> list[str]:
-    """The file's lines (split at ``\n`` only, so line numbers match an editor's)."""
-    p = Path(path)
-    if not p.exists():
-        raise TrajectoryError(p, "no such file")
-    if p.is_dir():
-        raise TrajectoryError(p, "is a directory, expected a text file")
-    try:
-        data = p.read_bytes()
-    except OSError as e:
-        raise TrajectoryError(p, f"cannot be read: {e.strerror}") from None
-    try:
-        text = data.decode("utf-8-sig")
-    except UnicodeDecodeError as e:
-        line = data[: e.start].count(b"\n") + 1
-        raise TrajectoryError(p, "is not a text file (not UTF-8)", position=f"line {line}") from None
-    return [line.rstrip("\r") for line in text.split("\n")]
-
-
-def _parse_float(path, cell: str, lineno: int, col: int, name: str) -> float:
-    try:
-        v = float(cell)
-    except ValueError:
-        raise TrajectoryError(path, f"column {col} ({name}): {cell!r} is not a number",
-                              position=f"line {lineno}") from None
-    if not np.isfinite(v):
-        raise TrajectoryError(path, f"column {col} ({name}): {cell!r} is not a finite number",
-                              position=f"line {lineno}")
-    return v
-
-
-def _parse_time_s(path, cell: str, lineno: int, col: int = 1, name: str = "t") -> int:
-    try:
-        return seconds_text_to_us(cell)
-    except ValueError:
-        raise TrajectoryError(path, f"column {col} ({name}): {cell!r} is not a time in seconds",
-                              position=f"line {lineno}") from None
-
-
-def _whitespace_table(path, columns: tuple[str, ...], what: str):
-    """Rows of a whitespace-separated table with ``#`` comments: (t_us, values, line numbers).
-
-    Column 0 is decimal seconds, the others floats.
-    """
-    lines = _read_text(path)
-    n = len(columns)
-    t_list, v_list, l_list = [], [], []
-    for lineno, raw in enumerate(lines, 1):
-        line = raw.split("#", 1)[0].strip()
-        if not line:
-            continue
-        cells = line.replace(",", " ").split()
-        if len(cells) != n:
-            raise TrajectoryError(path, f"expected {n} columns ({' '.join(columns)}) in {what}, "
-                                  f"found {len(cells)}", position=f"line {lineno}")
-        t_list.append(_parse_time_s(path, cells[0], lineno, 1, columns[0]))
-        v_list.append([_parse_float(path, c, lineno, k + 2, columns[k + 1])
-                       for k, c in enumerate(cells[1:])])
-        l_list.append(lineno)
-    t = np.array(t_list, dtype=np.int64)
-    v = np.array(v_list, dtype=np.float64).reshape(-1, n - 1)
-    return t, v, np.array(l_list, dtype=np.int64)
-
-
-def _order(path, t_us: np.ndarray, lines: np.ndarray, *, strict: bool, sort: bool,
-           hint: str = "sort=True repairs this") -> tuple[np.ndarray, dict[str, int]]:
-    """Index array putting samples in time order, and the repair counts.
-
-    ``strict``: timestamps must increase (trajectories); otherwise not decrease (IMU).
-    """
-    later, earlier = t_us[1:], t_us[:-1]  # compared, never subtracted (no int64 overflow)
-    bad = np.flatnonzero(later <= earlier if strict else later < earlier)
-    repairs = {"sorted_out_of_order": 0, "dropped_duplicate_time": 0}
-    if bad.size == 0:
-        return np.arange(len(t_us)), repairs
-    if not sort:
-        i = int(bad[0]) + 1
-        rel = "not later than" if strict else "earlier than"
-        raise TrajectoryError(path, f"timestamp {int(t_us[i])} us is {rel} the previous sample's "
-                              f"{int(t_us[i - 1])} us (line {int(lines[i - 1])}); {hint}",
-                              position=f"line {int(lines[i])}")
-    order = np.argsort(t_us, kind="stable")
-    repairs["sorted_out_of_order"] = int(np.count_nonzero(order != np.arange(len(t_us))))
-    if strict:
-        ts = t_us[order]
-        keep = np.ones(len(order), dtype=bool)
-        keep[1:] = ts[1:] != ts[:-1]
-        repairs["dropped_duplicate_time"] = int(np.count_nonzero(~keep))
-        order = order[keep]
-    return order, repairs
-
-
-def _unit_quaternions(path, q: np.ndarray, lines: np.ndarray) -> tuple[np.ndarray, int]:
-    """Rescale quaternions to unit norm; error if a norm is off by more than 1e-3."""
-    with np.errstate(over="ignore", invalid="ignore"):  # 1e300 components: an error below
-        norm = np.linalg.norm(q, axis=1)
-    dev = np.abs(norm - 1.0)
-    bad = np.flatnonzero(~(dev <= QUAT_NORM_TOLERANCE))
-    if bad.size:
-        i = int(bad[0])
-        raise TrajectoryError(path, f"quaternion {q[i].tolist()} has norm {norm[i]:.6g}; expected a "
-                              f"unit quaternion (within {QUAT_NORM_TOLERANCE:g})",
-                              position=f"line {int(lines[i])}")
-    # quaternions already unit to 1e-12 are kept bit for bit, so that write/read round-trips
-    scale = np.where(dev > 1e-12, norm, 1.0)
-    return q / scale[:, None], int(np.count_nonzero(dev > QUAT_NORM_COUNT_ABOVE))
-
-
-def _check_positions(path, p: np.ndarray, lines: np.ndarray) -> None:
-    ok = np.all(np.abs(p) <= POSITION_LIMIT_M, axis=1)  # False for NaN too
-    if not ok.all():
-        i = int(np.argmin(ok))
-        raise TrajectoryError(path, f"position {p[i].tolist()} m is not finite or beyond "
-                              f"+-{POSITION_LIMIT_M:g} m per axis", position=f"line {int(lines[i])}")
-
-
-def _trajectory(path, t_us, p, q, lines, *, sort: bool, fmt: str, repairs=None,
-                info=None) -> Trajectory:
-    _check_positions(path, p, lines)
-    q, n_norm = _unit_quaternions(path, q, lines)
-    order, rep = _order(path, t_us, lines, strict=True, sort=sort)
-    all_repairs = {"normalized_quaternions": n_norm, **rep, "dropped_missing": 0}
-    all_repairs.update(repairs or {})
-    return Trajectory(t_us[order], p[order], q[order], repairs=all_repairs,
-                      info={"path": os.fspath(path), "format": fmt, **(info or {})})
-
-
-def _fmt_float(x: float) -> str:
-    # repr is the shortest text that reads back to the same float
-    return repr(float(x))
 
 
 # -- TUM / Event Camera Dataset ---------------------------------------------------------------
@@ -239,8 +52,8 @@ def read_tum(path: str | os.PathLike, *, sort: bool = False) -> Trajectory:
     Whitespace-separated (commas are accepted as separators too); blank lines and text after
     ``#`` are ignored.
     """
-    t, v, lines = _whitespace_table(path, TUM_COLUMNS, "a TUM trajectory")
-    return _trajectory(path, t, v[:, 0:3], v[:, 3:7], lines, sort=sort, fmt="tum")
+    t, v, lines = whitespace_table(path, TUM_COLUMNS, "a TUM trajectory")
+    return trajectory_from_rows(path, t, v[:, 0:3], v[:, 3:7], lines, sort=sort, fmt="tum")
 
 
 def write_tum(path: str | os.PathLike, traj: Trajectory, *, header: bool = True) -> None:
@@ -253,17 +66,7 @@ def write_tum(path: str | os.PathLike, traj: Trajectory, *, header: bool = True)
     with atomic_open(path, "w", encoding="utf-8", newline="\n") as f:
         if header:
             f.write("# " + " ".join(TUM_COLUMNS) + "\n")
-        _write_rows(f, traj.t_us, np.hstack([traj.p_w_b, traj.quat_xyzw]))
-
-
-def _write_rows(f, t_us: np.ndarray, values: np.ndarray) -> None:
-    buf = []
-    for t, row in zip(t_us.tolist(), values.tolist()):
-        buf.append(us_to_seconds_text(t) + " " + " ".join(map(_fmt_float, row)) + "\n")
-        if len(buf) >= 4096:
-            f.write("".join(buf))
-            buf.clear()
-    f.write("".join(buf))
+        write_rows(f, traj.t_us, np.hstack([traj.p_w_b, traj.quat_xyzw]))
 
 
 def read_ecd_groundtruth(path: str | os.PathLike, *, sort: bool = False) -> Trajectory:
@@ -272,9 +75,9 @@ def read_ecd_groundtruth(path: str | os.PathLike, *, sort: bool = False) -> Traj
     Same columns and units as TUM (seconds, metres, Hamilton x y z w); the pose is the camera's
     in the motion-capture world frame (Mueggler et al., IJRR 2017).
     """
-    t, v, lines = _whitespace_table(path, TUM_COLUMNS, "an ECD groundtruth.txt")
-    return _trajectory(path, t, v[:, 0:3], v[:, 3:7], lines, sort=sort, fmt="ecd",
-                       info={"frame": "camera"})
+    t, v, lines = whitespace_table(path, TUM_COLUMNS, "an ECD groundtruth.txt")
+    return trajectory_from_rows(path, t, v[:, 0:3], v[:, 3:7], lines, sort=sort, fmt="ecd",
+                                info={"frame": "camera"})
 
 
 def write_ecd_groundtruth(path: str | os.PathLike, traj: Trajectory) -> None:
@@ -285,60 +88,6 @@ def write_ecd_groundtruth(path: str | os.PathLike, traj: Trajectory) -> None:
 # -- EuRoC -------------------------------------------------------------------------------------
 EUROC_POSE_COLUMNS = ("timestamp", "p_RS_R_x", "p_RS_R_y", "p_RS_R_z",
                       "q_RS_w", "q_RS_x", "q_RS_y", "q_RS_z")
-
-
-def _euroc_name(cell: str) -> str:
-    """``'#timestamp [ns]'`` -> ``'timestamp'``, ``' q_RS_w []'`` -> ``'q_rs_w'``."""
-    return re.sub(r"\[.*?\]", "", cell).strip().lstrip("#").strip().lower()
-
-
-def _euroc_table(path, columns: tuple[str, ...], what: str):
-    """Rows of an EuRoC-style CSV: (t_us, values in the order of ``columns[1:]``, lines).
-
-    Columns are found by name in the ``#`` header line (units in brackets ignored, case
-    ignored) or, without a header, taken as the first ``len(columns)``. Column 0 is integer
-    (or decimal) nanoseconds, converted exactly to microseconds, half to even.
-    """
-    lines = _read_text(path)
-    cols: list[int] | None = None
-    n_header = 0
-    t_list, v_list, l_list = [], [], []
-    for lineno, raw in enumerate(lines, 1):
-        line = raw.strip()
-        if not line:
-            continue
-        if line.startswith("#"):
-            if cols is None and not t_list and "timestamp" in line.lower():
-                names = [_euroc_name(c) for c in line.split(",")]
-                while names and names[-1] == "":
-                    names.pop()  # a trailing comma
-                missing = [c for c in columns if c.lower() not in names]
-                if missing:
-                    raise TrajectoryError(path, f"{what} header has no column {', '.join(missing)} "
-                                          f"(expected {', '.join(columns)})", position=f"line {lineno}")
-                cols = [names.index(c.lower()) for c in columns]
-                n_header = len(names)
-            continue
-        cells = [c.strip() for c in line.split(",")]
-        while len(cells) > max(n_header, len(columns)) and cells[-1] == "":
-            cells.pop()
-        if cols is None:
-            cols = list(range(len(columns)))
-        need = n_header or len(columns)
-        if (n_header and len(cells) != n_header) or len(cells) < need:
-            raise TrajectoryError(path, f"expected {need} comma-separated columns in {what}, "
-                                  f"found {len(cells)}", position=f"line {lineno}")
-        try:
-            t_list.append(decimal_text_to_int(cells[cols[0]], -3))
-        except ValueError:
-            raise TrajectoryError(path, f"column {cols[0] + 1} (timestamp): {cells[cols[0]]!r} is "
-                                  "not a time in nanoseconds", position=f"line {lineno}") from None
-        v_list.append([_parse_float(path, cells[c], lineno, c + 1, columns[k + 1])
-                       for k, c in enumerate(cols[1:])])
-        l_list.append(lineno)
-    return (np.array(t_list, dtype=np.int64),
-            np.array(v_list, dtype=np.float64).reshape(-1, len(columns) - 1),
-            np.array(l_list, dtype=np.int64))
 
 
 def read_euroc_groundtruth(path: str | os.PathLike, *, sort: bool = False) -> Trajectory:
@@ -352,67 +101,6 @@ def read_euroc_groundtruth(path: str | os.PathLike, *, sort: bool = False) -> Tr
     integer nanoseconds (decimal text also accepted), converted exactly to microseconds,
     rounding half to even. The pose is the body (IMU) frame R <- S of the EuRoC convention.
     """
-    t, v, lines = _euroc_table(path, EUROC_POSE_COLUMNS, "a EuRoC pose file")
-    return _trajectory(path, t, v[:, 0:3], v[:, [4, 5, 6, 3]], lines, sort=sort, fmt="euroc")
-
-
-#: Trajectory formats :func:`read_trajectory` recognizes.
-TRAJECTORY_FORMATS = ("tum", "ecd", "euroc", "motive", "vicon", "bag")
-
-
-def detect_trajectory_format(path: str | os.PathLike) -> str:
-    """The format of a trajectory file, from its name and first line (see TRAJECTORY_FORMATS)."""
-    p = Path(path)
-    if not p.exists():
-        raise TrajectoryError(p, "no such file or directory")
-    if p.is_dir():
-        if (p / "groundtruth.txt").is_file():
-            return "ecd"
-        if (p / "metadata.yaml").is_file():
-            return "bag"
-        raise TrajectoryError(p, "directory has no groundtruth.txt (ECD) and is not a ROS 2 bag")
-    suffix = p.suffix.lower()
-    if suffix in (".bag", ".db3", ".mcap"):
-        return "bag"
-    if suffix == ".csv":
-        with open(p, "rb") as f:
-            first = f.readline(4096).decode("utf-8", "replace").strip().lstrip("\ufeff")
-        if first.startswith("#timestamp") or first.startswith("#time"):
-            return "euroc"
-        if first.startswith("Format Version"):
-            return "motive"
-        return "vicon"
-    return "ecd" if p.name == "groundtruth.txt" else "tum"
-
-
-def read_trajectory(path: str | os.PathLike, *, fmt: str | None = None, t0_us: int | None = None,
-                    body: str | None = None, sort: bool = False) -> Trajectory:
-    """Read a trajectory in any supported format (``fmt`` overrides detection).
-
-    ``t0_us`` is required for Motive and Vicon exports (their times are relative); ``body`` picks
-    the rigid body of a mocap export. An ECD directory gives its ``groundtruth.txt``; a bag its
-    ``geometry_msgs/PoseStamped`` topic.
-    """
-    p = Path(path)
-    fmt = fmt or detect_trajectory_format(p)
-    if fmt not in TRAJECTORY_FORMATS:
-        raise TrajectoryError(p, f"unknown trajectory format {fmt!r}; expected one of "
-                              f"{', '.join(TRAJECTORY_FORMATS)}")
-    if fmt in ("motive", "vicon") and t0_us is None:
-        raise TrajectoryError(p, f"{fmt} exports have relative times: give the time of their "
-                              f"first frame in the recording's time base (t0_us / --gt-t0)")
-    if fmt == "tum":
-        return read_tum(p, sort=sort)
-    if fmt == "ecd":
-        return read_ecd_groundtruth(p / "groundtruth.txt" if p.is_dir() else p, sort=sort)
-    if fmt == "euroc":
-        return read_euroc_groundtruth(p, sort=sort)
-    if fmt in ("motive", "vicon"):
-        from pcaflow.datasets.formats.mocap_io import read_motive_csv, read_vicon_csv
-        reader = read_motive_csv if fmt == "motive" else read_vicon_csv
-        return reader(p, t0_us=t0_us, body=body, sort=sort)
-    from pcaflow.datasets.formats.rosbag import open_sequence as open_bag
-    seq = open_bag(p)
-    if seq.groundtruth is None:
-        raise TrajectoryError(p, "bag has no geometry_msgs/PoseStamped topic")
-    return seq.groundtruth
+    t, v, lines = euroc_table(path, EUROC_POSE_COLUMNS, "a EuRoC pose file")
+    return trajectory_from_rows(path, t, v[:, 0:3], v[:, [4, 5, 6, 3]], lines, sort=sort,
+                                fmt="euroc")

@@ -94,6 +94,23 @@ def _events_kernel(L_prev, L_new, drift, t_prev_s, t_new_s, ref, c_pos, c_neg, l
     return n
 
 
+def threshold_crossings(L_prev, L_new, drift, t_prev_s, t_new_s, ref, c_pos, c_neg, last_us,
+                        refractory_us, t0_us, buf) -> None:
+    """Append the threshold crossings of every pixel between two samples to ``buf``.
+
+    Arguments as :func:`_events_kernel`'s (``ref`` and ``last_us`` are updated in place: they are
+    the simulator's per-pixel state); ``buf`` has event arrays ``t``, ``x``, ``y``, ``p``, the
+    fill count ``n`` and ``grow()``, called until the new events fit.
+    """
+    while True:
+        n = _events_kernel(L_prev, L_new, drift, t_prev_s, t_new_s, ref, c_pos, c_neg, last_us,
+                           refractory_us, t0_us, buf.t, buf.x, buf.y, buf.p, buf.n)
+        if n >= 0:
+            break
+        buf.grow()
+    buf.n = n
+
+
 def pixel_thresholds(rng: np.random.Generator, height: int, width: int, contrast: float,
                      sigma: float, minimum: float) -> tuple[np.ndarray, np.ndarray]:
     """Per-pixel ``(C+, C-)`` (H, W) float64: Normal(contrast, sigma), clipped below at ``minimum``."""

@@ -34,17 +34,17 @@ from typing import Any, Callable
 
 import numpy as np
 
+from pcaflow.atomic import atomic_dir, atomic_open
 from pcaflow.calib import CameraModel, write_ecd_calib
 from pcaflow.calib.distortion import COEFF_COUNTS
+from pcaflow.config import apply_overrides, load_toml, to_toml
+from pcaflow.datasets.events import EventArray
+from pcaflow.datasets.imu import ImuSamples
 from pcaflow.datasets.sim import events as sim_events
 from pcaflow.datasets.sim import motion as sim_motion
 from pcaflow.datasets.sim import render as sim_render
 from pcaflow.datasets.sim import scene as sim_scene
-from pcaflow.atomic import atomic_dir, atomic_open
-from pcaflow.datasets.events import EventArray
-from pcaflow.datasets.imu import ImuSamples, write_ecd_imu
 from pcaflow.datasets.trajectory import Trajectory
-from pcaflow.config import apply_overrides, load_toml, to_toml
 from pcaflow.errors import ConfigError, EventFileError
 
 #: Initial capacity of the event buffer (it doubles when a sample interval needs more).
@@ -423,14 +423,8 @@ def _sample_and_fire(opt: SimulatorOptions, renderer, c_pos, c_neg, rng_leak, pr
                 break
             dt = (t1 - t) * 0.9 * bound / disp
         renderer.commit()
-        while True:
-            n = sim_events._events_kernel(L_prev, L_new, drift, t, t1, ref, c_pos, c_neg, last_us,
-                                          opt.refractory_us, opt.t0_us, buf.t, buf.x, buf.y,
-                                          buf.p, buf.n)
-            if n >= 0:
-                break
-            buf.grow()
-        buf.n = n
+        sim_events.threshold_crossings(L_prev, L_new, drift, t, t1, ref, c_pos, c_neg, last_us,
+                                       opt.refractory_us, opt.t0_us, buf)
         times.append(t1)
         disps.append(disp)
         L_prev, L_new = L_new, L_prev
@@ -610,6 +604,7 @@ def write_simulation(outdir: str | os.PathLike, result: SimulationResult,
     (it has ``simulation.toml``), which is replaced whole.
     """
     from pcaflow.datasets.formats.ecd import write_events_txt
+    from pcaflow.datasets.formats.imu_io import write_ecd_imu
     from pcaflow.datasets.formats.trajectory_io import write_ecd_groundtruth
 
     out = Path(outdir)
