@@ -3,16 +3,24 @@ of methods (streaming a sequence through one: :func:`pcaflow.flow.run.run_flow`)
 
 Every estimator is streaming: :meth:`FlowEstimator.process` takes consecutive chunks of one
 stream and carries its state (bounded by the sensor size) between calls, so that any chunking
-gives the same result as one chunk. Methods are registered by name in :data:`METHODS`; the
-baselines ("lk", "plane", "plane-sg") register themselves when their modules
-(``pcaflow.flow.lucas_kanade``, ``pcaflow.flow.plane_fit``) are imported, which
-:func:`make_estimator` does on first use of those names.
+gives the same result as one chunk.
+
+:data:`METHODS` is the one registry of flow methods: name -> estimator class, in the paper's
+order. Its names are known without importing anything; the baselines' classes ("lk",
+"plane", "plane-sg") register themselves when their modules (``pcaflow.flow.lucas_kanade``,
+``pcaflow.flow.plane_fit``) are imported, which looking one up does. An estimator's options are
+the keyword arguments of its constructor after ``(width, height)``, each an options dataclass
+or None (its defaults): :func:`option_components` reads them from the signature, and
+:func:`default_options` gives their defaults without building an estimator.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import importlib
+import inspect
+import typing
+from collections.abc import Iterator, Mapping
 
 import numpy as np
 
@@ -140,9 +148,9 @@ class PcaWeightedFlow(_PcaBase):
     method = "pca-weighted"
 
     def __init__(self, width: int, height: int, pca: PcaFlowOptions | None = None,
-                 weighted: WeightedOptions | None = None,
                  refractory: RefractoryOptions | None = None,
-                 activity: ActivityOptions | None = None):
+                 activity: ActivityOptions | None = None,
+                 weighted: WeightedOptions | None = None):
         self.weighted = _option(weighted, WeightedOptions, "weighted")
         super().__init__(width, height, pca, refractory, activity)
 
@@ -177,9 +185,9 @@ class PcaLevelsFlow(_PcaBase):
     method = "pca-levels"
 
     def __init__(self, width: int, height: int, pca: PcaFlowOptions | None = None,
-                 levels: LevelsOptions | None = None,
                  refractory: RefractoryOptions | None = None,
-                 activity: ActivityOptions | None = None):
+                 activity: ActivityOptions | None = None,
+                 levels: LevelsOptions | None = None):
         self.levels = _option(levels, LevelsOptions, "levels")
         self._sizes = np.array(sorted(self.levels.sizes), dtype=np.int64)
         if len(set(self.levels.sizes)) != len(self.levels.sizes):
@@ -198,31 +206,83 @@ class PcaLevelsFlow(_PcaBase):
         self.filter.n_seen += len(events)
         return self._result(vx, vy, life, reason, t_ref)
 
-#: Registered methods: name -> estimator class (constructor ``(width, height, **options)``).
-METHODS: dict[str, type[FlowEstimator]] = {
-    "pca": PcaFlow, "pca-weighted": PcaWeightedFlow, "pca-levels": PcaLevelsFlow}
+class MethodRegistry(Mapping):
+    """Flow methods by name -> estimator class (``(width, height, **options)``), in order.
 
-#: Modules that register further methods when imported, by method name.
-_LAZY_MODULES = {"lk": "pcaflow.flow.lucas_kanade", "plane": "pcaflow.flow.plane_fit",
-                 "plane-sg": "pcaflow.flow.plane_fit"}
+    Iterating, ``len`` and ``in`` use the names only; looking a name up imports the module
+    that defines its estimator the first time (the numba kernels of a baseline are loaded
+    only when that baseline is used).
+    """
+
+    def __init__(self, modules: dict[str, str]):
+        self._modules = dict(modules)
+        self._classes: dict[str, type[FlowEstimator]] = {}
+
+    def __getitem__(self, name: str) -> type[FlowEstimator]:
+        if name not in self._classes and name in self._modules:
+            importlib.import_module(self._modules[name])
+        return self._classes[name]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._modules)
+
+    def __len__(self) -> int:
+        return len(self._modules)
+
+    def __contains__(self, name: object) -> bool:
+        return name in self._modules
+
+    def register(self, cls: type[FlowEstimator]) -> type[FlowEstimator]:
+        if not cls.method:
+            raise ValueError(f"{cls.__name__} has no method name")
+        self._modules.setdefault(cls.method, cls.__module__)
+        self._classes[cls.method] = cls
+        return cls
+
+
+#: Every flow method: the paper's (``pca`` and its two regularizations) and its baselines.
+METHODS = MethodRegistry({
+    "pca": __name__, "pca-weighted": __name__, "pca-levels": __name__,
+    "plane": "pcaflow.flow.plane_fit", "plane-sg": "pcaflow.flow.plane_fit",
+    "lk": "pcaflow.flow.lucas_kanade"})
+for _cls in (PcaFlow, PcaWeightedFlow, PcaLevelsFlow):
+    METHODS.register(_cls)
 
 
 def register(cls: type[FlowEstimator]) -> type[FlowEstimator]:
     """Add ``cls`` to :data:`METHODS` under ``cls.method`` (usable as a class decorator)."""
-    if not cls.method:
-        raise ValueError(f"{cls.__name__} has no method name")
-    METHODS[cls.method] = cls
-    return cls
+    return METHODS.register(cls)
+
+
+def _known_method(method: str) -> None:
+    if method not in METHODS:
+        raise ConfigError(f"unknown flow method {method!r}: expected one of {', '.join(METHODS)}")
+
+
+def option_components(method: str) -> dict[str, type]:
+    """The options of ``method``: component name -> options dataclass, in the order of the
+    estimator's constructor (and of :meth:`FlowEstimator.options`)."""
+    _known_method(method)
+    init = METHODS[method].__init__
+    hints = typing.get_type_hints(init)
+    names = list(inspect.signature(init).parameters)[3:]         # after self, width, height
+    out = {}
+    for name in names:
+        kinds = [t for t in typing.get_args(hints[name]) if t is not type(None)] or [hints[name]]
+        out[name] = kinds[0]
+    return out
+
+
+def default_options(method: str) -> dict:
+    """The option dataclasses of ``method`` with their defaults, by component name (the values
+    an estimator built without options holds)."""
+    return {name: cls().validate() for name, cls in option_components(method).items()}
 
 
 def make_estimator(method: str, width: int, height: int, **options) -> FlowEstimator:
     """A new estimator of ``method`` for a ``width x height`` sensor; ``options`` are the
     method's option dataclasses by keyword (e.g. ``pca=PcaFlowOptions(neighbourhood=9)``)."""
-    if method not in METHODS and method in _LAZY_MODULES:
-        importlib.import_module(_LAZY_MODULES[method])
-    if method not in METHODS:
-        raise ConfigError(f"unknown flow method {method!r}: expected one of "
-                          f"{', '.join(sorted(set(METHODS) | set(_LAZY_MODULES)))}")
+    _known_method(method)
     try:
         return METHODS[method](width, height, **options)
     except TypeError as exc:

@@ -19,12 +19,13 @@ import time
 import numpy as np
 
 from pcaflow.datasets.events import EventArray
-from pcaflow.flow.estimator import make_estimator
+from pcaflow.flow.estimator import METHODS, make_estimator
 from pcaflow.flow.options import PLANAR_PCA
 from pcaflow.flow.metrics import FlowErrors, LifetimeStats, flow_errors, lifetime_stats
 from pcaflow.flow.result import FlowResult
 
-ALL_METHODS = ("pca", "pca-weighted", "pca-levels", "plane", "plane-sg", "lk")
+#: Every flow method, in the paper's order (:data:`pcaflow.flow.estimator.METHODS`).
+ALL_METHODS = tuple(METHODS)
 
 #: Variants reported beside the paper's methods: label -> (method, option overrides per
 #: component). ``+planar``: :data:`pcaflow.flow.options.PLANAR_PCA`. ``+orient``: the weighted
