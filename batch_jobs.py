@@ -81,18 +81,19 @@ def flow_options(method: str, overrides: dict) -> dict:
 
 def default_warmup_us(method: str, options: dict) -> int:
     """Warm-up before a shard, µs: ``HORIZON_FACTOR`` times the longest memory of the options
-    (refractory periods, activity support time ``t_max_us``, PCA ``max_age_us`` and
-    ``surface_refresh_us``, weighted ``max_age_us``), and at least ``RATE_TAU_FACTOR`` time
-    constants of the event-rate smoothing when the activity filter is on. Defaults: 400 ms
-    (the rate term; the horizons give 4 x 80 ms)."""
+    (refractory periods, the activity filter's longest support time, the oldest surface time
+    a PCA fit may read and ``surface_refresh_us``, weighted ``max_age_us``), and at least
+    ``RATE_TAU_FACTOR`` time constants of the event-rate smoothing when the activity filter is
+    on. Defaults: 4 s (the activity support at the lowest rates and the PCA horizon of slow
+    edges, 1 s each)."""
     h = [0]
     ref, act, pca = options.get("refractory"), options.get("activity"), options.get("pca")
     if ref is not None and ref.enabled:
         h += [ref.same_polarity_us, ref.opposite_polarity_us]
     if act is not None and act.enabled:
-        h.append(act.t_max_us)
+        h.append(act.longest_support_us())
     if pca is not None:
-        h += [pca.max_age_us, pca.surface_refresh_us]
+        h += [pca.longest_age_us(), pca.surface_refresh_us]
     if options.get("weighted") is not None:
         h.append(options["weighted"].max_age_us)
     w = HORIZON_FACTOR * max(h)
@@ -105,8 +106,9 @@ def state_digest(est, t_us: int) -> str:
     """SHA-256 of the part of a PCA estimator's state that can change the flow of an event at
     or after ``t_us``. Every kernel reads a stored time only through ``t - stored <= horizon``
     (or ``<``), so a time older than the longest horizon that reads it is replaced by "never"
-    first: the filter's ``last_t`` (refractory periods, activity support ``t_max_us``), the
-    surface (``pca.max_age_us``, ``pca.surface_refresh_us``), the accepted-event times ``fire``
+    first: the filter's ``last_t`` (refractory periods, the longest activity support), the
+    surface (the oldest age a fit may read, ``pca.surface_refresh_us``), the accepted-event
+    times ``fire``
     (``surface_refresh_us``), the weighted flow buffer (``weighted.max_age_us``; its flows
     and reference times count only where its time does). The event-rate estimate and its
     clock are hashed bit for bit when the activity filter is on. Any other state array is
@@ -117,9 +119,9 @@ def state_digest(est, t_us: int) -> str:
     ref, act, pca = f.refractory, f.activity, est.pca
     h_filter = max((ref.same_polarity_us, ref.opposite_polarity_us) if ref.enabled else (0,))
     if act.enabled:
-        h_filter = max(h_filter, act.t_max_us)
+        h_filter = max(h_filter, act.longest_support_us())
     horizons = {"filter.last_t": h_filter,
-                "surface": max(pca.max_age_us, pca.surface_refresh_us),
+                "surface": max(pca.longest_age_us(), pca.surface_refresh_us),
                 "fire": pca.surface_refresh_us}
     weighted = {"flow_t", "flow_tref", "flow_vx", "flow_vy"}
     skip = {"filter.rate", "filter.clock"}

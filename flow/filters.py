@@ -29,6 +29,7 @@ event is kept if at least ``min_neighbours`` of its 8 same-polarity neighbours h
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 
@@ -50,35 +51,54 @@ _ACTIVITY = int(Reason.FILTERED_ACTIVITY)
 REFERENCE_PIXELS = 240 * 180
 
 
+class SupportTime(NamedTuple):
+    """The adaptive support time of the activity filter, as the kernels take it (µs and
+    ``1 / ln(rate)`` of the rates at which it reaches its bounds; see ActivityOptions)."""
+
+    t_min: float
+    t_max: float
+    t_slow: float
+    inv_ln_lo: float
+    inv_ln_hi: float
+    inv_ln_slow: float
+
+
 def filter_params(refractory: RefractoryOptions, activity: ActivityOptions, width: int,
                   height: int) -> tuple:
     """The scalars the kernels take after the state arrays, in the order of
-    :func:`_filter_event`'s parameters (``tau`` is in µs, ``area`` = REFERENCE_PIXELS / pixels)."""
+    :func:`_filter_event`'s parameters (``support``: a :class:`SupportTime`; ``tau`` is in µs,
+    ``area`` = REFERENCE_PIXELS / pixels)."""
     refractory.validate()
-    activity.validate()
+    a = activity.validate()
+    support = SupportTime(float(a.t_min_us), float(a.t_max_us), float(a.t_slow_us),
+                          1.0 / math.log(a.rate_low_hz), 1.0 / math.log(a.rate_high_hz),
+                          1.0 / math.log(a.rate_slow_hz))
     return (bool(refractory.enabled), np.int64(refractory.same_polarity_us),
-            np.int64(refractory.opposite_polarity_us), bool(activity.enabled),
-            np.int64(activity.min_neighbours), float(activity.t_min_us), float(activity.t_max_us),
-            1.0 / math.log(activity.rate_low_hz), 1.0 / math.log(activity.rate_high_hz),
-            float(activity.rate_tau_us), REFERENCE_PIXELS / float(width * height))
+            np.int64(refractory.opposite_polarity_us), bool(a.enabled),
+            np.int64(a.min_neighbours), support, float(a.rate_tau_us),
+            REFERENCE_PIXELS / float(width * height))
 
 
 @njit
-def _support_time_us(rate_per_us, t_min, t_max, inv_ln_lo, inv_ln_hi, area):
+def _support_time_us(rate_per_us, support, area):
     """Adaptive support time T_f (µs), eqs. (3)-(4) with k cancelled (see ActivityOptions), from
-    the sensor's event rate (events/µs) scaled to the reference sensor by ``area``."""
+    the sensor's event rate (events/µs) scaled to the reference sensor by ``area``: linear in
+    ``1 / ln f_e`` from ``t_min`` (at ``rate_high``) to ``t_max`` (at ``rate_low``), then on to
+    ``t_slow`` (at ``rate_slow``), constant beyond."""
     f_e = rate_per_us * 1e6 * area
-    # alpha / k = 1 / ln f_e, clamped to [alpha_min, alpha_max] / k = [inv_ln_hi, inv_ln_lo]
-    inv_ln = inv_ln_lo
+    inv_ln = support.inv_ln_slow
     if f_e > 1.0:
-        inv_ln = min(max(1.0 / math.log(f_e), inv_ln_hi), inv_ln_lo)
-    return t_min + (t_max - t_min) * (inv_ln - inv_ln_hi) / (inv_ln_lo - inv_ln_hi)
+        inv_ln = min(max(1.0 / math.log(f_e), support.inv_ln_hi), support.inv_ln_slow)
+    if inv_ln <= support.inv_ln_lo:
+        return support.t_min + (support.t_max - support.t_min) * (
+            (inv_ln - support.inv_ln_hi) / (support.inv_ln_lo - support.inv_ln_hi))
+    return support.t_max + (support.t_slow - support.t_max) * (
+        (inv_ln - support.inv_ln_lo) / (support.inv_ln_slow - support.inv_ln_lo))
 
 
 @njit
 def _filter_event(last_t, rate, clock, x, y, pi, t,
-                  ref_on, ref_same, ref_opp, act_on, min_nb, t_min, t_max, inv_ln_lo, inv_ln_hi,
-                  tau, area):
+                  ref_on, ref_same, ref_opp, act_on, min_nb, support, tau, area):
     """Filter one event and update the filter state; returns a Reason code.
 
     ``x``, ``y``: pixel; ``pi``: polarity plane (0 for +1, 1 for -1); ``t``: µs.
@@ -96,7 +116,7 @@ def _filter_event(last_t, rate, clock, x, y, pi, t,
     last_t[pi, yp, xp] = t
     if not act_on:
         return _OK
-    t_f = _support_time_us(rate[0], t_min, t_max, inv_ln_lo, inv_ln_hi, area)
+    t_f = _support_time_us(rate[0], support, area)
     count = 0
     for dy in range(-1, 2):
         row = yp + dy
@@ -112,14 +132,12 @@ def _filter_event(last_t, rate, clock, x, y, pi, t,
 
 @njit
 def _filter_kernel(t, x, y, p, last_t, rate, clock, out,
-                   ref_on, ref_same, ref_opp, act_on, min_nb, t_min, t_max, inv_ln_lo, inv_ln_hi,
-                   tau, area):
+                   ref_on, ref_same, ref_opp, act_on, min_nb, support, tau, area):
     """Filter a chunk: ``out[i]`` = Reason of event i; state arrays updated in place."""
     for i in range(t.shape[0]):
         pi = 0 if p[i] > 0 else 1
         out[i] = _filter_event(last_t, rate, clock, np.int64(x[i]), np.int64(y[i]), pi, t[i],
-                               ref_on, ref_same, ref_opp, act_on, min_nb, t_min, t_max,
-                               inv_ln_lo, inv_ln_hi, tau, area)
+                               ref_on, ref_same, ref_opp, act_on, min_nb, support, tau, area)
 
 
 #: Largest |timestamp| (µs, ~73,000 years) the kernels accept: keeps ``t - NEVER`` in int64.
@@ -214,8 +232,8 @@ class EventFilter:
 
     def support_time_us(self) -> float:
         """Current adaptive support time T_f (µs), eqs. (3)-(4)."""
-        p = self.params
-        return float(_support_time_us(self.rate[0], p[5], p[6], p[7], p[8], p[10]))
+        _, _, _, _, _, support, _, area = self.params
+        return float(_support_time_us(self.rate[0], support, area))
 
     def apply(self, events: EventArray) -> np.ndarray:
         """uint8 :class:`Reason` per event (``OK``, ``FILTERED_REFRACTORY``,

@@ -55,8 +55,16 @@ class ActivityOptions:
     The paper gives ``alpha_min``, ``alpha_max`` only as symbols; we express them through the rates
     at which ``T_f`` reaches its bounds, ``alpha_min = k / ln(rate_high_hz)`` and
     ``alpha_max = k / ln(rate_low_hz)``, so that ``f_e >= rate_high_hz`` gives ``T_min`` and
-    ``f_e <= rate_low_hz`` gives ``T_max``. With that parametrization ``k`` cancels from eq. (4)
+    ``f_e = rate_low_hz`` gives ``T_max``. With that parametrization ``k`` cancels from eq. (4)
     exactly, so it is not an option.
+
+    Below ``rate_low_hz`` the same linear map in ``alpha`` goes on from ``T_max`` to
+    ``t_slow_us`` at ``rate_slow_hz`` (constant below): a slow scene fires few events, and its
+    neighbours fire a lifetime apart, longer than 80 ms below ~20 px/s (an edge at 5 px/s with
+    one event per pixel per passage, 3.6 k events/s: T_f = 560 ms, 90 % of its events get
+    flow, 0 % with T_f capped at 80 ms). At the rates of the real recordings (30 k to several M
+    events/s) nothing changes. A pixel's background activity of 0.1 / 0.5 Hz leaves a noise
+    event with 3 of 8 neighbours in 560 ms with probability 0.8 % / 32 %.
     """
 
     enabled: bool = True
@@ -66,6 +74,12 @@ class ActivityOptions:
     rate_low_hz: float = 3.0e4        #: f_e (events/s, 240x180 sensor) at which T_f = t_max_us
     rate_high_hz: float = 1.0e7       #: f_e (events/s, 240x180 sensor) at which T_f = t_min_us
     rate_tau_us: int = 10_000         #: µs, time constant of the event-rate smoothing
+    t_slow_us: int = 1_000_000        #: µs, support time at very low event rates
+    rate_slow_hz: float = 1.0e3       #: f_e (events/s, 240x180 sensor) at which T_f = t_slow_us
+
+    def longest_support_us(self) -> int:
+        """The longest support time T_f (µs) the filter may use (at the lowest rates)."""
+        return self.t_slow_us
 
     def validate(self) -> "ActivityOptions":
         _require(isinstance(self.min_neighbours, int) and 0 <= self.min_neighbours <= 8,
@@ -81,6 +95,11 @@ class ActivityOptions:
                  f"a rate > rate_low_hz={self.rate_low_hz}")
         _require(isinstance(self.rate_tau_us, int) and self.rate_tau_us > 0,
                  "activity.rate_tau_us", self.rate_tau_us, "an integer number of microseconds > 0")
+        _require(isinstance(self.t_slow_us, int) and self.t_slow_us >= self.t_max_us,
+                 "activity.t_slow_us", self.t_slow_us, f"an integer >= t_max_us={self.t_max_us}")
+        _require(math.isfinite(self.rate_slow_hz) and 1.0 < self.rate_slow_hz < self.rate_low_hz,
+                 "activity.rate_slow_hz", self.rate_slow_hz,
+                 f"a rate in (1, rate_low_hz={self.rate_low_hz}) events/s")
         return self
 
 
@@ -138,9 +157,21 @@ class PcaFlowOptions:
       from 12.45 to 11.35 ms (-5.4 %, outside the 5 % of the real-data test; the 10-14.5 ms
       band is a plateau whose bins differ by ~5 %), with or without planarity + refit; and
       planarity 0.05 + refit without any refresh already gives 11.35 ms.
-    * ``horizon_lifetimes``: refit with the events at most ``max(k / |v|, min_horizon_us)`` old
-      (a time horizon relative to the local lifetime). Measured worse (k = 3, 4, 6 with
-      ``max_age_us`` = 100 ms: AAE 5.2-5.9 deg, q90 speed ratio 1.53 against 1.44), so off.
+    * ``horizon_lifetimes`` k, ``min_horizon_us``, ``max_horizon_us``: the horizon follows the
+      local speed. The final fit uses the events at most ``h = clamp(k / |v|, min_horizon_us,
+      max_horizon_us)`` old, ``v`` from the first fit over ``max_age_us`` (or over 2, 4, ...
+      times that, at most ``max_horizon_us``, where ``max_age_us`` holds too few events: an
+      edge slower than the window can cross in ``max_age_us``). With k = 4 and the 50 ms floor, edges faster than
+      80 px/s keep the fixed 50 ms horizon (so the stripes' 6 / 12 ms lifetimes, 167 / 83 px/s,
+      are unchanged) and slower ones get 4 lifetimes, up to 1 s. Measured with the defaults on
+      jAER-benchmark-like scenes (one event per pixel per passage): an edge at 20 px/s on a
+      50 ms clock 0 % -> 94 % of events with flow (median relative error 0.000), an edge at
+      5 px/s 0 % -> 90 % (with the activity filter's slow support time), a bar rotating at
+      <= 10 px/s on a 100 ms clock 0 % -> 89 % (0.063); a slow checkerboard translation
+      (16 px/s median) coverage 0.074 -> 0.362, median speed ratio 1.81 -> 1.25; the 6-DoF
+      checkerboard (seed 0) coverage 0.179 -> 0.183, AAE 5.83 -> 6.09 deg (the new estimates
+      are the slow edges'). k = 2.5 / 3 / 6: the slow translation's speed ratio 1.38 / 1.33 /
+      1.20, the 6-DoF AAE 5.96 / 6.02 / 6.08 deg. 0 turns it off (the fixed ``max_age_us``).
     """
 
     neighbourhood: int = 7            #: n, odd, 3..15 (paper: 7)
@@ -151,11 +182,18 @@ class PcaFlowOptions:
     outlier_ratio: float = 0.5        #: ε, accepted ratio of outliers
     max_speed_px_s: float = 1.0e5     #: px/s, faster planes are DEGENERATE (t nearly constant)
     min_speed_px_s: float = 1.0       #: px/s, slower planes are DEGENERATE (infinite lifetime)
-    horizon_lifetimes: float = 0.0    #: refit with age <= this many lifetimes (0 = off)
-    min_horizon_us: int = 0           #: µs, lower bound of that horizon
+    horizon_lifetimes: float = 4.0    #: k: final fit over age <= k lifetimes (0 = off)
+    min_horizon_us: int = 50_000      #: µs, lower bound of that horizon
+    max_horizon_us: int = 1_000_000   #: µs, upper bound of that horizon
     max_eigen_ratio: float = 1.0      #: planarity: reject if l_min / l_mid exceeds this (1 = off)
     refit_inliers: bool = False       #: refit the plane on the consensus inliers
     surface_refresh_us: int = 0       #: µs, keep a burst's first event on the surface (0 = off)
+
+    def longest_age_us(self) -> int:
+        """The oldest surface time (µs before an event) a fit may read."""
+        if self.horizon_lifetimes > 0:
+            return max(self.max_age_us, self.max_horizon_us)
+        return self.max_age_us
 
     def validate(self) -> "PcaFlowOptions":
         n = self.neighbourhood
@@ -177,6 +215,9 @@ class PcaFlowOptions:
                  "pca.horizon_lifetimes", self.horizon_lifetimes, "a number of lifetimes >= 0")
         _require(isinstance(self.min_horizon_us, int) and self.min_horizon_us >= 0,
                  "pca.min_horizon_us", self.min_horizon_us, "an integer number of microseconds >= 0")
+        _require(isinstance(self.max_horizon_us, int) and self.min_horizon_us <= self.max_horizon_us
+                 <= 100_000_000, "pca.max_horizon_us", self.max_horizon_us,
+                 f"an integer number of microseconds in min_horizon_us={self.min_horizon_us}..1e8")
         _require(0.0 < self.max_eigen_ratio <= 1.0, "pca.max_eigen_ratio", self.max_eigen_ratio,
                  "a ratio in (0, 1]")
         _require(isinstance(self.refit_inliers, bool), "pca.refit_inliers", self.refit_inliers,

@@ -53,8 +53,14 @@ _REFRACTORY = int(Reason.FILTERED_REFRACTORY)
 
 # indices into the float64 parameter vector of the PCA device functions
 (P_MAX_AGE, P_SCALE, P_INLIER_PX, P_INLIER_MIN_S, P_EPS, P_MIN_SPEED, P_MAX_SPEED,
- P_HORIZON, P_MIN_HORIZON, P_MAX_RATIO, P_REFIT, P_REFRESH) = range(12)
-N_PARAMS = 12
+ P_HORIZON, P_MIN_HORIZON, P_MAX_HORIZON, P_MAX_RATIO, P_REFIT, P_REFRESH) = range(13)
+N_PARAMS = 13
+
+#: Planarity a fit must pass when its window had to grow past ``max_age_us``: a fast edge's
+#: first arrival, grown back to the previous passage of an edge, is a step, not a plane.
+GROWN_MAX_RATIO = 0.05
+#: Outlier ratio (instead of ``outlier_ratio``) a fit from a grown window may have.
+GROWN_MAX_OUTLIERS = 0.1
 
 #: Relative eigenvalue gap below which the plane normal is not unique (e.g. collinear points).
 _GAP_RTOL = 1e-9
@@ -76,6 +82,7 @@ def pca_params(options: PcaFlowOptions) -> np.ndarray:
     prm[P_MAX_SPEED] = o.max_speed_px_s
     prm[P_HORIZON] = o.horizon_lifetimes
     prm[P_MIN_HORIZON] = o.min_horizon_us
+    prm[P_MAX_HORIZON] = o.max_horizon_us
     prm[P_MAX_RATIO] = o.max_eigen_ratio
     prm[P_REFIT] = 1.0 if o.refit_inliers else 0.0
     prm[P_REFRESH] = o.surface_refresh_us
@@ -277,7 +284,9 @@ def _masked_sums(flat, centre, wp, t, r, horizon_us, a, b, c, tol):
 def _fit_plane(sums, flat, centre, wp, t, r, max_age_us, prm):
     """PCA plane and consensus of the ``(2 r + 1)^2`` window whose moment sums (events at most
     ``max_age_us`` old) are ``sums``; the steps of :class:`~pcaflow.flow.options.PcaFlowOptions`:
-    fit, speed-relative horizon and refit, planarity test, consensus, refit on the inliers.
+    fit (over 2, 4, ... times ``max_age_us``, at most ``max_horizon_us``, where ``max_age_us``
+    holds too few events), speed-relative
+    horizon and refit, planarity test, consensus, refit on the inliers.
 
     Returns ``(reason, vx px/s, vy px/s, lifetime s, n, age_sum_us, planarity)``: ``n`` points
     of the final fit (the inliers when refitting) and the sum of their ages ``t - t_i``, µs (an
@@ -288,6 +297,17 @@ def _fit_plane(sums, flat, centre, wp, t, r, max_age_us, prm):
     n = sums[0]
     n_pixels = float((2 * r + 1) * (2 * r + 1))
     need = (1.0 - prm[P_EPS]) * 0.5 * n_pixels
+    horizon = float(max_age_us)
+    adaptive = prm[P_HORIZON] > 0.0
+    grown = False
+    while (n < 3.0 or n < need) and adaptive and horizon < prm[P_MAX_HORIZON]:
+        # too few events for the first fit: a slow edge has crossed less than the window
+        # within max_age; the first fit looks back twice as far, up to max_horizon (the
+        # shortest such window, so that an older passage of an edge stays out where it can)
+        horizon = min(2.0 * horizon, prm[P_MAX_HORIZON])
+        sums = _masked_sums(flat, centre, wp, t, r, horizon, 0.0, 0.0, 0.0, math.inf)
+        n = sums[0]
+        grown = True
     if n < 3.0 or n < need:
         return _TOO_FEW, nan, nan, nan, 0.0, 0.0, nan
     ok, a, b, c, ratio = _plane(sums, prm[P_SCALE])
@@ -299,10 +319,9 @@ def _fit_plane(sums, flat, centre, wp, t, r, max_age_us, prm):
     speed = abs(c) / math.sqrt(ab2)
     if not (speed >= prm[P_MIN_SPEED] and speed <= prm[P_MAX_SPEED]):
         return _DEGENERATE, nan, nan, nan, 0.0, 0.0, nan
-    horizon = float(max_age_us)
-    if prm[P_HORIZON] > 0.0:
-        h = max(prm[P_HORIZON] * 1e6 / speed, prm[P_MIN_HORIZON])
-        if h < horizon:
+    if adaptive:
+        h = min(max(prm[P_HORIZON] * 1e6 / speed, prm[P_MIN_HORIZON]), prm[P_MAX_HORIZON])
+        if h != horizon:
             horizon = h
             sums = _masked_sums(flat, centre, wp, t, r, horizon, 0.0, 0.0, 0.0, math.inf)
             n = sums[0]
@@ -316,13 +335,14 @@ def _fit_plane(sums, flat, centre, wp, t, r, max_age_us, prm):
             if not (speed >= prm[P_MIN_SPEED] and speed <= prm[P_MAX_SPEED]):
                 return _DEGENERATE, nan, nan, nan, 0.0, 0.0, nan
     tested = ratio
-    if ratio > prm[P_MAX_RATIO]:
+    if ratio > prm[P_MAX_RATIO] or (grown and ratio > GROWN_MAX_RATIO):
         return _REJECTED, nan, nan, nan, 0.0, 0.0, tested
     lifetime = 1.0 / speed
     delta = max(prm[P_INLIER_PX] * lifetime, prm[P_INLIER_MIN_S])
     # |t_est - t| <= delta  <=>  |a dx + b dy + c dt| <= delta |c|   (plane through the event)
     inl = _masked_sums(flat, centre, wp, t, r, horizon, a, b, c, delta * abs(c))
-    if inl[0] < (1.0 - prm[P_EPS]) * max(n, 0.5 * n_pixels):
+    eps = min(prm[P_EPS], GROWN_MAX_OUTLIERS) if grown else prm[P_EPS]
+    if inl[0] < (1.0 - eps) * max(n, 0.5 * n_pixels):
         return _REJECTED, nan, nan, nan, 0.0, 0.0, tested
     fit = sums
     if prm[P_REFIT] > 0.0:
@@ -364,7 +384,7 @@ def _write_surface(flat, fire, centre, t, refresh_us):
 
 @njit
 def _pca_flow_kernel(t, x, y, p, last_t, rate, clock, ref_on, ref_same, ref_opp, act_on, min_nb,
-                     t_min, t_max, inv_ln_lo, inv_ln_hi, tau, area, surface, fire, r, prm,
+                     support, tau, area, surface, fire, r, prm,
                      vx, vy, life, reason, t_ref, planarity):
     """Filters (§4.1) + PCA flow (§4.2) for a chunk; state arrays updated in place.
 
@@ -387,7 +407,7 @@ def _pca_flow_kernel(t, x, y, p, last_t, rate, clock, ref_on, ref_same, ref_opp,
         yi = np.int64(y[i])
         ti = t[i]
         code = _filter_event(last_t, rate, clock, xi, yi, pi, ti, ref_on, ref_same, ref_opp,
-                             act_on, min_nb, t_min, t_max, inv_ln_lo, inv_ln_hi, tau, area)
+                             act_on, min_nb, support, tau, area)
         if code != _OK:
             reason[i] = code
             vx[i] = nan

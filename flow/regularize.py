@@ -59,7 +59,7 @@ def _finish(code, sx, sy, prm):
 
 @njit
 def _weighted_flow_kernel(t, x, y, p, last_t, rate, clock, ref_on, ref_same, ref_opp, act_on,
-                          min_nb, t_min, t_max, inv_ln_lo, inv_ln_hi, tau, area, surface, fire,
+                          min_nb, support, tau, area, surface, fire,
                           r, prm, flow_vx, flow_vy, flow_t, flow_tref, rw, min_dt_us, max_age_w_us,
                           fill, orient_pow, vx, vy, life, reason, t_ref):
     """Filters + PCA + weighted regularization (eq. (13)) for a chunk; state updated in place.
@@ -81,7 +81,7 @@ def _weighted_flow_kernel(t, x, y, p, last_t, rate, clock, ref_on, ref_same, ref
         yi = np.int64(y[i])
         ti = t[i]
         code = _filter_event(last_t, rate, clock, xi, yi, pi, ti, ref_on, ref_same, ref_opp,
-                             act_on, min_nb, t_min, t_max, inv_ln_lo, inv_ln_hi, tau, area)
+                             act_on, min_nb, support, tau, area)
         if code != _OK:
             reason[i] = code
             vx[i] = nan
@@ -150,7 +150,7 @@ def _weighted_flow_kernel(t, x, y, p, last_t, rate, clock, ref_on, ref_same, ref
 
 @njit
 def _levels_flow_kernel(t, x, y, p, last_t, rate, clock, ref_on, ref_same, ref_opp, act_on,
-                        min_nb, t_min, t_max, inv_ln_lo, inv_ln_hi, tau, area, surface, fire,
+                        min_nb, support, tau, area, surface, fire,
                         sizes, base, min_valid, prm, vx, vy, life, reason, t_ref):
     """Filters + PCA at the neighbourhood ``sizes`` (ascending, odd) averaged over accepted
     levels, for a chunk; ``base``: index of the level whose reason is reported on failure.
@@ -170,7 +170,7 @@ def _levels_flow_kernel(t, x, y, p, last_t, rate, clock, ref_on, ref_same, ref_o
         yi = np.int64(y[i])
         ti = t[i]
         code = _filter_event(last_t, rate, clock, xi, yi, pi, ti, ref_on, ref_same, ref_opp,
-                             act_on, min_nb, t_min, t_max, inv_ln_lo, inv_ln_hi, tau, area)
+                             act_on, min_nb, support, tau, area)
         if code != _OK:
             reason[i] = code
             vx[i] = nan

@@ -40,9 +40,12 @@ class NaiveFilter:
         k = 1.0
         alpha_min = k / math.log(a.rate_high_hz)
         alpha_max = k / math.log(a.rate_low_hz)
-        alpha = alpha_max if f_e <= 1.0 else min(max(k / math.log(f_e), alpha_min), alpha_max)
-        return (a.t_min_us                                     # eq. (4)
-                + (a.t_max_us - a.t_min_us) * (alpha - alpha_min) / (alpha_max - alpha_min))
+        alpha_slow = k / math.log(a.rate_slow_hz)
+        alpha = alpha_slow if f_e <= 1.0 else min(max(k / math.log(f_e), alpha_min), alpha_slow)
+        if alpha <= alpha_max:
+            return (a.t_min_us                                 # eq. (4)
+                    + (a.t_max_us - a.t_min_us) * (alpha - alpha_min) / (alpha_max - alpha_min))
+        return a.t_max_us + (a.t_slow_us - a.t_max_us) * (alpha - alpha_max) / (alpha_slow - alpha_max)
 
     def __call__(self, x, y, p, t):
         tau = self.act.rate_tau_us
@@ -94,15 +97,28 @@ def naive_plane_flow(surface, width, height, x, y, p, t, n, o: PcaFlowOptions, e
     if planarity is not None:
         planarity[0] = nan
     r = n // 2
-    pts = []
+    adaptive = o.horizon_lifetimes > 0
+    reach = max(o.max_age_us, o.max_horizon_us) if adaptive else o.max_age_us
+    near = []                                  # every point the horizon may reach
     for dy in range(-r, r + 1):
         for dx in range(-r, r + 1):
             q = (p, x + dx, y + dy)
             if 0 <= x + dx < width and 0 <= y + dy < height and q in surface:
-                if t - surface[q] <= o.max_age_us:
-                    pts.append((dx, dy, (surface[q] - t) * 1e-6, surface[q]))
+                if t - surface[q] <= reach:
+                    near.append((dx, dy, (surface[q] - t) * 1e-6, surface[q]))
+
+    def within(h):                             # ages are integer µs
+        return [q for q in near if t - q[3] <= h]
+
     eps = o.outlier_ratio
     need = (1 - eps) * n * n / 2
+    horizon = o.max_age_us
+    pts = within(horizon)
+    grown = False
+    while (len(pts) < 3 or len(pts) < need) and adaptive and horizon < o.max_horizon_us:
+        horizon = min(2 * horizon, o.max_horizon_us)   # a slow edge: look twice as far back
+        pts = within(horizon)
+        grown = True
 
     def fit(pts):
         """(code, a, b, c, speed, planarity l_min / l_mid) of the PCA plane of ``pts``."""
@@ -130,23 +146,23 @@ def naive_plane_flow(surface, width, height, x, y, p, t, n, o: PcaFlowOptions, e
     code, a, b, c, speed, ratio = fit(pts)
     if code != OK:
         return code, *fail
-    if o.horizon_lifetimes > 0:                              # speed-relative time horizon
-        h = max(o.horizon_lifetimes * 1e6 / speed, o.min_horizon_us)
-        if h < o.max_age_us:
-            pts = [q for q in pts if round(-q[2] * 1e6) <= h]      # ages are integer µs
+    if adaptive:                                             # speed-relative time horizon
+        h = min(max(o.horizon_lifetimes * 1e6 / speed, o.min_horizon_us), o.max_horizon_us)
+        if h != horizon:
+            pts = within(h)
             code, a, b, c, speed, ratio = fit(pts)
             if code != OK:
                 return code, *fail
     m = len(pts)
     if planarity is not None:
         planarity[0] = ratio
-    if ratio > o.max_eigen_ratio:                            # not planar (corner, junction)
+    if ratio > o.max_eigen_ratio or (grown and ratio > 0.05):   # not planar (corner, step)
         return int(Reason.PLANE_REJECTED), *fail
     lifetime = 1.0 / speed
     d = -(a * 0 + b * 0 + c * 0)                              # eq. (9): through the event
     delta = max(o.inlier_px * lifetime, o.inlier_min_us * 1e-6)
     inliers = [q for q in pts if abs(-(a * q[0] + b * q[1] + d) / c - q[2]) <= delta]   # eq. (10)
-    if len(inliers) < (1 - eps) * max(m, n * n / 2):
+    if len(inliers) < (1 - (min(eps, 0.1) if grown else eps)) * max(m, n * n / 2):
         return int(Reason.PLANE_REJECTED), *fail
     support = pts
     if o.refit_inliers:

@@ -200,9 +200,11 @@ def test_killed_worker_is_retried(tmp_path, seqs, cluster):
 
 
 #: Shorter memories than the defaults, so that a 0.5 s sequence has shards whose warm-up
-#: (4 x 50 ms pca.max_age_us = 200 ms; 40 x 2 ms rate constant = 80 ms) does not reach back to
-#: its first event: their seams match by state, not by construction.
-SHORT_MEMORY = "[activity]\nt_max_us = 20000\nrate_tau_us = 2000\n"
+#: (4 x 50 ms pca.max_age_us = 200 ms, the slow-edge horizon and the slowest activity support
+#: capped to that; 40 x 2 ms rate constant = 80 ms) does not reach back to its first event:
+#: their seams match by state, not by construction.
+SHORT_MEMORY = ("[activity]\nt_max_us = 20000\nt_slow_us = 20000\nrate_tau_us = 2000\n"
+                "[pca]\nmax_horizon_us = 50000\n")
 
 
 def test_sharded_flow_equals_single_run(tmp_path, seqs, cluster):
@@ -213,7 +215,8 @@ def test_sharded_flow_equals_single_run(tmp_path, seqs, cluster):
              *(["--config", tmp_path / "short.toml"] if cfg else []))
         spec = load_spec(_spec(tmp_path / f"{name}.toml", f'[batch]\nsequences = ["{seqs}/a"]\n'
                                f'tasks = ["flow"]\nshard_us = 100000\nwarmup_us = {warm}\n'
-                               + cfg.replace("[activity]", "[config.activity]")))
+                               + cfg.replace("[activity]", "[config.activity]")
+                               .replace("[pca]", "[config.pca]")))
         res = run_batch(spec, tmp_path / name, progress=False)
         assert res["done"] == 1
         st = json.loads((spec.jobs[0].dir(tmp_path / name) / "status.json").read_text())

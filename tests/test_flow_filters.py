@@ -52,7 +52,7 @@ def test_refractory_disabled_keeps_everything():
 
 # ------------------------------------------------------------------------------- activity
 def test_activity_needs_three_same_polarity_neighbours_within_support_time():
-    act = ActivityOptions(t_min_us=5_000, t_max_us=5_000)          # T_f = 5 ms whatever f_e
+    act = ActivityOptions(t_min_us=5_000, t_max_us=5_000, t_slow_us=5_000)   # T_f = 5 ms always
     base = [(1_000_000, 4, 5, 1), (1_000_100, 4, 4, 1), (1_000_200, 6, 6, -1)]
     # two same-polarity neighbours (+ one of the other polarity): not enough
     r = EventFilter(16, 16, RefractoryOptions(), act).apply(events(base + [(1_001_000, 5, 5, 1)]))
@@ -69,7 +69,7 @@ def test_activity_needs_three_same_polarity_neighbours_within_support_time():
 def test_activity_counts_refractory_passed_events_even_if_they_failed_activity():
     # the three neighbours are each rejected by the activity filter (no support of their own),
     # yet they support the fourth event: the buffer holds every refractory-passed event
-    act = ActivityOptions(t_min_us=5_000, t_max_us=5_000)
+    act = ActivityOptions(t_min_us=5_000, t_max_us=5_000, t_slow_us=5_000)
     ev = events([(1_000_000, 4, 4, 1), (1_000_010, 10, 10, 1), (1_000_020, 6, 6, 1),
                  (1_000_030, 4, 6, 1), (1_000_040, 5, 5, 1)])
     r = EventFilter(16, 16, RefractoryOptions(), act).apply(ev)
@@ -77,17 +77,25 @@ def test_activity_counts_refractory_passed_events_even_if_they_failed_activity()
 
 
 def test_support_time_follows_eqs_3_4():
-    act = ActivityOptions(t_min_us=10_000, t_max_us=80_000, rate_low_hz=3e4, rate_high_hz=1e7)
+    act = ActivityOptions(t_min_us=10_000, t_max_us=80_000, rate_low_hz=3e4, rate_high_hz=1e7,
+                          t_slow_us=1_000_000, rate_slow_hz=1e3)
     f = EventFilter(240, 180, RefractoryOptions(), act)      # the reference sensor size
     k = 2.7   # any k: it cancels in eq. (4) with alpha_min/max = k / ln(rate_high/low)
-    a_min, a_max = k / math.log(1e7), k / math.log(3e4)
-    for rate in (1e3, 3e4, 1e5, 1e6, 1e7, 1e9):
+    a_min, a_max, a_slow = k / math.log(1e7), k / math.log(3e4), k / math.log(1e3)
+    for rate in (3e4, 1e5, 1e6, 1e7, 1e9):                   # eq. (4) between the paper's bounds
         f.rate[0] = rate * 1e-6
         alpha = min(max(k / math.log(rate), a_min), a_max)
         expected = (80_000 - 10_000) / (a_max - a_min) * (alpha - a_min) + 10_000
         assert f.support_time_us() == pytest.approx(expected, rel=1e-12)
+    for rate in (5e2, 1e3, 3.6e3, 2e4):                      # below rate_low: on to t_slow
+        f.rate[0] = rate * 1e-6
+        alpha = min(k / math.log(rate), a_slow)
+        expected = 80_000 + (1_000_000 - 80_000) * (alpha - a_max) / (a_slow - a_max)
+        assert f.support_time_us() == pytest.approx(expected, rel=1e-12)
+    f.rate[0] = 3.6e3 * 1e-6
+    assert 500_000 < f.support_time_us() < 600_000          # an edge at 5 px/s: T_f ~ 560 ms
     f.rate[0] = 0.0
-    assert f.support_time_us() == 80_000
+    assert f.support_time_us() == 1_000_000
     # f_e is expressed for a 240 x 180 sensor: a quarter of the sensor at a quarter of the rate
     small = EventFilter(120, 90, RefractoryOptions(), act)
     f.rate[0] = 4e5 * 1e-6
@@ -122,7 +130,9 @@ def _test_stream(seed=0):
     (RefractoryOptions(), ActivityOptions(enabled=False)),
     (RefractoryOptions(same_polarity_us=5_000, opposite_polarity_us=0),
      ActivityOptions(min_neighbours=2, t_min_us=1_000, t_max_us=30_000, rate_low_hz=1e3,
-                     rate_high_hz=1e5, rate_tau_us=2_000)),
+                     rate_high_hz=1e5, rate_tau_us=2_000, rate_slow_hz=100.0, t_slow_us=60_000)),
+    (RefractoryOptions(), ActivityOptions(t_max_us=20_000, t_slow_us=400_000, rate_low_hz=1e6,
+                                          rate_slow_hz=1e4)),
 ])
 def test_kernel_matches_reference(refractory, activity):
     ev = _test_stream()

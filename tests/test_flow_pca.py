@@ -92,6 +92,9 @@ def _assert_same(result: FlowResult, ref, events: EventArray, rtol=1e-9):
     (PcaFlowOptions(max_eigen_ratio=0.02, inlier_px=0.5), {}),
     (PcaFlowOptions(horizon_lifetimes=3.0, min_horizon_us=2_000, refit_inliers=False), {}),
     (PcaFlowOptions(horizon_lifetimes=4.0, max_eigen_ratio=0.2), NO_FILTERS),
+    (PcaFlowOptions(horizon_lifetimes=4.0, min_horizon_us=50_000, max_horizon_us=400_000), {}),
+    (PcaFlowOptions(horizon_lifetimes=2.0, min_horizon_us=10_000, max_horizon_us=60_000,
+                    surface_refresh_us=30_000), NO_FILTERS),
     (PcaFlowOptions(surface_refresh_us=40_000), {}),
     (PcaFlowOptions(surface_refresh_us=30_000, max_eigen_ratio=0.05), NO_FILTERS),
 ])
@@ -407,9 +410,9 @@ def _half_window_centroid(angle_deg, max_px, r=3):
 @pytest.mark.parametrize("angle", [30.0, 70.0, 200.0])
 def test_reference_time_of_a_straight_edge_is_the_support_centroid(speed, angle):
     """The plane of a straight edge moving at ``v`` is fitted to the pixels the edge passed
-    (``d`` px behind the front, fired ``d / v`` ago, up to ``max_age``): ``(t - t_ref) v`` is
+    (``d`` px behind the front, fired ``d / v`` ago, up to the horizon): ``(t - t_ref) v`` is
     their mean ``d``. 7x7 window, full support: 1.64 (30 deg) to 1.67 lifetimes (70, 200 deg);
-    at 50 px/s the 50 ms age limit cuts the support at 2.5 px: 1.13-1.21. (Angles with exact
+    at 50 px/s the horizon of 4 lifetimes (80 ms) cuts the support at 4 px. (Angles with exact
     wavefront ties, 0 and 45 deg, are avoided: there the stream order decides which pixels of
     the front are already in.) Border and first-edge events have less support and are left
     out; the tolerance is the integer-µs rounding of t_ref and of the event times."""
@@ -418,7 +421,10 @@ def test_reference_time_of_a_straight_edge_is_the_support_centroid(speed, angle)
     r = make_estimator("pca", 64, 48).process(ev)
     lag = (ev.t - r.t_ref_us) * 1e-6 * speed                  # lifetimes
     inner = r.valid & (ev.x >= 3) & (ev.x < 61) & (ev.y >= 3) & (ev.y < 45)
-    want = _half_window_centroid(angle, PcaFlowOptions().max_age_us * 1e-6 * speed)
+    o = PcaFlowOptions()
+    horizon_s = min(max(o.horizon_lifetimes / speed, o.min_horizon_us * 1e-6),
+                    o.max_horizon_us * 1e-6)                  # 4 lifetimes, at least 50 ms
+    want = _half_window_centroid(angle, horizon_s * speed)
     near = np.abs(lag[inner] - want) < 2e-3 + 2e-6 * speed     # 1 µs is 1e-6 * v lifetimes
     assert near.mean() > 0.75          # measured 0.80-0.93 (first edge: less support)
     assert np.median(lag[inner]) == pytest.approx(want, abs=2e-3)
