@@ -439,3 +439,33 @@ def test_reference_time_is_optional_in_results():
     assert pca.t_ref_us is not None and plane.t_ref_us is None
     assert FlowResult.concatenate([pca, pca]).t_ref_us.shape == (2 * len(ev),)
     assert FlowResult.concatenate([pca, plane]).t_ref_us is None
+
+
+def _on_clock(ev: EventArray, tick_us: int) -> EventArray:
+    """``ev`` with timestamps floored to a ``tick_us`` clock (many events share one)."""
+    return EventArray((ev.t // tick_us) * tick_us, ev.x, ev.y, ev.p, ev.width, ev.height)
+
+
+@pytest.mark.parametrize("scene, min_coverage, max_median_error", [
+    ("edge 20 px/s, 50 ms clock", 0.6, 0.01),      # measured 0.89, 0.000
+    ("edge 5 px/s, 1 ms clock", 0.6, 0.01),        # measured 0.81, 0.000
+    ("bar <= 10 px/s, 100 ms clock", 0.5, 0.09),   # measured 0.72, 0.062
+])
+def test_slow_scenes_get_flow_with_the_defaults(scene, min_coverage, max_median_error):
+    """jAER-benchmark-like slow scenes (one event per pixel per passage, a coarse clock): with
+    the fixed 50 ms horizon and 80 ms activity support none of their events got flow; the
+    speed-relative horizon and the slow support time give most of them flow."""
+    if scene.startswith("edge 20"):
+        ev, vx, vy = moving_edges(240, 180, 0, 20, spacing_px=60, duration_s=3.0, seed=1)
+        ev = _on_clock(ev, 50_000)
+    elif scene.startswith("edge 5"):
+        ev, vx, vy = moving_edges(240, 180, 30, 5, spacing_px=60, duration_s=6.0, seed=2)
+        ev = _on_clock(ev, 1_000)
+    else:
+        ev, vx, vy = rotating_bar(240, 180, 10 / 80.0, duration_s=8.0, seed=3)
+        ev = _on_clock(ev, 100_000)
+    r = estimate_flow(ev)
+    assert r.valid.mean() > min_coverage
+    ok = r.valid
+    err = np.hypot(r.vx[ok] - vx[ok], r.vy[ok] - vy[ok]) / np.hypot(vx[ok], vy[ok])
+    assert np.median(err) < max_median_error
