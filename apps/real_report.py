@@ -1,0 +1,211 @@
+"""``pcaflow real-eval``: VO and flow on the real recordings of ``../shared/data`` against their
+ground truth (motion capture, gyro), written to ``docs/results/real.md``."""
+
+from __future__ import annotations
+
+import datetime
+import math
+from pathlib import Path
+
+import numpy as np
+
+#: The real recordings with motion ground truth (relative to the shared data folder).
+ECD_MOCAP = "ecd_mocap/shapes_rotation_2s"
+AEDAT2_IMU = "aedat2/IMU_translBoxes.aedat"
+FLOW_METHODS = ("pca", "pca-weighted", "pca-levels", "plane", "plane-sg", "lk")
+SOLVERS = ("planar", "rotation", "general")
+
+
+def mocap_omega(groundtruth, t0_us: int, t1_us: int) -> np.ndarray:
+    """Body-frame angular velocity (rad/s) at the middle of ``[t0, t1]`` from the motion
+    capture: the slope of a quadratic fit to the rotation vectors relative to the middle pose,
+    over the poses in ``[t0, t1]`` (one 5 ms mocap pose is ~0.1 deg noisy, so a two-pose
+    difference over 20 ms is not a velocity)."""
+    from scipy.spatial.transform import Rotation
+    t = groundtruth.t_us
+    m = (t >= t0_us) & (t <= t1_us)
+    if m.sum() < 4:
+        raise ValueError(f"fewer than 4 mocap poses in [{t0_us}, {t1_us}] us")
+    tc = 0.5 * (t0_us + t1_us)
+    R = Rotation.from_quat(groundtruth.quat_xyzw[m])
+    ref = R[int(np.argmin(np.abs(t[m] - tc)))]
+    rv = (ref.inv() * R).as_rotvec()
+    dt = (t[m] - tc) * 1e-6
+    A = np.stack([np.ones_like(dt), dt, dt * dt], 1)
+    return np.linalg.lstsq(A, rv, rcond=None)[0][1]
+
+
+def _relative_rotation_error(traj, groundtruth) -> tuple[float, float]:
+    """(mocap rotation deg, error of the estimate deg) between the first and last keyframe."""
+    from scipy.spatial.transform import Rotation, Slerp
+    gt = groundtruth
+    slerp = Slerp(gt.t_us * 1e-6, Rotation.from_quat(gt.quat_xyzw))
+    est = Rotation.from_quat(traj.quat_xyzw)
+    ref = slerp(traj.t_us * 1e-6)
+    rel_est = est[0].inv() * est[-1]
+    rel_ref = ref[0].inv() * ref[-1]
+    return (math.degrees(rel_ref.magnitude()),
+            math.degrees((rel_est.inv() * rel_ref).magnitude()))
+
+
+def ecd_mocap_rows(data: Path, log=print) -> list[dict]:
+    """Default VO and each solver on the ECD mocap window: rotation over its keyframes."""
+    import dataclasses
+
+    from pcaflow.datasets.registry import open_sequence
+    from pcaflow.vo.pipeline import default_vo_options, run_vo
+    seq = open_sequence(data / ECD_MOCAP)
+    rows = []
+    for solver in SOLVERS:
+        cfg = default_vo_options()
+        cfg["vo"] = dataclasses.replace(cfg["vo"], solver=solver)
+        res = run_vo(seq, cfg)
+        ref_deg, err_deg = _relative_rotation_error(res.visual.as_trajectory(), seq.groundtruth)
+        rows.append({"solver": solver, "default": solver == "planar", "windows": len(res.windows),
+                     "valid": sum(w.valid for w in res.windows), "span_s":
+                     (res.keyframes_us[-1] - res.keyframes_us[0]) * 1e-6, "mocap_deg": ref_deg,
+                     "err_deg": err_deg, "err_pct": 100 * err_deg / ref_deg})
+        log(f"ECD mocap window, {solver}: rotation error {100 * err_deg / ref_deg:.1f} % of "
+            f"{ref_deg:.2f} deg")
+    return rows
+
+
+def gyro_rows(data: Path, log=print) -> list[dict]:
+    """Default VO (visual only) and the rotation solver on the AEDAT 2.0 recording, per-window
+    angular velocity against the mean gyro rate over the window (bias not removed: the
+    recording has no static period)."""
+    import dataclasses
+
+    from pcaflow.datasets.registry import open_sequence
+    from pcaflow.vo.pipeline import default_vo_options, run_vo
+    seq = open_sequence(data / AEDAT2_IMU)
+    rows = []
+    for solver in ("planar", "rotation"):
+        cfg = default_vo_options()
+        cfg["vo"] = dataclasses.replace(cfg["vo"], solver=solver, use_imu=False)
+        res = run_vo(seq, cfg)
+        est, ref = [], []
+        for w in res.windows:
+            imu = seq.imu.slice_time(w.t_start_us, w.t_end_us)
+            if w.valid and len(imu):
+                est.append(w.omega_rad_s)
+                ref.append(imu.gyro_rad_s.mean(axis=0))
+        est, ref = np.array(est).reshape(-1, 3), np.array(ref).reshape(-1, 3)
+        err = np.linalg.norm(est - ref, axis=1)
+        rel = err / np.linalg.norm(ref, axis=1)
+        corr = [float(np.corrcoef(est[:, i], ref[:, i])[0, 1]) if len(est) > 2 else math.nan
+                for i in range(3)]
+        reasons = {}
+        for w in res.windows:
+            reasons[w.reason] = reasons.get(w.reason, 0) + 1
+        rows.append({"solver": solver, "default": solver == "planar", "windows": len(res.windows),
+                     "valid": len(est), "window_ms": (res.keyframes_us[1] - res.keyframes_us[0]) / 1e3
+                     if len(res.keyframes_us) > 1 else math.nan,
+                     "median_err": float(np.median(err)) if len(err) else math.nan,
+                     "median_rel_pct": 100 * float(np.median(rel)) if len(rel) else math.nan,
+                     "corr": corr, "gyro_median": np.median(ref, axis=0) if len(ref) else np.full(3, np.nan),
+                     "est_median": np.median(est, axis=0) if len(est) else np.full(3, np.nan),
+                     "reasons": reasons})
+        log(f"IMU_translBoxes, {solver}: {len(est)} / {len(res.windows)} windows, median omega "
+            f"error {rows[-1]['median_err']:.3f} rad/s")
+    return rows
+
+
+def _rotational_normal_speed(xn, yn, nx, ny, omega):
+    """Normal speed (1/s) along ``(nx, ny)`` of the rotational motion field at normalized
+    points: ``u = B(x) omega`` (x right, y down, z forward)."""
+    wx, wy, wz = omega
+    u = xn * yn * wx - (1 + xn * xn) * wy + yn * wz
+    v = (1 + yn * yn) * wx - xn * yn * wy - xn * wz
+    return u * nx + v * ny
+
+
+def flow_rows(data: Path, log=print) -> list[dict]:
+    """Every flow method on the ECD rotation window against the rotational motion field of the
+    mocap angular velocity (pure rotation: the true flow follows from omega and the
+    calibration, whatever the depth): coverage, median ratio of the estimated to the true speed
+    along the estimated normal, median relative error of that speed, share of estimates whose
+    direction is more than 90 deg off (the true speed along it is negative)."""
+    from pcaflow.datasets.registry import open_sequence
+    from pcaflow.flow.run import estimate_flow
+    seq = open_sequence(data / ECD_MOCAP)
+    ev = seq.events.read()
+    omega = mocap_omega(seq.groundtruth, int(ev.t[0]), int(ev.t[-1]))
+    cam = seq.camera
+    rows = []
+    for method in FLOW_METHODS:
+        r = estimate_flow(ev, method=method, camera=cam)
+        ok = r.valid & np.isfinite(r.vx_n)
+        xy = cam.normalize_events(ev.x[ok], ev.y[ok])
+        s = np.hypot(r.vx_n[ok], r.vy_n[ok])
+        true = _rotational_normal_speed(xy[:, 0], xy[:, 1], r.vx_n[ok] / s, r.vy_n[ok] / s, omega)
+        # edges almost parallel to the field carry no speed to compare
+        use = np.abs(true) > 0.05 * np.linalg.norm(omega)
+        rows.append({"method": method, "coverage": float(ok.mean()), "n": int(ok.sum()),
+                     "ratio": float(np.median(s[use] / np.abs(true[use]))),
+                     "rel_err": float(np.median(np.abs(s[use] - true[use]) / np.abs(true[use]))),
+                     "wrong_pct": 100 * float(np.mean(true[use] < 0))})
+        log(f"flow {method}: coverage {rows[-1]['coverage']:.3f}, speed ratio {rows[-1]['ratio']:.2f}")
+    return rows, omega
+
+
+def run_real_eval(out_md: Path, data: Path, log=print) -> None:
+    """Write the real-data report to ``out_md``."""
+    from pcaflow.apps.bench_io import environment_line
+    from pcaflow.atomic import atomic_open
+    ecd = ecd_mocap_rows(data, log=log)
+    gyro = gyro_rows(data, log=log)
+    flows, omega = flow_rows(data, log=log)
+    L = ["# Real recordings: VO and flow against motion capture and gyro", "",
+         f"Generated by `pcaflow real-eval` on {datetime.date.today()} ({environment_line()}). "
+         "Default options everywhere (`pcaflow vo`, `pcaflow flow`), except the solver where a "
+         "row names it.", "",
+         "## ECD shapes_rotation window against the motion capture", "",
+         f"`{ECD_MOCAP}`: 20,000 real events (DAVIS240C through its k1 = −0.37 lens, official "
+         "calibration), 0.1 s of a pure rotation; rotation between the first and the last "
+         "keyframe against the mocap's (one mocap pose is about 0.1° noisy, so on a 2.6° span "
+         "the reference itself is uncertain by about 5 %). Target (issue): ≤ 10 %.", "",
+         "| solver | windows valid | span (s) | mocap rotation (°) | error (°) | error (% of mocap) |",
+         "|---|---|---|---|---|---|"]
+    for r in ecd:
+        name = f"{r['solver']} (default)" if r["default"] else r["solver"]
+        L.append(f"| {name} | {r['valid']} / {r['windows']} | {r['span_s']:.3f} | "
+                 f"{r['mocap_deg']:.2f} | {r['err_deg']:.2f} | {r['err_pct']:.1f} |")
+    L += ["", "## IMU_translBoxes (jAER AEDAT 2.0, DAVIS240C) against its gyro", "",
+          f"`{AEDAT2_IMU}`: 2.07 s of a camera moving past boxes, 78 k events/s, gyro in the "
+          "camera frame (docs/formats.md). Per window, the estimated angular velocity against the "
+          "mean gyro rate over the window; the gyro bias is not removed (the recording has no "
+          "static period; the x axis reads a constant 3.5 °/s). Visual only. Target (issue): "
+          "≥ 90 % of windows estimated, median error ≤ 10 % of |ω_gyro|.", "",
+          "| solver | windows valid | window (ms) | median ω (rad/s, x y z) | median gyro (rad/s) | "
+          "median \\|ω − ω_gyro\\| (rad/s) | median error (% of \\|ω_gyro\\|) | correlation x / y / z | "
+          "failed windows |", "|---|---|---|---|---|---|---|---|---|"]
+    for r in gyro:
+        name = f"{r['solver']} (default)" if r["default"] else r["solver"]
+        e, g, c = r["est_median"], r["gyro_median"], r["corr"]
+        failed = ", ".join(f"{k} {v}" for k, v in sorted(r["reasons"].items()) if k != "OK") or "none"
+        L.append(f"| {name} | {r['valid']} / {r['windows']} | {r['window_ms']:.0f} | "
+                 f"{e[0]:.3f} {e[1]:.3f} {e[2]:.3f} | {g[0]:.3f} {g[1]:.3f} {g[2]:.3f} | "
+                 f"{r['median_err']:.3f} | {r['median_rel_pct']:.0f} | "
+                 f"{c[0]:.2f} / {c[1]:.2f} / {c[2]:.2f} | {failed} |")
+    L += ["", "Reading the table: the recording is a translation past boxes whose edges are "
+          "nearly all vertical, so the normal flow points along x almost everywhere "
+          "(`PARALLEL_DIRECTIONS`: the rotation about x is not observed), and the flow of the "
+          "translation (about 57 px/s) is several times that of the rotation (|ω_gyro| about "
+          "0.1 rad/s, 24 px/s); the gyro's y sign is reproduced, its magnitude is not.", "",
+          "## Flow of every method against the rotational motion field", "",
+          f"The ECD rotation window: under pure rotation the flow at every pixel follows from the "
+          f"mocap angular velocity and the calibration, whatever the depth (as in Rueckauer & "
+          f"Delbruck 2016 with the gyro). ω = ({omega[0]:.3f}, {omega[1]:.3f}, {omega[2]:.3f}) "
+          "rad/s from a quadratic fit to the mocap rotations over the window. Speeds compared "
+          "along each estimate's own normal, in normalized coordinates.", "",
+          "| method | coverage | estimates | median speed ratio (estimated / true) | median "
+          "relative speed error | wrong direction (%) |", "|---|---|---|---|---|---|"]
+    for r in flows:
+        L.append(f"| {r['method']} | {r['coverage']:.3f} | {r['n']:,} | {r['ratio']:.2f} | "
+                 f"{r['rel_err']:.2f} | {r['wrong_pct']:.1f} |")
+    L.append("")
+    out_md.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_open(str(out_md)) as f:
+        f.write("\n".join(L))
+    log(f"wrote {out_md}")
