@@ -90,10 +90,10 @@ def run(args) -> int:
         f.write(to_toml(result.options, header=header))
     with atomic_open(str(out) + ".windows.csv", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["k", "t_start_us", "t_end_us", "flow_events", "valid", "reason",
+        w.writerow(["k", "t_start_us", "t_end_us", "flow_events", "valid", "reason", "model",
                     "wx_rad_s", "wy_rad_s", "wz_rad_s", "vx_units_s", "vy_units_s", "vz_units_s", "inliers"])
         for r in result.windows:
-            w.writerow([r.k, r.t_start_us, r.t_end_us, r.n_flow_events, int(r.valid), r.reason,
+            w.writerow([r.k, r.t_start_us, r.t_end_us, r.n_flow_events, int(r.valid), r.reason, r.model,
                         *(f"{a:.6g}" for a in r.omega_rad_s), *(f"{a:.6g}" for a in r.v_units_s), r.n_inliers])
     if result.imu is not None:
         write_tum(out.with_suffix(".visual.txt"), result.visual.as_trajectory())

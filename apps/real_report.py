@@ -95,9 +95,10 @@ def gyro_rows(data: Path, log=print) -> list[dict]:
         rel = err / np.linalg.norm(ref, axis=1)
         corr = [float(np.corrcoef(est[:, i], ref[:, i])[0, 1]) if len(est) > 2 else math.nan
                 for i in range(3)]
-        reasons = {}
+        reasons, models = {}, {}
         for w in res.windows:
             reasons[w.reason] = reasons.get(w.reason, 0) + 1
+            models[w.model] = models.get(w.model, 0) + 1
         rows.append({"solver": solver, "default": solver == "planar", "windows": len(res.windows),
                      "valid": len(est), "window_ms": (res.keyframes_us[1] - res.keyframes_us[0]) / 1e3
                      if len(res.keyframes_us) > 1 else math.nan,
@@ -105,7 +106,7 @@ def gyro_rows(data: Path, log=print) -> list[dict]:
                      "median_rel_pct": 100 * float(np.median(rel)) if len(rel) else math.nan,
                      "corr": corr, "gyro_median": np.median(ref, axis=0) if len(ref) else np.full(3, np.nan),
                      "est_median": np.median(est, axis=0) if len(est) else np.full(3, np.nan),
-                     "reasons": reasons})
+                     "reasons": reasons, "models": models})
         log(f"IMU_translBoxes, {solver}: {len(est)} / {len(res.windows)} windows, median omega "
             f"error {rows[-1]['median_err']:.3f} rad/s")
     return rows
@@ -179,7 +180,7 @@ def run_real_eval(out_md: Path, data: Path, log=print) -> None:
           "≥ 90 % of windows estimated, median error ≤ 10 % of |ω_gyro|.", "",
           "| solver | windows valid | window (ms) | median ω (rad/s, x y z) | median gyro (rad/s) | "
           "median \\|ω − ω_gyro\\| (rad/s) | median error (% of \\|ω_gyro\\|) | correlation x / y / z | "
-          "failed windows |", "|---|---|---|---|---|---|---|---|---|"]
+          "failed windows | model per window |", "|---|---|---|---|---|---|---|---|---|---|"]
     for r in gyro:
         name = f"{r['solver']} (default)" if r["default"] else r["solver"]
         e, g, c = r["est_median"], r["gyro_median"], r["corr"]
@@ -187,7 +188,8 @@ def run_real_eval(out_md: Path, data: Path, log=print) -> None:
         L.append(f"| {name} | {r['valid']} / {r['windows']} | {r['window_ms']:.0f} | "
                  f"{e[0]:.3f} {e[1]:.3f} {e[2]:.3f} | {g[0]:.3f} {g[1]:.3f} {g[2]:.3f} | "
                  f"{r['median_err']:.3f} | {r['median_rel_pct']:.0f} | "
-                 f"{c[0]:.2f} / {c[1]:.2f} / {c[2]:.2f} | {failed} |")
+                 f"{c[0]:.2f} / {c[1]:.2f} / {c[2]:.2f} | {failed} | "
+                 + ", ".join(f"{k} {v}" for k, v in sorted(r["models"].items())) + " |")
     L += ["", "Reading the table: the recording is a translation past boxes whose edges are "
           "nearly all vertical, so the normal flow points along x almost everywhere "
           "(`PARALLEL_DIRECTIONS`: the rotation about x is not observed), and the flow of the "

@@ -48,6 +48,10 @@ def test_vo_writes_trajectory_config_windows_and_recording(sim_dir, tmp_path):
     assert all(int(b["t_start_us"]) == int(a["t_end_us"]) for a, b in zip(rows, rows[1:]))
     ok = [r for r in rows if r["valid"] == "1"]
     assert len(ok) >= len(rows) // 2
+    # the model that measured each window: the solver's where valid, a fallback where not
+    assert {r["model"] for r in ok} == {"planar"}
+    assert {r["model"] for r in rows if r["valid"] == "0"} <= {"rotation", "bridge",
+                                                               "constant-velocity"}
     ent = read_entities(tmp_path / "vo.rrd")
     for name in ("/world/camera", "/world/estimate/path", "/world/groundtruth/path", "/world/camera/events"):
         assert ent.get(name, 0) > 0, name

@@ -85,3 +85,19 @@ def test_default_vo_on_the_real_ecd_rotation_window_against_mocap(shared_data):
     rel_ref = ref[0].inv() * ref[-1]
     err = (rel_est.inv() * rel_ref).magnitude() / rel_ref.magnitude()
     assert err < 0.15
+
+
+@pytest.mark.realdata
+def test_real_eval_reports_every_recording_and_method(shared_data, tmp_path):
+    import subprocess
+    import sys
+    out = tmp_path / "real.md"
+    res = subprocess.run([sys.executable, "-m", "pcaflow.apps.cli", "real-eval", "--data",
+                          str(shared_data), "--out", str(out)], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    text = out.read_text()
+    for heading in ("ECD shapes_rotation window", "IMU_translBoxes", "rotational motion field"):
+        assert heading in text
+    for method in ("pca", "pca-weighted", "pca-levels", "plane", "plane-sg", "lk"):
+        assert f"| {method} |" in text
+    assert "| planar (default) |" in text and "model per window" in text

@@ -149,7 +149,14 @@ class VoOptions:
 
 @dataclasses.dataclass(frozen=True)
 class WindowRecord:
-    """One window's ego-motion, for reports: times in µs, twist in the camera frame."""
+    """One window's ego-motion, for reports: times in µs, twist in the camera frame.
+
+    ``model``: what measured the window's k -> k+1 motion: the solver's (``planar``,
+    ``general``, ``rotation``) when its estimate is valid; ``rotation`` also where the full
+    model failed and the rotation-only model measured omega (e.g. the translation did not
+    pass the F-test against it: ``TRANSLATION_UNOBSERVABLE``), the rest of the twist then
+    being the previous one; ``bridge`` where the window was estimated together with the
+    windows before it; ``constant-velocity`` where nothing measured it (``reason`` says why)."""
 
     k: int
     t_start_us: int
@@ -160,6 +167,7 @@ class WindowRecord:
     omega_rad_s: tuple[float, float, float]
     v_units_s: tuple[float, float, float]
     n_inliers: int
+    model: str = ""
 
 
 #: Share of planar estimates below which a window's planarity test is relaxed to its budget:
@@ -388,6 +396,7 @@ class VoFrontend:
                                   self.ego_solver)
         if self.on_window is not None:
             self.on_window(j, int(wins.t0 + (j + 1) * wins.w), est)
+        model = vo.solver
         if est.valid:
             R, tr, cov = relative_pose(est, dt)   # (planar: its index is in _planar_taken)
             if vo.solver == "rotation":
@@ -401,14 +410,18 @@ class VoFrontend:
             bridge = _bridge(data, self.history, vo, self.ego_solver, tracker, dt)
             if bridge is not None:
                 self.bridged += 1
+                model = "bridge"
                 b, R_b, t_b, cov_b, self._last_twist = bridge
                 self.measurements.append(RelativePoseMeasurement(j + 1 - b, j + 1, R_b, t_b, cov_b))
             else:
                 self.degenerate += 1
+                model = "constant-velocity"
             cov = big.copy()
             if est.omega_valid:
                 omega = est.omega_rad_s
                 cov[:3, :3] = _rotation_cov(est.omega_covariance, dt, big[:3, :3])
+                if bridge is None:
+                    model = "rotation"
             elif bridge is not None:
                 omega = self._last_twist[0]
             else:
@@ -420,6 +433,7 @@ class VoFrontend:
                 if rot.valid:
                     omega = rot.omega_rad_s
                     cov[:3, :3] = _rotation_cov(rot.covariance, dt, big[:3, :3])
+                    model = "rotation"
                 else:
                     omega = self._last_twist[0]
             v = self._last_twist[1]
@@ -428,7 +442,7 @@ class VoFrontend:
         self.records.append(WindowRecord(j, int(wins.t0 + j * wins.w), int(wins.t0 + (j + 1) * wins.w),
                                          n_flow, bool(est.valid), est.reason.name,
                                          tuple(float(a) for a in omega), tuple(float(a) for a in v),
-                                         int(est.n_inliers)))
+                                         int(est.n_inliers), model))
         # longer baselines: one window over the last b windows, scaled like the tracker
         self.history.append(data)
         for b in vo.baselines[1:]:
