@@ -27,7 +27,6 @@ checked against scipy's ``Rotation`` and finite differences in ``tests/test_geom
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 #: Below this angle (rad) the Rodrigues and Jacobian coefficients come from their series.
 SMALL_ANGLE_RAD = 1e-4
@@ -104,6 +103,7 @@ def so3_log(R) -> np.ndarray:
     ``R``: rotation matrices (..., 3, 3) or a scipy ``Rotation`` (computed through its
     quaternion, accurate at every angle up to and including pi).
     """
+    from scipy.spatial.transform import Rotation     # imported when used: scipy is slow to load
     if isinstance(R, Rotation):
         return R.as_rotvec()
     R = np.asarray(R, np.float64)

@@ -10,13 +10,15 @@ with ``xi = (v_b, omega_b)``; the world-frame linear velocity is ``dp_w_b/dt = R
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from pcaflow.errors import TrajectoryError
 from pcaflow.geometry import se3_log
+
+if TYPE_CHECKING:                       # scipy is imported by the methods that use it
+    from scipy.spatial.transform import Rotation
 
 #: ``outside=`` choices of :meth:`Trajectory.interpolate` and the velocity methods.
 OUTSIDE_CHOICES = ("error", "clip", "nan")
@@ -110,6 +112,7 @@ class Trajectory:
     # -- poses as matrices ------------------------------------------------------------------
     def rotations(self) -> Rotation:
         """The rotations world <- body as one scipy Rotation (N)."""
+        from scipy.spatial.transform import Rotation
         return Rotation.from_quat(self.quat_xyzw)
 
     def as_matrices(self) -> np.ndarray:
@@ -124,6 +127,7 @@ class Trajectory:
     @classmethod
     def from_matrices(cls, t_us, T_w_b, *, atol: float = 1e-6, **kwargs) -> "Trajectory":
         """Build from (N, 4, 4) homogeneous ``T_w_b`` (rotation blocks orthonormal to ``atol``)."""
+        from scipy.spatial.transform import Rotation
         T = np.asarray(T_w_b, dtype=np.float64)
         if T.ndim == 2:
             T = T[None]
@@ -142,6 +146,7 @@ class Trajectory:
 
     def relative_pose(self, i: int, j: int) -> np.ndarray:
         """(4, 4) ``T_bi_bj = T_w_bi^-1 T_w_bj``: sample j's pose in the frame of sample i."""
+        from scipy.spatial.transform import Rotation
         Ri, Rj = Rotation.from_quat(self.quat_xyzw[i]), Rotation.from_quat(self.quat_xyzw[j])
         T = np.eye(4)
         T[:3, :3] = (Ri.inv() * Rj).as_matrix()
@@ -182,6 +187,7 @@ class Trajectory:
         TrajectoryError for a time outside ``[t_0, t_last]``, ``"clip"`` holds the first /
         last pose, ``"nan"`` gives NaN position and quaternion there.
         """
+        from scipy.spatial.transform import Rotation
         tq, inside = self._query_times(t_us, outside)
         n = len(self)
         tc = np.clip(tq, self.t_us[0], self.t_us[-1])
@@ -210,6 +216,7 @@ class Trajectory:
     # -- velocities -------------------------------------------------------------------------
     def _relative_logs(self, i: np.ndarray, j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """se(3) logs ``(rho, phi)`` of ``T_w_bi^-1 T_w_bj`` for index arrays i, j."""
+        from scipy.spatial.transform import Rotation
         Ri = Rotation.from_quat(self.quat_xyzw[i])
         Rj = Rotation.from_quat(self.quat_xyzw[j])
         phi, rho = se3_log(Ri.inv() * Rj, Ri.inv().apply(self.p_w_b[j] - self.p_w_b[i]))
@@ -255,6 +262,7 @@ class Trajectory:
         ``v_w = R_w_b(t) v_b(t)`` with the interpolated rotation (``outside`` as in
         :meth:`interpolate`). Rotations between neighbouring samples must stay below pi.
         """
+        from scipy.spatial.transform import Rotation
         omega, v_b = self._sample_twists()
         if t_us is None:
             return omega, self.rotations().apply(v_b).reshape(-1, 3)
