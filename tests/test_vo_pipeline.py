@@ -1,12 +1,12 @@
 """End-to-end visual odometry (:func:`pcaflow.vo.pipeline.run_vo`) on the built-in sequence.
 
-The sequence is the demo's: checkerboard, 6-DoF, 2 s, seed 0, PCA flow, planar solver, 20 ms
-windows, flow delay 1.5 lifetimes. Measured there (docs/results/vo.md): visual-only ATE 2.38 %
-of the path after Sim(3), per-window angular-velocity error median 9.3 %, 8 of 99 windows
-degenerate; visual-inertial: Sim(3) scale of the metric result 0.977, rotation RMSE 0.41 deg
-without any alignment (first keyframe anchored at the ground truth). The thresholds below are
-those measurements with a margin of about 1.3x (scale: the issue's 5 % target). Other seeds
-differ (seed 2: ATE 3.7 %, metric scale 0.80): the assertions are for seed 0 only.
+The sequence is the demo's: checkerboard, 6-DoF, 2 s, seed 0, default options. Measured there
+(docs/results/vo.md): visual-only ATE 0.63 % of the path after Sim(3), rotation 0.44 deg
+anchored, per-window angular-velocity error median 3.2 %, 1 of 99 windows degenerate;
+visual-inertial: Sim(3) scale of the metric result 0.990, rotation RMSE 0.27 deg without any
+alignment (first keyframe anchored at the ground truth). The thresholds are those measurements
+with a margin of about 1.5x; the assertions are for seed 0 only (the six seeds of vo-eval
+span 0.39-0.86 % and 0.44-0.97 deg).
 """
 
 import dataclasses
@@ -43,20 +43,22 @@ def _omega_errors(res, gt):
 
 def test_visual_accuracy_against_ground_truth(vi_run):
     seq, res = vi_run
-    assert len(res.windows) >= 95 and res.degenerate <= 11
+    assert len(res.windows) >= 95 and res.degenerate <= 3
     sim3 = evaluate_trajectory(res.visual.as_trajectory(), seq.groundtruth, align="sim3")
-    assert 100.0 * sim3.ate_trans_rmse_m / sim3.path_length_m <= 3.1
+    assert 100.0 * sim3.ate_trans_rmse_m / sim3.path_length_m <= 0.95
     assert 1.7 <= sim3.alignment.scale <= 2.5  # the plane is 2 m away: units of its distance
-    assert np.median(_omega_errors(res, seq.groundtruth)) <= 0.12
+    anchored = evaluate_trajectory(res.visual.as_trajectory(), seq.groundtruth, align="none")
+    assert anchored.ate_rot_rmse_deg <= 0.66
+    assert np.median(_omega_errors(res, seq.groundtruth)) <= 0.048
 
 
 def test_imu_gives_metric_scale_and_rotation(vi_run):
     seq, res = vi_run
     assert res.imu_status == "fused"
     sim3 = evaluate_trajectory(res.trajectory, seq.groundtruth, align="sim3")
-    assert abs(sim3.alignment.scale - 1.0) <= 0.05
+    assert abs(sim3.alignment.scale - 1.0) <= 0.03
     metric = evaluate_trajectory(res.trajectory, seq.groundtruth, align="none")
-    assert metric.ate_rot_rmse_deg <= 0.6
+    assert metric.ate_rot_rmse_deg <= 0.4
 
 
 def test_result_does_not_depend_on_flow_chunk_size(demo_sequence):
