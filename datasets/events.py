@@ -228,7 +228,8 @@ class EventSource:
                         f"events with --drop-off-sensor)", position=self.position_of(offset + i))
                 self.repairs["dropped_off_sensor"] = self.repairs.get("dropped_off_sensor", 0) + int(off.sum())
             if check_order:
-                bad = np.flatnonzero(np.diff(chunk.t) < 0)
+                # compared, never subtracted: np.diff overflows int64 between extreme times
+                bad = np.flatnonzero(chunk.t[1:] < chunk.t[:-1])
                 if last_t is not None and chunk.t[0] < last_t:
                     bad = np.concatenate([[-1], bad])
                 if bad.size:
@@ -248,7 +249,7 @@ class EventSource:
             self.repairs["dropped_off_sensor"] = 0
         ev = EventArray.concatenate(list(self._checked_chunks(check_order=False)), self.width,
                                     self.height)
-        if len(ev) and np.any(np.diff(ev.t) < 0):
+        if len(ev) and np.any(ev.t[1:] < ev.t[:-1]):
             order = np.argsort(ev.t, kind="stable")
             self.repairs["sorted_out_of_order"] = int(np.count_nonzero(order != np.arange(len(ev))))
             ev = ev[order]

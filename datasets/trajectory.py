@@ -95,7 +95,7 @@ class Trajectory:
         """Raise TrajectoryError unless timestamps strictly increase and quaternions are unit
         (to 1e-6) and all values are finite."""
         path = self.info.get("path")
-        bad = np.flatnonzero(np.diff(self.t_us) <= 0)
+        bad = np.flatnonzero(self.t_us[1:] <= self.t_us[:-1])
         if bad.size:
             i = int(bad[0]) + 1
             raise TrajectoryError(path, f"timestamp {self.t_us[i]} us is not later than the "
@@ -166,7 +166,7 @@ class Trajectory:
         path = self.info.get("path")
         if len(self) == 0:
             raise TrajectoryError(path, "trajectory is empty")
-        if np.any(np.diff(self.t_us) <= 0):
+        if np.any(self.t_us[1:] <= self.t_us[:-1]):
             self.check()
         inside = (tq >= self.t_us[0]) & (tq <= self.t_us[-1])
         if outside == "error" and not inside.all():
@@ -228,7 +228,7 @@ class Trajectory:
         if n < 2:
             raise TrajectoryError(self.info.get("path"), f"velocities need at least 2 poses, "
                                   f"the trajectory has {n}")
-        if np.any(np.diff(self.t_us) <= 0):
+        if np.any(self.t_us[1:] <= self.t_us[:-1]):
             self.check()
         t_s = (self.t_us - self.t_us[0]).astype(np.float64) * 1e-6
         idx = np.arange(n)

@@ -49,6 +49,19 @@ def test_order_checked_across_chunks_and_sort_repair_counts():
     assert src.read().t.tolist() == [0, 3, 5, 9] and src.repairs["sorted_out_of_order"] == 2
 
 
+def test_order_checks_do_not_overflow_at_extreme_times():
+    """``np.diff`` of -2**62 and 2**62 is 2**63, which wraps to a negative int64: the order
+    check compares neighbours instead, so these increasing times pass and a real decrease
+    between extremes is still found."""
+    big = 2 ** 62
+    ev = _ev([-big, big, np.iinfo(np.int64).max])
+    assert ArraySource(ev, chunk_events=2).read().t.tolist() == ev.t.tolist()
+    src = ArraySource(ev, sort=True)
+    assert src.read().t.tolist() == ev.t.tolist() and src.repairs["sorted_out_of_order"] == 0
+    with pytest.raises(EventFileError, match="event #1"):
+        ArraySource(_ev([big, -big, big])).read()
+
+
 def test_off_sensor_error_and_drop():
     ev = _ev([0, 1, 2], x=[0, 10, 3], w=10)
     with pytest.raises(EventFileError, match="x=10.*outside the 10x10 sensor"):

@@ -274,3 +274,14 @@ def test_velocities_outside_the_time_range():
     np.testing.assert_allclose(om, [[0, 0.5, 0]] * 2, atol=1e-9)
     om, v = tr.velocities([t[0] - 1, t[3]], outside="nan")
     assert np.isnan(om[0]).all() and np.isnan(v[0]).all() and np.isfinite(v[1]).all()
+
+
+def test_time_order_checks_do_not_overflow_at_extreme_times():
+    # np.diff of -2**62 and 2**62 wraps to a negative int64; the checks compare neighbours
+    big = 2 ** 62
+    q = np.tile([0.0, 0.0, 0.0, 1.0], (3, 1))
+    tr = Trajectory(np.array([-big, big, np.iinfo(np.int64).max]), np.zeros((3, 3)), q)
+    tr.check()
+    np.testing.assert_array_equal(tr.interpolate(np.array([big]), outside="error").p_w_b, 0.0)
+    with pytest.raises(TrajectoryError, match="not later than"):
+        Trajectory(np.array([big, -big, big]), np.zeros((3, 3)), q).check()

@@ -411,7 +411,7 @@ def read_imu(source: Aedat2Source) -> tuple[ImuSamples | None, np.ndarray]:
         "gyro_full_scale_deg_s": scale.gyro_full_scale_deg_s, "gyro_scale_source": scale.gyro_source,
         "accel_full_scale_g": scale.accel_full_scale_g, "accel_scale_source": scale.accel_source,
         "frame": "camera (x right, y down, z forward)"})
-    bad = np.flatnonzero(np.diff(t) < 0)
+    bad = np.flatnonzero(t[1:] < t[:-1])
     if bad.size:
         offs = np.concatenate([p[2] for p in parts])
         k = int(bad[0]) + 1

@@ -269,7 +269,7 @@ def open_sequence(path: str | os.PathLike, *, width: int | None = None, height: 
     if side.get("imu"):
         t = np.concatenate([p[0] for p in side["imu"]])
         rec = np.concatenate([p[1] for p in side["imu"]])
-        bad = np.flatnonzero(np.diff(t) < 0)
+        bad = np.flatnonzero(t[1:] < t[:-1])
         if bad.size:
             offs = np.concatenate([p[2] for p in side["imu"]])
             k = int(bad[0]) + 1
