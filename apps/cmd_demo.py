@@ -26,7 +26,7 @@ def run(args) -> int:
     from pcaflow.apps.demo import run_demo
     out = Path(args.outdir)
     report = run_demo(out, duration_s=args.duration, seed=args.seed,
-                      progress_factory=lambda label, total=None: Progress(label, total))
+                      progress_factory=lambda label, total=None: Progress(label, fraction=total == 1.0))
     print(f"demo outputs in {out.resolve()}")
     print(f"report: {report.resolve()}")
     return 0

@@ -5,7 +5,8 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from pcaflow.apps.common import Progress, add_reader_options, reader_options, report_repairs
+from pcaflow.apps.common import (Progress, event_total, add_reader_options, add_verbosity_options, note, quiet,
+                                 reader_options, report_repairs)
 from pcaflow.apps.options_cli import add_options_arguments, flag, overrides_from_args
 from pcaflow.config import apply_overrides, load_toml, to_toml
 from pcaflow.errors import ConfigError
@@ -37,7 +38,8 @@ def add_parser(sub) -> None:
         "like the option groups), and the configuration used is saved beside the output as "
         "FILE.npz.toml.")
     p.add_argument("sequence", help="ECD directory or any readable event file")
-    p.add_argument("--method", default="pca", choices=METHODS, help="flow method (default: %(default)s)")
+    p.add_argument("--method", default=None, choices=METHODS,
+                   help="flow method (default: the [run] method of --config, else pca)")
     p.add_argument("--out", required=True, help="output .npz")
     p.add_argument("--config", metavar="FILE.toml", help="options from a TOML file (command-line "
                    "options override it)")
@@ -48,6 +50,7 @@ def add_parser(sub) -> None:
     p.add_argument("--no-calibration", action="store_true",
                    help="do not add normalized-coordinate flow even if the sequence has a calibration")
     add_reader_options(p)
+    add_verbosity_options(p, config=True)
     comps = _components_by_method()
     union: dict[str, object] = {}
     used_by: dict[str, list[str]] = {}
@@ -59,17 +62,34 @@ def add_parser(sub) -> None:
     p.set_defaults(run=run)
 
 
-def resolve_options(method: str, config_path: str | None, cli: dict) -> dict:
-    """Defaults of ``method``, then the TOML file, then command-line overrides."""
+#: Keys of the ``[run]`` table that flow saves beside its output: what was run, not options.
+RUN_KEYS = ("method", "sequence")
+
+
+def resolve_options(method: str | None, config_path: str | None, cli: dict) -> tuple[str, dict]:
+    """The method (``--method``, else the file's ``[run] method``, else pca) and its options:
+    its defaults, then the TOML file, then command-line overrides. A file saved by a previous
+    run (``FILE.npz.toml``, with its ``[run]`` table) is read as is."""
     from pcaflow.flow.run import default_options
+    toml = load_toml(config_path) if config_path else {}
+    run_table = toml.pop("run", {})
+    extra = sorted(set(run_table) - set(RUN_KEYS))
+    if extra:
+        raise ConfigError(f"{config_path}: [run] has unknown keys {', '.join(extra)}; expected "
+                          f"{', '.join(RUN_KEYS)}")
+    file_method = run_table.get("method")
+    if file_method is not None and file_method not in METHODS:
+        raise ConfigError(f"{config_path}: [run] method must be one of {', '.join(METHODS)}, got "
+                          f"{file_method!r}")
+    method = method or file_method or "pca"
     opts = default_options(method)
-    if config_path:
-        opts = apply_overrides(opts, load_toml(config_path), source=config_path)
+    if toml:
+        opts = apply_overrides(opts, toml, source=config_path)
     unknown = {c for c in cli if c not in opts}
     if unknown:
         flags = [flag(c, f) for c in sorted(unknown) for f in cli[c]]
         raise ConfigError(f"{', '.join(flags)} do not apply to --method {method}")
-    return apply_overrides(opts, cli, source="command line")
+    return method, apply_overrides(opts, cli, source="command line")
 
 
 def run(args) -> int:
@@ -80,23 +100,25 @@ def run(args) -> int:
     out = Path(args.out)
     if out.suffix != ".npz":
         raise ConfigError(f"--out must end in .npz, got {out}")
-    options = resolve_options(args.method, args.config, overrides_from_args(args))
+    method, options = resolve_options(args.method, args.config, overrides_from_args(args))
     seq = open_sequence(args.sequence, **reader_options(args))
     camera = None if args.no_calibration else seq.camera
     src = seq.events
-    header = f"pcaflow flow --method {args.method} {args.sequence}"
-    print(to_toml({"run": {"method": args.method, "sequence": str(args.sequence)}, **options},
-                  header=header), file=sys.stderr)
+    header = f"pcaflow flow --method {method} {args.sequence}"
+    config_text = to_toml({"run": {"method": method, "sequence": str(args.sequence)}, **options},
+                          header=header)
+    if args.verbose:
+        print(config_text, file=sys.stderr)
     import contextlib
     rec = None
-    bar = Progress(f"flow {args.method}")
+    bar = Progress(f"flow {method}", total=event_total(src), quiet=quiet(args))
     n_valid = 0
     with contextlib.ExitStack() as stack:
         if args.rerun:
             from pcaflow.vo.rerun_bridge import FlowRecording
             rec = stack.enter_context(FlowRecording(args.rerun))
-        w = stack.enter_context(FlowFileWriter(out, src.width, src.height, args.method))
-        for chunk in run_flow(src, args.method, options=options, camera=camera,
+        w = stack.enter_context(FlowFileWriter(out, src.width, src.height, method))
+        for chunk in run_flow(src, method, options=options, camera=camera,
                               chunk_events=args.chunk_events, progress=bar):
             w.append(chunk.events, chunk.columns())
             n_valid += int(chunk.flow.valid.sum())
@@ -106,10 +128,9 @@ def run(args) -> int:
     bar.close()
     from pcaflow.atomic import atomic_open
     with atomic_open(str(out) + ".toml") as f:
-        f.write(to_toml({"run": {"method": args.method, "sequence": str(args.sequence)}, **options},
-                        header=header))
-    report_repairs(src)
+        f.write(config_text)
+    report_repairs(src, args)
     share = n_valid / n if n else 0.0
-    print(f"wrote {out}: {n:,} events, {n_valid:,} with flow ({100 * share:.1f} %)"
-          + (f"; rerun recording {args.rerun}" if rec is not None else ""), file=sys.stderr)
+    note(args, f"wrote {out}: {n:,} events, {n_valid:,} with flow ({100 * share:.1f} %)"
+          + (f"; rerun recording {args.rerun}" if rec is not None else ""))
     return 0

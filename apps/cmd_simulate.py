@@ -84,7 +84,7 @@ def run(args) -> int:
 
     extra = {field: getattr(args, flag) for flag, field in _OPTION_FLAGS.items()
              if getattr(args, flag) is not None}
-    bar = Progress("simulating", total=1.0)
+    bar = Progress("simulating", fraction=True)
     result = run_simulation(args.outdir, scene=args.scene, motion=args.motion,
                             duration_s=args.duration, seed=args.seed, progress=bar,
                             preset=args.preset, **extra)

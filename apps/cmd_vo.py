@@ -7,7 +7,8 @@ import csv
 import sys
 from pathlib import Path
 
-from pcaflow.apps.common import Progress, add_reader_options, reader_options, report_repairs
+from pcaflow.apps.common import (Progress, add_reader_options, add_verbosity_options, event_total,
+                                 note, quiet, reader_options, report_repairs)
 from pcaflow.apps.options_cli import add_options_arguments, overrides_from_args
 from pcaflow.config import apply_overrides, load_toml, to_toml
 from pcaflow.errors import ConfigError
@@ -33,6 +34,7 @@ def add_parser(sub) -> None:
     p.add_argument("--rerun", metavar="FILE.rrd", help="also write a rerun recording: trajectory "
                    "and camera frustum over time, ground truth, lifetime-sharpened event images, flow")
     add_reader_options(p)
+    add_verbosity_options(p, config=True)
     add_options_arguments(p, default_vo_options())
     p.set_defaults(run=run)
 
@@ -58,8 +60,9 @@ def run(args) -> int:
     cfg = apply_overrides(cfg, cli, source="command line")
     seq = open_sequence(args.sequence, **reader_options(args))
     header = f"pcaflow vo {args.sequence}"
-    print(to_toml(cfg, header=header), file=sys.stderr)
-    bar = Progress("vo")
+    if args.verbose:
+        print(to_toml(cfg, header=header), file=sys.stderr)
+    bar = Progress("vo", total=event_total(seq.events), quiet=quiet(args))
     with contextlib.ExitStack() as stack:
         on_flow = on_window = None
         rec = None
@@ -97,12 +100,12 @@ def run(args) -> int:
                         *(f"{a:.6g}" for a in r.omega_rad_s), *(f"{a:.6g}" for a in r.v_units_s), r.n_inliers])
     if result.imu is not None:
         write_tum(out.with_suffix(".visual.txt"), result.visual.as_trajectory())
-        print(f"IMU fused: metric scale {result.imu.scale:.4f} ± {result.imu.scale_std:.4f} m per "
-              f"visual unit", file=sys.stderr)
+        note(args, f"IMU fused: metric scale {result.imu.scale:.4f} ± {result.imu.scale_std:.4f} m "
+                   f"per visual unit")
     if result.imu is None:
-        print(f"IMU not fused: {result.imu_status}", file=sys.stderr)
-    report_repairs(seq.events)
-    print(f"wrote {out}: {len(result.trajectory)} keyframes from {result.n_events:,} events; "
+        note(args, f"IMU not fused: {result.imu_status}")
+    report_repairs(seq.events, args)
+    note(args, f"wrote {out}: {len(result.trajectory)} keyframes from {result.n_events:,} events; "
           f"{result.degenerate} of {len(result.windows)} windows degenerate (constant-velocity "
-          f"stand-in)" + (f"; rerun recording {args.rerun}" if args.rerun else ""), file=sys.stderr)
+          f"stand-in)" + (f"; rerun recording {args.rerun}" if args.rerun else ""))
     return 0

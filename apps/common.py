@@ -1,10 +1,10 @@
-"""Helpers shared by the subcommands: the reader options and a progress line."""
+"""Helpers shared by the subcommands: the reader options, verbosity, notes and progress."""
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
-import time
 
 from pcaflow.errors import ConfigError
 
@@ -37,45 +37,123 @@ def reader_options(args) -> dict:
     return dict(width=width, height=height, sort=args.sort, drop_off_sensor=args.drop_off_sensor)
 
 
-def report_repairs(source) -> None:
-    """Print counted repairs and skipped records of a consumed source to stderr."""
+def add_verbosity_options(p: argparse.ArgumentParser, config: bool = False) -> None:
+    """``--quiet`` (no progress, no notes: only errors) and, for commands with a configuration,
+    ``--verbose`` (also print the configuration used)."""
+    g = p.add_argument_group("output on the terminal")
+    m = g.add_mutually_exclusive_group()
+    m.add_argument("-q", "--quiet", action="store_true",
+                   help="print nothing but errors (no progress bar, no notes); outputs are "
+                        "written as usual")
+    if config:
+        m.add_argument("-v", "--verbose", action="store_true",
+                       help="also print the whole configuration used (the TOML saved beside the "
+                            "output) before running")
+
+
+def quiet(args) -> bool:
+    return bool(getattr(args, "quiet", False))
+
+
+def note(args, msg: str) -> None:
+    """A note for the user on stderr (stdout stays for data), unless ``--quiet``."""
+    if not quiet(args):
+        print(msg, file=sys.stderr)
+
+
+def report_repairs(source, args=None) -> None:
+    """Print counted repairs and skipped records of a consumed source to stderr (not with
+    ``--quiet``)."""
+    if args is not None and quiet(args):
+        return
     for k, v in {**source.repairs, **{f"skipped {k}": v for k, v in source.skipped.items()}}.items():
         if v:
             print(f"pcaflow: {k.replace('_', ' ')}: {v}", file=sys.stderr)
 
 
-class Progress:
-    """A progress line on stderr: a bar when the total is known, else a running count.
+def event_total(source) -> int | None:
+    """How many events ``source`` holds, for a progress bar's total: the count its header gives
+    (HDF5, MATLAB), else an estimate from the file size (fixed 8-byte
+    Prophesee ``.dat`` records; ECD text: the size over the mean line length of its first
+    64 kB), else None (the bar then counts without a total)."""
+    n = getattr(source, "n_events", None)
+    if isinstance(n, int) and n >= 0:
+        return n
+    path = getattr(source, "path", None)
+    try:
+        size = os.path.getsize(path) if path and os.path.isfile(path) else 0
+    except OSError:
+        return None
+    low = (path or "").lower()
+    if size and low.endswith(".dat"):
+        return size // 8
+    if size and low.endswith(".txt"):
+        with open(path, "rb") as f:
+            head = f.read(1 << 16)
+        lines = head.count(b"\n")
+        return int(size * lines / len(head)) if lines else None
+    return None
 
-    Redraws at most 5 times a second; prints nothing when ``enabled`` is false.
+
+class Progress:
+    """A progress bar on stderr (tqdm): with a total, the bar, %, ETA and rate (events/s);
+    without one, the count and rate.
+
+    Callable with the amount done so far (``progress(events_done)``, as the library's
+    ``progress=`` callbacks are). Off when stderr is not a terminal (``enabled=None``), with
+    ``quiet`` or ``enabled=False``. An estimated total that turns out too small is raised to
+    the count reached. ``fraction=True`` takes fractions 0..1 and shows percent.
     """
 
     def __init__(self, label: str, total: float | None = None, unit: str = "events",
-                 enabled: bool | None = None):
-        self.label, self.total, self.unit = label, total, unit
-        self.enabled = sys.stderr.isatty() if enabled is None else enabled
-        self._t0 = time.monotonic()
-        self._last = 0.0
-        self._value = 0.0
+                 enabled: bool | None = None, quiet: bool = False, fraction: bool = False):
+        from tqdm import tqdm
+        self.enabled = (sys.stderr.isatty() if enabled is None else enabled) and not quiet
+        self._scale = 100.0 if fraction else 1.0
+        if fraction:
+            total, unit = 100.0, "%"
+        fmt = ("{desc}: {percentage:3.0f}%|{bar}| [{elapsed}<{remaining}]" if fraction else None)
+        self._bar = tqdm(total=total or None, desc=label, unit=" " + unit.lstrip() if not fraction else unit,
+                         unit_scale=not fraction, file=sys.stderr, disable=not self.enabled,
+                         mininterval=0.2, dynamic_ncols=True, leave=True,
+                         **({"bar_format": fmt} if fmt else {}))
 
     def __call__(self, value: float) -> None:
-        self._value = value
-        now = time.monotonic()
-        if self.enabled and now - self._last >= 0.2:
-            self._last = now
-            self._draw(now)
-
-    def _draw(self, now: float) -> None:
-        el = now - self._t0
-        if self.total:
-            frac = min(max(self._value / self.total, 0.0), 1.0)
-            bar = "#" * int(30 * frac)
-            msg = f"{self.label} [{bar:<30}] {100 * frac:5.1f}% {el:6.1f}s"
-        else:
-            msg = f"{self.label} {self._value:,.0f} {self.unit} {el:6.1f}s"
-        print("\r" + msg, end="", file=sys.stderr, flush=True)
+        if not self.enabled:
+            return
+        value = value * self._scale
+        if self._bar.total and value > self._bar.total:
+            self._bar.total = value
+        self._bar.update(value - self._bar.n)
 
     def close(self) -> None:
+        self._bar.close()
+
+
+class Steps:
+    """"k of N" on stderr for evaluations and benchmarks made of N steps: a tqdm bar counting
+    steps; :meth:`log` prints a line above the bar (or plainly when the bar is off)."""
+
+    def __init__(self, label: str, total: int, quiet: bool = False, enabled: bool | None = None,
+                 log=print):
+        from tqdm import tqdm
+        self.enabled = (sys.stderr.isatty() if enabled is None else enabled) and not quiet
+        self._log = log
+        self._bar = tqdm(total=total, desc=label, unit=" steps", file=sys.stderr,
+                         disable=not self.enabled, dynamic_ncols=True,
+                         bar_format="{desc}: {n_fmt} of {total_fmt} |{bar}| [{elapsed}<{remaining}]")
+
+    def step(self, what: str = "") -> None:
+        """One step done."""
+        self._bar.update(1)
+
+    def log(self, msg: str) -> None:
         if self.enabled:
-            self._draw(time.monotonic())
-            print(file=sys.stderr, flush=True)
+            from tqdm import tqdm
+            with tqdm.external_write_mode(file=sys.stderr):
+                self._log(msg)
+        else:
+            self._log(msg)
+
+    def close(self) -> None:
+        self._bar.close()

@@ -70,3 +70,24 @@ def test_option_errors_are_one_line(shared_data, tmp_path):
     res = pcaflow("flow", shared_data / SEQ, "--out", tmp_path / "x.npz", "--config", tmp_path / "bad.toml", check=False)
     assert res.returncode == 2 and "neighbourhood" in res.stderr
     assert not (tmp_path / "x.npz").exists()
+
+
+def test_saved_configuration_is_reusable_as_is(shared_data, tmp_path):
+    seq = shared_data / SEQ
+    a, b = tmp_path / "a.npz", tmp_path / "b.npz"
+    res = pcaflow("flow", seq, "--method", "plane", "--out", a, "--plane-outlier-px", "0.8")
+    assert "[plane]" not in res.stderr and "wrote" in res.stderr and res.stdout == ""
+    # the method comes from the file's [run] table, the options from the others
+    res = pcaflow("flow", seq, "--out", b, "--config", str(a) + ".toml", "-q")
+    assert res.stderr == "" and res.stdout == ""
+    za, zb = read_flow_npz(a), read_flow_npz(b)
+    assert str(zb["method"]) == "plane"
+    for k in ("vx", "vy", "lifetime_s", "valid", "reason"):
+        np.testing.assert_array_equal(za[k], zb[k])
+    assert load_toml(str(b) + ".toml") == load_toml(str(a) + ".toml")
+    res = pcaflow("flow", seq, "--out", b, "--config", str(a) + ".toml", "--verbose")
+    assert "[run]" in res.stderr and 'method = "plane"' in res.stderr
+    # an error after --quiet is still one line
+    res = pcaflow("flow", seq, "--out", b, "--config", str(a) + ".toml", "--method", "lk", "-q",
+                  check=False)
+    assert res.returncode == 2 and res.stderr.count("\n") == 1 and "unknown component [plane]" in res.stderr

@@ -61,6 +61,19 @@ def test_vo_writes_trajectory_config_windows_and_recording(sim_dir, tmp_path):
     assert np.isfinite(summary["ate_trans_rmse_m"]) and summary["poses_compared"] >= 10
 
 
+def test_saved_configuration_is_reusable_and_output_is_quiet_by_default(sim_dir, tmp_path):
+    a, b = tmp_path / "a.txt", tmp_path / "b.txt"
+    res = pcaflow("vo", sim_dir, "--out", a, "--vo-window-us", "30000")
+    # no configuration dump by default: the notes only (stderr is not a terminal: no bar)
+    assert "[egomotion]" not in res.stderr and "wrote" in res.stderr and res.stdout == ""
+    res = pcaflow("vo", sim_dir, "--out", b, "--config", str(a) + ".toml", "--quiet")
+    assert res.stderr == "" and res.stdout == ""
+    assert b.read_text() == a.read_text()
+    assert load_toml(str(b) + ".toml") == load_toml(str(a) + ".toml")
+    res = pcaflow("vo", sim_dir, "--out", b, "--verbose", "--vo-window-us", "30000")
+    assert "[egomotion]" in res.stderr and "window_us = 30000" in res.stderr
+
+
 def test_vo_without_calibration_is_a_clear_error(tmp_path, sim_dir):
     from pcaflow.datasets import read_events
     write_events_txt(tmp_path / "events.txt", read_events(sim_dir)[:50_000])
