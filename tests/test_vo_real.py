@@ -60,6 +60,35 @@ def test_window_length_is_the_smallest_multiple_that_holds_the_flow_budget():
                                                             max_window_us=20_000)) == 50_000
 
 
+def test_a_short_recording_gets_shorter_windows_where_its_flow_fills_them():
+    vo = VoOptions()                                         # 4 windows of >= 400 flow events
+    # a real ECD window: 30,000 events over 5 ms, ~2,600 with flow -> four 1.25 ms windows
+    assert _window_length(2_600, 5_000, vo, whole=True) == 1_250
+    # too little flow for four: the usual rule (one 20 ms window, the stream then ends in it)
+    assert _window_length(900, 5_000, vo, whole=True) == 20_000
+    assert _window_length(100_000, 5_000, vo, whole=True) == 1_250
+    assert _window_length(100_000, 2_000, vo, whole=True) == 1_000   # at least min_window_us
+    # long enough for four windows of window_us, or not the whole recording: unchanged
+    assert _window_length(100_000, 200_000, vo, whole=True) == 20_000
+    assert _window_length(2_600, 5_000, vo, whole=False) == 20_000
+
+
+@pytest.mark.realdata
+@pytest.mark.parametrize("name", ["boxes_rotation", "poster_rotation", "shapes_translation"])
+def test_default_vo_on_the_short_real_ecd_windows(shared_data, name):
+    """30,000-event windows of 5-50 ms: the default run cuts them into four windows; the fast
+    rotations are measured by the rotation-only model (their translation does not pass the
+    F-test) and agree with the rotation solver on 2 ms windows (docs/results/vo.md)."""
+    res = run_vo(open_sequence(shared_data / "ecd_windows" / name))
+    assert len(res.windows) >= 3
+    measured = [w for w in res.windows if w.model in ("planar", "rotation")]
+    assert len(measured) >= 2
+    if name.endswith("rotation"):
+        assert {w.model for w in measured} == {"rotation"}
+        speeds = [np.linalg.norm(w.omega_rad_s) for w in measured]
+        assert min(speeds) > 3.0                        # 5.9 and 9.2 rad/s with 2 ms windows
+
+
 def test_default_vo_moves_the_planarity_test_to_the_windows():
     cfg = default_vo_options()
     assert cfg["pca"].max_eigen_ratio == 1.0 and cfg["vo"].max_eigen_ratio == 0.05

@@ -70,7 +70,11 @@ class VoOptions:
     events at the flow rate of the recording's first ``window_probe_us`` (at most
     ``max_window_us``); a recording with enough flow keeps ``window_us``. The simulator gives
     ~10,000 flow events per 20 ms, the real ECD windows ~700-900, the real IMU_translBoxes
-    (DAVIS240C, sparse edges) ~130, which a 20 ms window cannot solve.
+    (DAVIS240C, sparse edges) ~130, which a 20 ms window cannot solve. ``min_windows``,
+    ``min_window_us``: a recording shorter than ``min_windows`` windows of ``window_us`` (the
+    probe saw all of it) gets that many shorter windows, at least ``min_window_us`` each, where
+    its flow fills them with ``min_window_flow_events`` each (the real ECD windows of 30,000
+    events span 5-50 ms).
     ``plane_normal_gain``: planar solver, the tracker's ``normal_gain``: the smallest gain with
     which the tracked plane normal moves towards each window's own (a Kalman gain from the two
     normals' variances when larger); the k -> k+1 twist, the long baselines and the bridges are
@@ -100,6 +104,8 @@ class VoOptions:
     min_window_flow_events: int = 400
     max_window_us: int = 200_000
     window_probe_us: int = 200_000
+    min_windows: int = 4
+    min_window_us: int = 1_000
 
     def validate(self) -> "VoOptions":
         def bad(name, expected):
@@ -144,6 +150,10 @@ class VoOptions:
             bad("max_window_us", "an integer > 0 µs (never below window_us in effect)")
         if not (isinstance(self.window_probe_us, int) and self.window_probe_us > 0):
             bad("window_probe_us", "an integer > 0 µs")
+        if not (isinstance(self.min_windows, int) and self.min_windows >= 1):
+            bad("min_windows", "an integer >= 1")
+        if not (isinstance(self.min_window_us, int) and 100 <= self.min_window_us <= self.window_us):
+            bad("min_window_us", f"an integer in 100..window_us = {self.window_us} µs")
         return self
 
 
@@ -336,7 +346,7 @@ class VoFrontend:
         if self._windows is None:
             if self._t_first is None:
                 return
-            self._start()
+            self._start(whole=True)
             self._feed()
         wins = self._windows
         for j in wins.remaining():
@@ -348,9 +358,9 @@ class VoFrontend:
         if self.vo.solver == "planar":
             self._revise(self.tracker.finish())
 
-    def _start(self) -> None:
+    def _start(self, whole: bool = False) -> None:
         n = sum(len(q[0]) for q in self._pending)
-        w_us = _window_length(n, self._t_last - self._t_first, self.vo)
+        w_us = _window_length(n, self._t_last - self._t_first, self.vo, whole)
         vo = self.vo
         self._windows = _Windows(w_us, vo.max_flow_delay_us if vo.flow_delay_lifetimes > 0 else 0)
         self._windows.t0 = self._t_first
@@ -458,13 +468,20 @@ class VoFrontend:
             self._revise(tracker.take_revisions())
 
 
-def _window_length(n_flow: int, span_us: int, vo: VoOptions) -> int:
+def _window_length(n_flow: int, span_us: int, vo: VoOptions, whole: bool = False) -> int:
     """Keyframe spacing, µs: the smallest multiple of ``vo.window_us`` that holds
     ``vo.min_window_flow_events`` at ``n_flow`` valid-flow events per ``span_us``, at most
-    ``vo.max_window_us``."""
+    ``vo.max_window_us``. ``whole``: ``span_us`` is the whole recording (it ended within the
+    probe); if it is shorter than ``vo.min_windows`` windows of ``window_us`` and its flow
+    allows, the windows shrink (to at least ``vo.min_window_us``) so that that many fit, each
+    still holding ``min_window_flow_events``."""
     if n_flow <= 0 or span_us <= 0:
         return vo.window_us
     per_window = n_flow * vo.window_us / span_us
+    if whole and span_us < vo.min_windows * vo.window_us:
+        w = max(vo.min_window_us, span_us // vo.min_windows)
+        if n_flow * w / span_us >= vo.min_window_flow_events:
+            return int(w)
     k = max(1, math.ceil(vo.min_window_flow_events / per_window))
     return int(min(k, max(1, vo.max_window_us // vo.window_us)) * vo.window_us)
 
