@@ -40,7 +40,8 @@ def add_parser(sub) -> None:
     p.add_argument("sequence", help="ECD directory or any readable event file")
     p.add_argument("--method", default=None, choices=METHODS,
                    help="flow method (default: the [run] method of --config, else pca)")
-    p.add_argument("--out", required=True, help="output .npz")
+    p.add_argument("--out", required=True, help="output .npz, or .h5 (HDF5: compressed "
+                   "columns, flow as float32; see docs/formats.md)")
     p.add_argument("--config", metavar="FILE.toml", help="options from a TOML file (command-line "
                    "options override it)")
     p.add_argument("--rerun", metavar="FILE.rrd", help="also write a rerun recording: events, "
@@ -93,13 +94,13 @@ def resolve_options(method: str | None, config_path: str | None, cli: dict) -> t
 
 
 def run(args) -> int:
-    from pcaflow.datasets.formats.flow_file import FlowFileWriter
+    from pcaflow.datasets.formats.flow_file import SUFFIXES, open_flow_writer
     from pcaflow.datasets.registry import open_sequence
     from pcaflow.flow.run import run_flow
 
     out = Path(args.out)
-    if out.suffix != ".npz":
-        raise ConfigError(f"--out must end in .npz, got {out}")
+    if out.suffix.lower() not in SUFFIXES:
+        raise ConfigError(f"--out must end in .npz or .h5 (compressed, float32 flow), got {out}")
     method, options = resolve_options(args.method, args.config, overrides_from_args(args))
     seq = open_sequence(args.sequence, **reader_options(args))
     camera = None if args.no_calibration else seq.camera
@@ -117,7 +118,7 @@ def run(args) -> int:
         if args.rerun:
             from pcaflow.vo.rerun_bridge import FlowRecording
             rec = stack.enter_context(FlowRecording(args.rerun))
-        w = stack.enter_context(FlowFileWriter(out, src.width, src.height, method))
+        w = stack.enter_context(open_flow_writer(out, src.width, src.height, method))
         for chunk in run_flow(src, method, options=options, camera=camera,
                               chunk_events=args.chunk_events, progress=bar):
             w.append(chunk.events, chunk.columns())

@@ -12,6 +12,11 @@ folder beside the output, and the ``.npz`` (a zip of ``.npy`` members, as ``nump
 writes it) is assembled at the end, so memory stays bounded for any stream length; the final
 file appears atomically. The column folder is removed on every exit path Python sees; one left
 by a killed run is removed by the next writer in the same folder (:mod:`pcaflow.atomic`).
+
+``FILE.h5`` holds the same columns in the same order, compressed, with the float64 flow
+columns rounded to float32 (:mod:`pcaflow.datasets.formats.flow_file_h5`).
+:func:`open_flow_writer` picks the writer by suffix; :func:`read_flow_file` reads either
+whole, :func:`iter_flow_file` streams either chunk by chunk.
 """
 
 from __future__ import annotations
@@ -20,14 +25,21 @@ import contextlib
 import os
 import shutil
 import zipfile
+from collections.abc import Iterator
 
 import numpy as np
 
 from pcaflow.atomic import atomic_path, scratch_dir
 from pcaflow.datasets.events import EventArray
-from pcaflow.errors import EventFileError
+from pcaflow.errors import ConfigError, EventFileError
 
 REQUIRED = ("t_us", "x", "y", "p", "vx", "vy", "lifetime_s", "valid")
+
+#: Suffixes of the flow files written and read, by layout.
+SUFFIXES = (".npz", ".h5")
+
+#: Rows per chunk of :func:`iter_flow_file`.
+READ_CHUNK_ROWS = 1_000_000
 
 
 class FlowFileWriter:
@@ -115,3 +127,135 @@ def read_flow_npz(path) -> dict[str, np.ndarray]:
     if bad:
         raise EventFileError(path, f"flow columns {bad} do not have {n} rows")
     return data
+
+
+def _suffix(path) -> str:
+    suffix = os.path.splitext(os.fspath(path))[1].lower()
+    if suffix not in SUFFIXES:
+        raise ConfigError(f"a flow file must end in {' or '.join(SUFFIXES)}, got {path}")
+    return suffix
+
+
+def open_flow_writer(path, width: int, height: int, method: str):
+    """The flow writer for ``path``'s suffix: :class:`FlowFileWriter` for ``.npz``,
+    :class:`~pcaflow.datasets.formats.flow_file_h5.FlowH5Writer` for ``.h5``; a ConfigError for
+    any other suffix."""
+    if _suffix(path) == ".h5":
+        from pcaflow.datasets.formats.flow_file_h5 import FlowH5Writer
+        return FlowH5Writer(path, width, height, method)
+    return FlowFileWriter(path, width, height, method)
+
+
+class _NpzColumns:
+    """The 1-D ``.npy`` members of a flow ``.npz`` opened for streaming, without loading them."""
+
+    def __init__(self, path):
+        self.path = os.fspath(path)
+        self.scalars: dict[str, np.ndarray] = {}
+        self._members: dict[str, tuple] = {}   # name -> (zip member stream, dtype, rows)
+        try:
+            self._zip = zipfile.ZipFile(self.path)
+        except FileNotFoundError:
+            raise EventFileError(path, "no such file") from None
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+            raise EventFileError(path, f"not a readable flow .npz ({exc})") from None
+        try:
+            for info in self._zip.infolist():
+                name = info.filename.removesuffix(".npy")
+                m = self._zip.open(info)
+                version = np.lib.format.read_magic(m)
+                read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                               else np.lib.format.read_array_header_2_0)
+                shape, fortran, dtype = read_header(m)
+                if dtype.hasobject or fortran and len(shape) > 1:
+                    raise ValueError(f"member {info.filename} is not a plain column")
+                if len(shape) == 0:
+                    m.close()
+                    with self._zip.open(info) as s:
+                        self.scalars[name] = np.lib.format.read_array(s, allow_pickle=False)
+                elif len(shape) == 1:
+                    self._members[name] = (m, dtype, shape[0])
+                else:
+                    m.close()
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+            self.close()
+            raise EventFileError(path, f"not a readable flow .npz ({exc})") from None
+        except BaseException:
+            self.close()
+            raise
+        self.names = list(self._members)
+        self.rows = self._members["t_us"][2] if "t_us" in self._members else 0
+        bad = [k for k, (_, _, n) in self._members.items() if n != self.rows]
+        if bad:
+            self.close()
+            raise EventFileError(path, f"flow columns {bad} do not have {self.rows} rows")
+
+    def chunks(self, rows: int) -> Iterator[dict[str, np.ndarray]]:
+        for start in range(0, self.rows, rows):
+            k_rows = min(rows, self.rows - start)
+            out = {}
+            for k, (m, dtype, _) in self._members.items():
+                try:
+                    raw = m.read(k_rows * dtype.itemsize)
+                except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+                    raise EventFileError(self.path, f"member {k}.npy unreadable ({exc})",
+                                         position=f"{k}.npy row {start}") from None
+                if len(raw) != k_rows * dtype.itemsize:
+                    raise EventFileError(self.path, f"member {k}.npy is truncated",
+                                         position=f"{k}.npy row {start}")
+                out[k] = np.frombuffer(raw, dtype).copy()
+            yield out
+
+    def close(self) -> None:
+        for m, _, _ in self._members.values():
+            m.close()
+        self._zip.close()
+
+
+def _open_columns(path):
+    if _suffix(path) == ".h5":
+        from pcaflow.datasets.formats.flow_file_h5 import FlowH5Reader
+        reader = FlowH5Reader(path)
+        scalars = {"width": np.array(reader.width), "height": np.array(reader.height),
+                   "method": np.array(reader.method)}
+    else:
+        reader = _NpzColumns(path)
+        scalars = reader.scalars
+    missing = [k for k in REQUIRED if k not in reader.names]
+    if missing:
+        reader.close()
+        raise EventFileError(path, f"flow file lacks columns {missing}")
+    return reader, scalars
+
+
+def iter_flow_file(path, chunk_rows: int = READ_CHUNK_ROWS) -> Iterator[dict[str, np.ndarray]]:
+    """Stream a flow file (``.npz`` or ``.h5``): dicts of its columns, ``chunk_rows`` rows at a
+    time, in row order (bounded memory). Each dict also holds the scalars ``width``,
+    ``height``, ``method`` (0-d arrays). Columns and order are the same for both layouts; the
+    ``.h5`` gives the flow columns as float32 (see :mod:`.flow_file_h5`)."""
+    if chunk_rows <= 0:
+        raise ConfigError(f"chunk size must be positive, got {chunk_rows}")
+    reader, scalars = _open_columns(path)
+    try:
+        for cols in reader.chunks(chunk_rows):
+            yield {**scalars, **cols}
+    finally:
+        reader.close()
+
+
+def read_flow_file(path) -> dict[str, np.ndarray]:
+    """Read a flow file (``.npz`` or ``.h5``, by suffix) whole: its columns (one row per input
+    event) and the scalars ``width``, ``height``, ``method`` (0-d arrays), as
+    :func:`read_flow_npz` returns them. The ``.h5`` gives the flow columns as float32."""
+    if _suffix(path) == ".npz":
+        return read_flow_npz(path)
+    reader, scalars = _open_columns(path)
+    try:
+        parts = list(reader.chunks(max(reader.rows, 1)))
+        names = reader.names
+    finally:
+        reader.close()
+    if parts:
+        return {**scalars, **parts[0]}
+    from pcaflow.datasets.formats.flow_file_h5 import DTYPES
+    return {**scalars, **{k: np.empty(0, DTYPES.get(k, np.float64)) for k in names}}

@@ -1,0 +1,195 @@
+"""Flow files: ``.npz`` and ``.h5`` hold the same columns in the same order; the HDF5 writer
+streams in bounded memory, appears atomically, and a corrupt file is one clear error."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+import tracemalloc
+
+import h5py
+import numpy as np
+import pytest
+
+from pcaflow.datasets import open_sequence, read_events
+from pcaflow.datasets.events import EventArray
+from pcaflow.datasets.formats.flow_file import (iter_flow_file, open_flow_writer, read_flow_file,
+                                                read_flow_npz)
+from pcaflow.datasets.formats.flow_file_h5 import FLOAT32_COLUMNS, FlowH5Writer
+from pcaflow.errors import ConfigError, EventFileError
+from pcaflow.flow.run import run_flow
+
+SEQ = "ecd_windows/shapes_translation"
+
+
+def _write_both(seq, tmp_path, chunk_events):
+    paths = tmp_path / "f.npz", tmp_path / "f.h5"
+    ev = seq.events
+    writers = [open_flow_writer(p, ev.width, ev.height, "pca") for p in paths]
+    for chunk in run_flow(ev, "pca", camera=seq.camera, chunk_events=chunk_events):
+        for w in writers:
+            w.append(chunk.events, chunk.columns())
+    for w in writers:
+        w.close()
+    return paths
+
+
+def _same(a, b, *, float32_in_b):
+    assert list(a) == list(b)
+    for k in a:
+        want = a[k]
+        if float32_in_b and k in FLOAT32_COLUMNS:
+            assert b[k].dtype == np.float32
+            want = want.astype(np.float32)
+        else:
+            assert b[k].dtype == want.dtype, k
+        np.testing.assert_array_equal(b[k], want, err_msg=k)
+
+
+def test_npz_and_h5_hold_the_same_columns(shared_data, tmp_path):
+    seq = open_sequence(shared_data / SEQ)
+    npz, h5 = _write_both(seq, tmp_path, chunk_events=7_000)   # 5 chunks
+    a, b = read_flow_file(npz), read_flow_file(h5)
+    assert set(FLOAT32_COLUMNS) <= set(a)       # a calibration and pca: every column is there
+    _same(a, read_flow_npz(npz), float32_in_b=False)
+    _same(a, b, float32_in_b=True)
+    v = a["valid"]
+    assert 0.05 < v.mean() < 1
+    # float32 keeps the flow to 2**-24 relative
+    np.testing.assert_allclose(b["vx"][v], a["vx"][v], rtol=2.0 ** -24, atol=0)
+    ev = read_events(shared_data / SEQ)
+    np.testing.assert_array_equal(b["t_us"], ev.t)
+    np.testing.assert_array_equal(b["x"], ev.x)
+    # the streaming read of either layout, joined, is the whole read
+    for path, whole in ((npz, a), (h5, b)):
+        parts = list(iter_flow_file(path, chunk_rows=4_096))
+        assert len(parts) == -(-len(whole["t_us"]) // 4_096)
+        joined = {k: (np.concatenate([p[k] for p in parts]) if whole[k].ndim else parts[0][k])
+                  for k in parts[0]}
+        _same(whole, joined, float32_in_b=False)
+
+
+def test_cli_writes_h5_and_refuses_other_suffixes(shared_data, tmp_path):
+    def cli(*args):
+        return subprocess.run([sys.executable, "-m", "pcaflow.apps.cli", *map(str, args)],
+                              capture_output=True, text=True, timeout=600)
+    for name in ("c.npz", "c.h5"):
+        res = cli("flow", shared_data / SEQ, "--out", tmp_path / name, "--chunk-events", "9000")
+        assert res.returncode == 0, res.stderr
+    _same(read_flow_file(tmp_path / "c.npz"), read_flow_file(tmp_path / "c.h5"), float32_in_b=True)
+    with h5py.File(tmp_path / "c.h5") as f:
+        assert f.attrs["method"] == "pca" and f["vx"].chunks
+        assert f["vx"].id.get_create_plist().get_filter(0)[0] == 32001   # Blosc
+    res = cli("flow", shared_data / SEQ, "--out", tmp_path / "c.hdf")
+    assert res.returncode != 0 and "must end in .npz or .h5" in res.stderr
+    assert "Traceback" not in res.stderr and not (tmp_path / "c.hdf").exists()
+    with pytest.raises(ConfigError, match="must end in .npz or .h5"):
+        open_flow_writer(tmp_path / "x.csv", 4, 4, "pca")
+
+
+def _synthetic_chunk(k: int, n: int):
+    t = np.arange(k * n, (k + 1) * n, dtype=np.int64) * 3 + 1_468_940_000_000_000
+    ev = EventArray(t, (t % 240).astype(np.uint16), (t % 180).astype(np.uint16),
+                    np.where(t % 2 == 0, 1, -1).astype(np.int8), 240, 180)
+    valid = t % 5 == 0
+    vx = np.where(valid, (t % 1000 + 1) * 0.25, np.nan)
+    cols = {"vx": vx, "vy": -vx, "lifetime_s": 1 / np.abs(vx), "valid": valid,
+            "reason": (~valid).astype(np.uint8), "t_ref_us": t - 10}
+    return ev, cols
+
+
+def test_h5_writer_streams_in_bounded_memory(tmp_path):
+    n, chunks = 50_000, 120           # 6 M rows, 250 MB as float64 columns in memory
+    path = tmp_path / "long.h5"
+    tracemalloc.start()
+    try:
+        with open_flow_writer(path, 240, 180, "pca") as w:
+            for k in range(chunks):
+                w.append(*_synthetic_chunk(k, n))
+                if k == 0:
+                    tracemalloc.reset_peak()
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    one_chunk = sum(v.nbytes for v in _synthetic_chunk(0, n)[1].values()) + n * 13
+    assert peak < 4 * one_chunk, (peak, one_chunk)
+    # the streaming reader is bounded too, and gives every row back in order
+    tracemalloc.start()
+    try:
+        rows, last_t = 0, None
+        for k, part in enumerate(iter_flow_file(path, chunk_rows=n)):
+            ev, cols = _synthetic_chunk(k, n)
+            np.testing.assert_array_equal(part["t_us"], ev.t)
+            np.testing.assert_array_equal(part["vx"], cols["vx"].astype(np.float32))
+            rows += len(part["t_us"])
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert rows == n * chunks and peak < 8 * one_chunk
+    assert os.path.getsize(path) < 0.25 * n * chunks * 47   # compressed
+
+
+def _leftovers(folder):
+    return sorted(p.name for p in folder.iterdir() if p.name.endswith(".part"))
+
+
+def test_h5_writer_is_atomic_and_removes_leftovers(tmp_path):
+    path = tmp_path / "f.h5"
+    path.write_bytes(b"old")
+    with pytest.raises(RuntimeError, match="boom"):
+        with FlowH5Writer(path, 240, 180, "pca") as w:
+            w.append(*_synthetic_chunk(0, 1000))
+            assert _leftovers(tmp_path)          # the temporary exists while writing
+            raise RuntimeError("boom")
+    assert path.read_bytes() == b"old" and _leftovers(tmp_path) == []
+    # a wrong column mid-stream is an error and leaves nothing either
+    with pytest.raises(ValueError, match="appear in some chunks"):
+        with FlowH5Writer(path, 240, 180, "pca") as w:
+            ev, cols = _synthetic_chunk(0, 100)
+            w.append(ev, cols)
+            w.append(ev, {k: v for k, v in cols.items() if k != "t_ref_us"})
+    assert path.read_bytes() == b"old" and _leftovers(tmp_path) == []
+    # what a killed run left behind is removed by the next writer into the same folder
+    stale = tmp_path / ".f.h5.abcdefgh.part"
+    stale.write_bytes(b"partial")
+    old = time.time() - 60
+    os.utime(stale, (old, old))
+    with FlowH5Writer(path, 240, 180, "pca") as w:
+        w.append(*_synthetic_chunk(0, 1000))
+    assert not stale.exists() and _leftovers(tmp_path) == []
+    assert len(read_flow_file(path)["t_us"]) == 1000
+
+
+def test_corrupt_h5_flow_file_is_one_clear_error(tmp_path):
+    path = tmp_path / "f.h5"
+    with FlowH5Writer(path, 240, 180, "pca") as w:
+        for k in range(3):
+            w.append(*_synthetic_chunk(k, 100_000))
+    with h5py.File(path) as f:
+        info = f["lifetime_s"].id.get_chunk_info(1)
+    data = bytearray(path.read_bytes())
+    data[info.byte_offset + 16: info.byte_offset + info.size] = np.random.default_rng(0).bytes(info.size - 16)
+    bad = tmp_path / "bad.h5"
+    bad.write_bytes(bytes(data))
+    with pytest.raises(EventFileError, match=r"bad\.h5, HDF5 object /lifetime_s: corrupt"):
+        read_flow_file(bad)
+    with pytest.raises(EventFileError, match="HDF5 object /lifetime_s"):
+        for _ in iter_flow_file(bad, chunk_rows=50_000):
+            pass
+    # not HDF5 at all, or an HDF5 file that is not a flow file
+    junk = tmp_path / "junk.h5"
+    junk.write_bytes(b"\x89HDF\r\n\x1a\n" + np.random.default_rng(1).bytes(500))
+    with pytest.raises(EventFileError, match=r"junk\.h5, byte 0 \(HDF5 superblock\)"):
+        read_flow_file(junk)
+    other = tmp_path / "other.h5"
+    with h5py.File(other, "w") as f:
+        f["events/t"] = np.arange(3)
+    with pytest.raises(EventFileError, match="not a pcaflow flow file: attribute pcaflow_flow_file"):
+        read_flow_file(other)
+    # a listed column whose dataset is gone
+    with h5py.File(path, "a") as f:
+        del f["reason"]
+    with pytest.raises(EventFileError, match=r"f\.h5, HDF5 object /reason: column reason"):
+        read_flow_file(path)
