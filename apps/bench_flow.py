@@ -38,7 +38,8 @@ class _TiledSource(EventSource):
 
 
 def bench_flow(duration_s: float = 1.0, repeats: int = 5, methods=ALL_METHODS,
-               memory_events: int = 50_000_000, workdir: str | None = None, log=print) -> dict:
+               memory_events: int = 50_000_000, workdir: str | None = None, log=print,
+               progress=None) -> dict:
     import numba
 
     out = {"environment": environment_line()}
@@ -49,7 +50,10 @@ def bench_flow(duration_s: float = 1.0, repeats: int = 5, methods=ALL_METHODS,
         f"{ev.width}x{ev.height}; {repeats} runs per method after a warm-up; one thread "
         f"(numba {numba.__version__}, threading layer unused)")
     times = {}
-    for m in methods:
+    n_steps = len(methods) + bool(memory_events)
+    for k, m in enumerate(methods):
+        if progress is not None:
+            progress(k, n_steps, m)
         run = run_method(ev, m, repeats=repeats)
         times[m] = run.us_per_event
         spread = f"{min(run.us_per_event_runs):.3f}-{max(run.us_per_event_runs):.3f}"
@@ -60,6 +64,8 @@ def bench_flow(duration_s: float = 1.0, repeats: int = 5, methods=ALL_METHODS,
         ratios = ", ".join(f"{m} {times[m] / times['pca']:.2f}x" for m in methods if m != "pca")
         log(f"time relative to pca (same run): {ratios}")
     if memory_events:
+        if progress is not None:
+            progress(len(methods), n_steps, f"memory, {memory_events:,} events")
         out.update(_memory_run(ev, memory_events, workdir, log))
     return out
 
@@ -84,3 +90,54 @@ def _memory_run(ev: EventArray, n_events: int, workdir, log) -> dict:
         f"{reps}x): peak RSS {rss_mb:.0f} MB, {wall:.0f} s wall ({total / wall / 1e6:.2f} M events/s "
         f"end to end, reading and writing the .npz included)")
     return {"memory_events": total, "memory_peak_rss_mb": rss_mb, "memory_wall_s": wall}
+
+
+def _cli(*args) -> float:
+    """Wall time (s) of ``pcaflow ARGS`` in a fresh process."""
+    t0 = time.perf_counter()
+    res = subprocess.run([sys.executable, "-m", "pcaflow.apps.cli", *map(str, args)],
+                         capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    if res.returncode != 0:
+        raise RuntimeError(f"pcaflow {' '.join(map(str, args))} failed: {res.stderr[-2000:]}")
+    return wall
+
+
+def bench_flow_output(repeats: int = 3, duration_s: float = 2.0, workdir: str | None = None,
+                      log=print) -> dict:
+    """``pcaflow flow --method pca`` end to end writing ``.npz`` vs ``.h5``: median wall times
+    (fresh processes, alternating formats, ``repeats`` each), bytes per event, and the median
+    whole read back (:func:`read_flow_file`), on the simulated 6-DoF checkerboard of
+    ``duration_s`` seconds (ECD text with a calibration: all 13 columns)."""
+    import statistics
+
+    from pcaflow.datasets.formats.flow_file import read_flow_file
+
+    out = {"environment": environment_line()}
+    suffixes = (".npz", ".h5")
+    walls: dict[str, list[float]] = {s: [] for s in suffixes}
+    reads: dict[str, list[float]] = {s: [] for s in suffixes}
+    with tempfile.TemporaryDirectory(dir=workdir) as d:
+        seq = Path(d) / "sim"
+        _cli("simulate", seq, "--motion", "6dof", "--duration", str(duration_s), "--seed", "0")
+        for _ in range(repeats):
+            for s in suffixes:
+                walls[s].append(_cli("flow", seq, "--method", "pca", "--out", Path(d) / f"f{s}"))
+        for _ in range(repeats):
+            for s in suffixes:
+                t0 = time.perf_counter()
+                n = len(read_flow_file(Path(d) / f"f{s}")["t_us"])
+                reads[s].append(time.perf_counter() - t0)
+        size = {s: (Path(d) / f"f{s}").stat().st_size for s in suffixes}
+    med = {s: statistics.median(v) for s, v in walls.items()}
+    rmed = {s: statistics.median(v) for s, v in reads.items()}
+    for s in suffixes:
+        log(f"output {s}: `pcaflow flow --method pca` on the simulated 6-DoF checkerboard "
+            f"({duration_s} s, {n:,} events, ECD text): median of {repeats} {med[s]:.2f} s wall "
+            f"(runs {', '.join(f'{w:.2f}' for w in walls[s])}), {size[s] / n:.1f} bytes/event "
+            f"({size[s] / 1e6:.0f} MB), whole read back {rmed[s]:.2f} s")
+    log(f"output .h5 / .npz (same run): wall {med['.h5'] / med['.npz']:.2f}x, size "
+        f"{size['.h5'] / size['.npz']:.2f}x, read back {rmed['.h5'] / rmed['.npz']:.2f}x")
+    out.update(output_events=n, output_wall_s=med, output_read_s=rmed,
+               output_bytes_per_event={s: size[s] / n for s in suffixes})
+    return out

@@ -21,27 +21,30 @@ from pcaflow.datasets.sim.simulator import run_simulation
 from pcaflow.vo.pipeline import default_vo_options, run_vo
 
 
-def bench_vo(duration_s: float = 2.0, repeats: int = 3, workdir: str | None = None, log=print) -> dict:
+def bench_vo(duration_s: float = 2.0, repeats: int = 3, workdir: str | None = None, log=print,
+             progress=None) -> dict:
     out = {"environment": environment_line()}
     pinned = hasattr(os, "sched_setaffinity")
     if pinned:
         before = os.sched_getaffinity(0)
         os.sched_setaffinity(0, {min(before)})
     try:
-        return _bench(out, duration_s, repeats, workdir, log,
+        return _bench(out, duration_s, repeats, workdir, log, progress,
                       f"pinned to CPU {min(before)}" if pinned else "not pinned (no sched_setaffinity)")
     finally:
         if pinned:
             os.sched_setaffinity(0, before)
 
 
-def _bench(out, duration_s, repeats, workdir, log, cpu_note) -> dict:
+def _bench(out, duration_s, repeats, workdir, log, progress, cpu_note) -> dict:
     with tempfile.TemporaryDirectory(dir=workdir) as d:
         seq_dir = Path(d) / "seq"
         run_simulation(seq_dir, scene="checkerboard", motion="6dof", duration_s=duration_s, seed=0)
         n = open_sequence(seq_dir).events.count()
         rate = n / duration_s
-        for use_imu in (False, True):
+        for k, use_imu in enumerate((False, True)):
+            if progress is not None:
+                progress(k, 2, "visual-inertial" if use_imu else "visual")
             cfg = default_vo_options()
             import dataclasses
             cfg["vo"] = dataclasses.replace(cfg["vo"], use_imu=use_imu)

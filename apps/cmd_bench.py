@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import datetime
 import importlib
+import inspect
 from pathlib import Path
+
+from pcaflow.apps.common import Steps, add_verbosity_options, quiet
 
 
 BENCHES = {
@@ -28,6 +31,7 @@ def add_parser(sub) -> None:
                    help="append the results, with machine and date, to this Markdown file "
                         "(e.g. docs/benchmarks.md)")
     p.add_argument("--quick", action="store_true", help="small sizes, for a smoke run")
+    add_verbosity_options(p)
     p.set_defaults(run=run)
 
 
@@ -35,15 +39,19 @@ def run(args) -> int:
     module, func, _ = BENCHES[args.which]
     fn = getattr(importlib.import_module(module), func)
     lines: list[str] = []
+    steps = Steps(f"bench {args.which}", quiet=quiet(args))
 
     def log(msg: str) -> None:
-        print(msg, flush=True)
+        steps.log(msg)
         lines.append(msg)
 
     kwargs = {"log": log}
+    if "progress" in inspect.signature(fn).parameters:
+        kwargs["progress"] = steps
     if args.quick:
         kwargs.update(QUICK.get(args.which, {}))
     result = fn(**kwargs)
+    steps.close()
     if args.record:
         path = Path(args.record)
         path.parent.mkdir(parents=True, exist_ok=True)

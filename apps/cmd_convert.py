@@ -2,9 +2,8 @@
 
 from __future__ import annotations
 
-import sys
-
-from pcaflow.apps.common import Progress, add_reader_options, reader_options, report_repairs
+from pcaflow.apps.common import (Progress, add_reader_options, add_verbosity_options, event_total,
+                                 note, quiet, reader_options, report_repairs)
 from pcaflow.datasets.convert import OUTPUTS, convert
 from pcaflow.datasets.registry import SUPPORTED
 
@@ -18,13 +17,16 @@ def add_parser(sub) -> None:
     p.add_argument("input", help="event file or sequence directory")
     p.add_argument("output", help="output file (.txt or .h5)")
     add_reader_options(p)
+    add_verbosity_options(p)
     p.set_defaults(run=run)
 
 
 def run(args) -> int:
-    bar = Progress("converting")
+    from pcaflow.datasets.registry import open_events
+    total = None if quiet(args) else event_total(open_events(args.input, **reader_options(args)))
+    bar = Progress("converting", total=total, quiet=quiet(args))
     src = convert(args.input, args.output, progress=bar, **reader_options(args))
     bar.close()
-    report_repairs(src)
-    print(f"wrote {args.output}", file=sys.stderr)
+    report_repairs(src, args)
+    note(args, f"wrote {args.output}")
     return 0

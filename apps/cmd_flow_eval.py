@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from pcaflow.apps.common import Steps, add_verbosity_options, quiet
 from pcaflow.flow.experiments import ALL_METHODS
 
 DEFAULT_STRIPES = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "lifetime" / "stripes.mat"
@@ -28,11 +29,15 @@ def add_parser(sub) -> None:
                    help="the real stripes recording (default: %(default)s)")
     p.add_argument("--methods", nargs="+", default=list(ALL_METHODS), choices=ALL_METHODS,
                    help="methods to compare (default: all)")
+    add_verbosity_options(p)
     p.set_defaults(run=run)
 
 
 def run(args) -> int:
     from pcaflow.apps.flow_report import run_flow_eval
+    steps = Steps("flow-eval", quiet=quiet(args))
     run_flow_eval(Path(args.out), duration_s=args.duration, repeats=args.repeats, seed=args.seed,
-                  stripes_mat=Path(args.stripes), methods=tuple(args.methods))
+                  stripes_mat=Path(args.stripes), methods=tuple(args.methods),
+                  log=(lambda msg: None) if quiet(args) else steps.log, progress=steps)
+    steps.close()
     return 0

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from pcaflow.apps.common import Steps, add_verbosity_options, quiet
 from pcaflow.apps.vo_report import DEFAULT_SEEDS
 DEFAULT_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "ecd_windows"
 
@@ -20,10 +21,14 @@ def add_parser(sub) -> None:
                    help=f"simulator seeds (default: {' '.join(map(str, DEFAULT_SEEDS))})")
     p.add_argument("--duration", type=float, default=2.0, help="seconds per sequence (default: %(default)s)")
     p.add_argument("--ecd", default=str(DEFAULT_DATA), help="folder of ECD windows (default: %(default)s)")
+    add_verbosity_options(p)
     p.set_defaults(run=run)
 
 
 def run(args) -> int:
     from pcaflow.apps.vo_report import run_vo_eval
-    run_vo_eval(Path(args.out), Path(args.ecd), seeds=tuple(args.seeds), duration_s=args.duration)
+    steps = Steps("vo-eval", quiet=quiet(args))
+    run_vo_eval(Path(args.out), Path(args.ecd), seeds=tuple(args.seeds), duration_s=args.duration,
+                log=(lambda msg: None) if quiet(args) else steps.log, progress=steps)
+    steps.close()
     return 0

@@ -131,29 +131,41 @@ class Progress:
 
 
 class Steps:
-    """"k of N" on stderr for evaluations and benchmarks made of N steps: a tqdm bar counting
-    steps; :meth:`log` prints a line above the bar (or plainly when the bar is off)."""
+    """"k of N" on stderr for evaluations and benchmarks made of N steps.
 
-    def __init__(self, label: str, total: int, quiet: bool = False, enabled: bool | None = None,
-                 log=print):
-        from tqdm import tqdm
+    Callable as ``steps(k, n, what)`` when step ``k`` (0-based) of ``n`` starts, the way the
+    ``progress=`` callbacks of :func:`run_vo_eval`, :func:`run_flow_eval` and the benchmarks
+    call it: a tqdm bar "label: k of N | what [elapsed<remaining]". :meth:`log` prints a line
+    (to stdout, as before) above the bar. Off when stderr is not a terminal, or ``quiet``.
+    """
+
+    def __init__(self, label: str, quiet: bool = False, enabled: bool | None = None):
+        self.label = label
         self.enabled = (sys.stderr.isatty() if enabled is None else enabled) and not quiet
-        self._log = log
-        self._bar = tqdm(total=total, desc=label, unit=" steps", file=sys.stderr,
-                         disable=not self.enabled, dynamic_ncols=True,
-                         bar_format="{desc}: {n_fmt} of {total_fmt} |{bar}| [{elapsed}<{remaining}]")
+        self._bar = None
 
-    def step(self, what: str = "") -> None:
-        """One step done."""
-        self._bar.update(1)
+    def __call__(self, k: int, n: int, what: str = "") -> None:
+        if not self.enabled:
+            return
+        from tqdm import tqdm
+        if self._bar is None:
+            self._bar = tqdm(total=n, desc=self.label, file=sys.stderr, dynamic_ncols=True,
+                             bar_format="{desc}: {n_fmt} of {total_fmt}{postfix} |{bar}| "
+                                        "[{elapsed}<{remaining}]")
+        self._bar.total = n
+        self._bar.set_postfix_str(what, refresh=False)
+        self._bar.update(k - self._bar.n)
+        self._bar.refresh()          # steps are seconds apart: show each one
 
     def log(self, msg: str) -> None:
-        if self.enabled:
+        if self._bar is not None:
             from tqdm import tqdm
             with tqdm.external_write_mode(file=sys.stderr):
-                self._log(msg)
+                print(msg, flush=True)
         else:
-            self._log(msg)
+            print(msg, flush=True)
 
     def close(self) -> None:
-        self._bar.close()
+        if self._bar is not None:
+            self._bar.update(self._bar.total - self._bar.n)
+            self._bar.close()

@@ -25,8 +25,15 @@ def _fmt(v, spec=".3f"):
 
 
 def run_flow_eval(out_md: Path, *, duration_s: float = 1.0, repeats: int = 3, seed: int = 0,
-                  stripes_mat: Path | None = None, methods=X.ALL_METHODS, log=print) -> dict:
-    """Run every experiment and write the report to ``out_md`` (figures beside it)."""
+                  stripes_mat: Path | None = None, methods=X.ALL_METHODS, log=print,
+                  progress=None) -> dict:
+    """Run every experiment and write the report to ``out_md`` (figures beside it).
+    ``progress(k, n, what)`` is called as step k (0-based) of n starts."""
+    n_steps = 5
+
+    def step(k, what):
+        if progress is not None:
+            progress(k, n_steps, what)
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -39,7 +46,8 @@ def run_flow_eval(out_md: Path, *, duration_s: float = 1.0, repeats: int = 3, se
 
     # -- Table 2: accuracy -------------------------------------------------------------------
     acc = {}
-    for motion in ("translation", "rotation"):
+    for k, motion in enumerate(("translation", "rotation")):
+        step(k, f"accuracy, {motion}")
         log(f"simulating checkerboard, {motion}, {duration_s} s ...")
         sim = simulate(SimulatorOptions(scene="checkerboard", motion=motion, duration_s=duration_s,
                                         seed=seed))
@@ -58,6 +66,7 @@ def run_flow_eval(out_md: Path, *, duration_s: float = 1.0, repeats: int = 3, se
     summary["accuracy"] = {m: [dataclass_row(r) for r in rows] for m, (_, rows, _) in acc.items()}
 
     # -- Table 1: lifetimes ------------------------------------------------------------------
+    step(2, "lifetimes, simulated stripes")
     log("simulating stripes ...")
     stripes = simulate(SimulatorOptions(scene="stripes", duration_s=duration_s, seed=seed))
     true_ms = stripes.lifetime_s * 1e3
@@ -67,10 +76,12 @@ def run_flow_eval(out_md: Path, *, duration_s: float = 1.0, repeats: int = 3, se
     sim_life, sim_life_runs = X.lifetime_table(stripes.events, group, methods=pca_methods)
     real_life = real_runs = None
     if stripes_mat is not None and Path(stripes_mat).exists():
+        step(3, "lifetimes, real stripes")
         log(f"real stripes: {stripes_mat}")
         real_ev = read_events(stripes_mat)
         real_life, real_runs = X.lifetime_table(real_ev, None, methods=pca_methods)
 
+    step(4, "tables and figures")
     # -- write -------------------------------------------------------------------------------
     lines += [
         "# PCA event-based optical flow: our numbers beside the paper's",

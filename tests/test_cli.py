@@ -101,3 +101,24 @@ def test_bench_quick_runs_and_records(tmp_path, which):
     text = rec.read_text()
     assert f"pcaflow bench {which}" in text and "Machine:" in text and "cores" in text
     assert res.stdout.count("\n") >= 2
+
+
+def test_progress_shows_total_percent_eta_and_rate(capsys):
+    from pcaflow.apps.common import Progress, Steps
+    bar = Progress("flow pca", total=1000, enabled=True)
+    bar(400)
+    bar(1200)                      # an estimated total that was too small grows
+    bar.close()
+    err = capsys.readouterr().err
+    assert "flow pca" in err and "100%" in err and "events/s" in err and "1.20k/1.20k" in err
+    steps = Steps("vo-eval", enabled=True)
+    steps(0, 18, "6dof seed 0")
+    steps(3, 18, "6dof seed 3")
+    steps.close()
+    err = capsys.readouterr().err
+    assert "vo-eval: 3 of 18, 6dof seed 3" in err and "18 of 18" in err
+    # off when stderr is not a terminal (as under pytest) and with quiet
+    for bar in (Progress("x", total=10), Progress("x", total=10, enabled=True, quiet=True)):
+        bar(5)
+        bar.close()
+    assert capsys.readouterr().err == ""
