@@ -88,7 +88,11 @@ def check_options(args) -> None:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     parser = build_parser([command_of(argv)])
-    args = parser.parse_args(argv)
+    args, unknown = parser.parse_known_args(argv)
+    if unknown:     # the command's own usage, not the top-level one, says what it accepts
+        command_parser = next(a for a in parser._actions
+                              if isinstance(a, argparse._SubParsersAction)).choices[args.command]
+        command_parser.error(f"unrecognized arguments: {' '.join(unknown)}")
     install_signal_handlers()
     try:
         check_options(args)

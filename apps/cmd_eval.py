@@ -12,7 +12,7 @@ def add_parser(sub) -> None:
                        description="Associate the estimated trajectory (TUM) with ground truth "
                        "by timestamp, align them (Umeyama Sim(3) by default), and report ATE "
                        "RMSE, rotation error, RPE over fixed time deltas and over "
-                       "sub-trajectories of 10-50 %% of the path length, and the mean position "
+                       "sub-trajectories of 10-50 % of the path length, and the mean position "
                        "error as a percentage of distance travelled. Ground truth: TUM, ECD "
                        "groundtruth.txt (or its directory), EuRoC CSV, OptiTrack Motive CSV, Vicon "
                        "CSV, or a bag with geometry_msgs/PoseStamped.")

@@ -19,14 +19,73 @@ import types
 import typing
 
 
+_ROLES = re.compile(r":(?:func|class|meth|data|attr|mod|obj):`~?([^`]+)`")
+
+
+def plain(text: str) -> str:
+    """Docstring text for a terminal: Sphinx roles and ``literal`` quotes removed, whitespace
+    collapsed (``:func:`run_vo``` -> ``run_vo()``, ````[vo]```` -> ``[vo]``)."""
+    text = _ROLES.sub(lambda m: m.group(1).rsplit(".", 1)[-1] + ("()" if m.group(0).startswith(":func")
+                                                                   or m.group(0).startswith(":meth")
+                                                                   else ""), text)
+    return re.sub(r"\s+", " ", text.replace("``", "")).strip()
+
+
+def _comment_help(src: str) -> dict[str, str]:
+    """``field: T = default  #: help`` comments of a class's source."""
+    return {m.group(1): m.group(2).strip()
+            for m in re.finditer(r"^\s+(\w+)\s*:[^=\n]*=[^\n#]*#:\s*(.+)$", src, re.M)}
+
+
+#: ````name````, or ````a````, ````b```` (and ````c````), followed by a colon: the start of a
+#: field's description in an options docstring.
+_DOC_ENTRY = re.compile(r"((?:``\w+``(?:,\s*|\s+and\s+|\s*/\s*)?)+):\s")
+
+
+def _docstring_help(doc: str, fields: set[str]) -> dict[str, str]:
+    """Field descriptions of an options docstring written ````field````: text (entries end at
+    the next entry, at ``; ``/``. `` before it, or at the paragraph's end); the first sentence,
+    in plain text."""
+    out: dict[str, str] = {}
+    for para in doc.split("\n\n"):
+        para = " ".join(para.split())
+        entries = [m for m in _DOC_ENTRY.finditer(para)      # ``t``: in a sentence is no entry
+                   if set(re.findall(r"``(\w+)``", m.group(1))) & fields]
+        for i, m in enumerate(entries):
+            names = [n for n in re.findall(r"``(\w+)``", m.group(1)) if n in fields]
+            if not names:
+                continue
+            end = entries[i + 1].start() if i + 1 < len(entries) else len(para)
+            text = para[m.end():end].strip().rstrip(";").strip()
+            # the first sentence (not cut inside parentheses or after 'e.g.'/numbers)
+            depth, cut = 0, len(text)
+            for j, ch in enumerate(text):
+                depth += (ch == "(") - (ch == ")")
+                if depth == 0 and ch == "." and (j + 1 == len(text) or text[j + 1] == " ") \
+                        and not text[max(0, j - 3):j + 1].endswith(("e.g.", "i.e.", "vs.")):
+                    cut = j
+                    break
+            text = plain(text[:cut]).rstrip(";,")
+            for n in names:
+                out.setdefault(n, text)
+    return out
+
+
 def _field_help(cls) -> dict[str, str]:
+    """Help of each field: its description in the class docstring and its ``#:`` comment
+    (often the unit and the paper's value), joined."""
     try:
         src = inspect.getsource(cls)
     except (OSError, TypeError):
-        return {}
+        src = ""
+    fields = {f.name for f in dataclasses.fields(cls)} if dataclasses.is_dataclass(cls) else set()
+    comments = _comment_help(src)
+    docs = _docstring_help(inspect.getdoc(cls) or "", fields)
     out = {}
-    for m in re.finditer(r"^\s+(\w+)\s*:[^=\n]*=[^\n#]*#:\s*(.+)$", src, re.M):
-        out[m.group(1)] = m.group(2).strip()
+    for name in fields | set(comments):
+        parts = [plain(p) for p in (docs.get(name), comments.get(name)) if p]
+        if parts:
+            out[name] = "; ".join(parts)
     return out
 
 
@@ -96,7 +155,7 @@ def add_options_arguments(parser: argparse.ArgumentParser, components: dict[str,
                           note: dict[str, str] | None = None) -> None:
     """Add one option per field of each dataclass instance in ``components``."""
     for comp, opts in components.items():
-        doc = (inspect.getdoc(type(opts)) or "").split("\n\n")[0].replace("\n", " ")
+        doc = plain((inspect.getdoc(type(opts)) or "").split("\n\n")[0])
         extra = f" [{note[comp]}]" if note and comp in note else ""
         g = parser.add_argument_group(f"{comp} options", f"{doc}{extra}")
         helps = _field_help(type(opts))
@@ -104,9 +163,13 @@ def add_options_arguments(parser: argparse.ArgumentParser, components: dict[str,
         for f in dataclasses.fields(opts):
             default = getattr(opts, f.name)
             dest = f"opt__{comp}__{f.name}"
-            h = helps.get(f.name, f.name.replace("_", " "))
-            h = f"{h} (default: {default!r})".replace("%", "%%")
             k = argument_kind(hints.get(f.name), default)
+            h = helps.get(f.name) or (f"run the {comp} stage" if f.name == "enabled" else
+                                      f"{f.name.replace('_', ' ')}: see the [{comp}] table in "
+                                      f"the documentation")
+            shown = ("on" if default else "off") if k.kind == "bool" else (
+                " ".join(map(str, default)) if isinstance(default, tuple) else default)
+            h = f"{h} (default: {shown})".replace("%", "%%")
             if k.kind == "bool":
                 g.add_argument(flag(comp, f.name), dest=dest, default=None, help=h,
                                action=argparse.BooleanOptionalAction)

@@ -122,3 +122,21 @@ def test_progress_shows_total_percent_eta_and_rate(capsys):
         bar(5)
         bar.close()
     assert capsys.readouterr().err == ""
+
+
+@pytest.mark.parametrize("name", ["flow", "vo", "eval"])
+def test_help_teaches_without_markup(name):
+    import re
+    out = pcaflow(name, "--help").stdout
+    assert "``" not in out and ":func:" not in out and ":class:" not in out and "%%" not in out
+    # no option whose help only repeats its name ("--vo-window-us  window us (default ...)")
+    for m in re.finditer(r"--([a-z][a-z-]*)(?: [A-Z]+(?: \[[A-Z]+ \.\.\.\])?)?\s+(.+?) \(default", out):
+        words = m.group(1).split("-")
+        assert m.group(2).strip().lower() not in (" ".join(words), " ".join(words[1:])), m.group(0)
+    if name == "vo":
+        assert "keyframe spacing and ego-motion window, µs (default: 20000)" in " ".join(out.split())
+
+
+def test_unknown_option_shows_the_commands_usage():
+    res = pcaflow("flow", "seq", "--out", "x.npz", "--bogus", check=False)
+    assert res.returncode == 2 and "usage: pcaflow flow" in res.stderr and "--bogus" in res.stderr
