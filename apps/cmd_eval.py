@@ -1,4 +1,6 @@
-"""``pcaflow eval EST GT --report DIR``: trajectory errors against motion capture."""
+"""``pcaflow eval REF EST --report DIR``: trajectory errors against motion capture.
+
+Reference first, as ``evo_ape REF EST``; ``--ref`` / ``--est`` name them instead."""
 
 from __future__ import annotations
 
@@ -9,15 +11,19 @@ from pathlib import Path
 def add_parser(sub) -> None:
     p = sub.add_parser("eval", help="trajectory errors (ATE, RPE, drift) of an estimate against "
                        "ground truth, with an HTML/Markdown report",
-                       description="Associate the estimated trajectory (TUM) with ground truth "
+                       description="Arguments in evo's order: the reference (ground truth) "
+                       "first, then the estimate (or name them: --ref, --est). Associate the estimated trajectory (TUM) with ground truth "
                        "by timestamp, align them (Umeyama Sim(3) by default), and report ATE "
                        "RMSE, rotation error, RPE over fixed time deltas and over "
                        "sub-trajectories of 10-50 % of the path length, and the mean position "
                        "error as a percentage of distance travelled. Ground truth: TUM, ECD "
                        "groundtruth.txt (or its directory), EuRoC CSV, OptiTrack Motive CSV, Vicon "
                        "CSV, or a bag with geometry_msgs/PoseStamped.")
-    p.add_argument("est", help="estimated trajectory, TUM format (t tx ty tz qx qy qz qw)")
-    p.add_argument("gt", help="ground-truth trajectory or sequence directory")
+    p.add_argument("paths", nargs="*", metavar="REF EST",
+                   help="the reference (ground-truth trajectory or sequence directory), then the "
+                        "estimated trajectory (TUM: t tx ty tz qx qy qz qw, t in s)")
+    p.add_argument("--ref", default=None, help="the reference, instead of the first positional")
+    p.add_argument("--est", default=None, help="the estimate, instead of the second positional")
     p.add_argument("--report", metavar="DIR", help="write report.md, report.html, errors.json and figures here")
     p.add_argument("--align", default="sim3", choices=["sim3", "se3", "posyaw", "none"],
                    help="alignment before the errors (default: %(default)s; posyaw for visual-inertial runs)")
@@ -35,13 +41,34 @@ def add_parser(sub) -> None:
     p.set_defaults(run=run)
 
 
+def ref_and_est(args) -> tuple[str, str]:
+    """REF and EST from the positionals and ``--ref`` / ``--est``; ConfigError when one is
+    missing, given twice, or when they look swapped (the estimate is a directory: a sequence)."""
+    import os
+    from pcaflow.errors import ConfigError
+    pos = list(args.paths)
+    ref = args.ref if args.ref is not None else (pos.pop(0) if pos else None)
+    est = args.est if args.est is not None else (pos.pop(0) if pos else None)
+    if pos:
+        raise ConfigError(f"eval takes REF EST (or --ref / --est); extra arguments: {' '.join(pos)}")
+    if ref is None or est is None:
+        raise ConfigError("eval needs the reference and the estimate: pcaflow eval REF EST "
+                          "(evo's order) or --ref REF --est EST")
+    if os.path.isdir(est) and not os.path.isdir(ref):
+        raise ConfigError(f"the estimate {est} is a directory (a sequence's ground truth?) and "
+                          f"the reference {ref} a file: they look swapped; the order is REF EST, "
+                          f"as evo_ape: pcaflow eval {est} {ref}")
+    return ref, est
+
+
 def run(args) -> int:
     from pcaflow.datasets.formats.trajectory_io import read_tum
     from pcaflow.datasets.registry import read_trajectory
     from pcaflow.vo.trajectory_metrics import evaluate_trajectory
 
-    est = read_tum(args.est)
-    gt = read_trajectory(args.gt, fmt=args.gt_format, body=args.gt_body,
+    ref_path, est_path = ref_and_est(args)
+    est = read_tum(est_path)
+    gt = read_trajectory(ref_path, fmt=args.gt_format, body=args.gt_body,
                          t0_us=None if args.gt_t0 is None else int(round(args.gt_t0 * 1e6)))
     offset_us = int(round(args.offset_ms * 1000))
     if args.estimate_offset:
@@ -54,7 +81,7 @@ def run(args) -> int:
                             rpe_delta_s=args.rpe_delta)
     from pcaflow.apps.eval_report import error_summary, write_report
     summary = error_summary(e) if not args.report else write_report(
-        e, Path(args.report), title="pcaflow trajectory evaluation", est_path=args.est, gt_path=args.gt)
+        e, Path(args.report), title="pcaflow trajectory evaluation", est_path=est_path, gt_path=ref_path)
     for k, v in summary.items():
         print(f"{k:<40} {v:.6g}" if isinstance(v, float) else f"{k:<40} {v}")
     if args.report:

@@ -25,8 +25,8 @@ def test_eval_cli_report_matches_library(tmp_path):
     est = Trajectory(gt.t_us + 1500, 0.4 * gt.p_w_b + rng.normal(0, 0.002, gt.p_w_b.shape), gt.quat_xyzw)
     write_tum(tmp_path / "est.txt", est)
     write_ecd_groundtruth(tmp_path / "groundtruth.txt", gt)
-    res = subprocess.run([sys.executable, "-m", "pcaflow.apps.cli", "eval", str(tmp_path / "est.txt"),
-                          str(tmp_path), "--report", str(tmp_path / "rep")],
+    res = subprocess.run([sys.executable, "-m", "pcaflow.apps.cli", "eval", str(tmp_path),
+                          str(tmp_path / "est.txt"), "--report", str(tmp_path / "rep")],
                          capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr
     summary = json.loads((tmp_path / "rep" / "errors.json").read_text())
@@ -40,6 +40,15 @@ def test_eval_cli_report_matches_library(tmp_path):
 def test_eval_cli_bad_gt_is_one_line(tmp_path):
     write_tum(tmp_path / "est.txt", _helix())
     (tmp_path / "gt.txt").write_text("0.1 1 2 3\n")
-    res = subprocess.run([sys.executable, "-m", "pcaflow.apps.cli", "eval", str(tmp_path / "est.txt"),
-                          str(tmp_path / "gt.txt")], capture_output=True, text=True, timeout=300)
+    res = subprocess.run([sys.executable, "-m", "pcaflow.apps.cli", "eval", "--ref", str(tmp_path / "gt.txt"),
+                          "--est", str(tmp_path / "est.txt")], capture_output=True, text=True, timeout=300)
     assert res.returncode == 2 and "Traceback" not in res.stderr and "gt.txt" in res.stderr
+
+
+def test_eval_cli_says_when_reference_and_estimate_look_swapped(tmp_path):
+    write_tum(tmp_path / "est.txt", _helix())
+    write_ecd_groundtruth(tmp_path / "groundtruth.txt", _helix())
+    res = subprocess.run([sys.executable, "-m", "pcaflow.apps.cli", "eval", str(tmp_path / "est.txt"),
+                          str(tmp_path)], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 2 and "look swapped" in res.stderr and "REF EST" in res.stderr
+    assert res.stderr.count("\n") == 1 and res.stdout == ""

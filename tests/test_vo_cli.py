@@ -56,7 +56,7 @@ def test_vo_writes_trajectory_config_windows_and_recording(sim_dir, tmp_path):
     for name in ("/world/camera", "/world/estimate/path", "/world/groundtruth/path", "/world/camera/events"):
         assert ent.get(name, 0) > 0, name
     # and it evaluates against the simulator's ground truth
-    res = pcaflow("eval", out, sim_dir, "--report", tmp_path / "rep")
+    res = pcaflow("eval", sim_dir, out, "--report", tmp_path / "rep")
     summary = json.loads((tmp_path / "rep" / "errors.json").read_text())
     assert np.isfinite(summary["ate_trans_rmse_m"]) and summary["poses_compared"] >= 10
 
