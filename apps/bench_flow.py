@@ -141,3 +141,69 @@ def bench_flow_output(repeats: int = 3, duration_s: float = 2.0, workdir: str | 
     out.update(output_events=n, output_wall_s=med, output_read_s=rmed,
                output_bytes_per_event={s: size[s] / n for s in suffixes})
     return out
+
+
+#: Parts of ``pcaflow flow`` / ``pcaflow vo`` for :func:`profile_cli`: label -> the functions
+#: (path suffix, name) whose cumulative times add up to it.
+_PARTS = {
+    "open sequence": [("datasets/registry.py", "open_sequence")],
+    "read + parse events": [("datasets/events.py", "_checked_chunks")],
+    "filter + flow kernel": [("flow/estimator.py", "_process")],
+    "normalized flow": [("flow/estimator.py", "with_normalized_flow")],
+    "run_flow (all of flow)": [("flow/run.py", "run_flow")],
+    "writing the flow file": [("datasets/formats/flow_file.py", "append"),
+                              ("datasets/formats/flow_file.py", "close"),
+                              ("datasets/formats/flow_file_h5.py", "append"),
+                              ("datasets/formats/flow_file_h5.py", "close")],
+    "VO front-end": [("vo/frontend.py", "add"), ("vo/frontend.py", "finish")],
+    "ego-motion solves": [("vo/egomotion.py", "estimate_window")],
+    "pose-graph fusion": [("vo/fusion.py", "fuse_relative_poses")],
+    "visual-inertial fusion": [("vo/imu_fusion.py", "fuse_with_imu")],
+}
+
+
+def profile_cli(args: list[str], log=print) -> dict:
+    """Run ``pcaflow ARGS`` (e.g. ``["flow", SEQ, "--out", "f.npz"]``) in a fresh process
+    under cProfile (``python -m cProfile -m pcaflow.apps.cli``, so every import counts) and
+    report where its time goes: start-up (imports, argument parser), numba's first kernel
+    calls (set-up and cached-code loads, taken out of the part that made them), and the
+    cumulative seconds of each part of :data:`_PARTS`. cProfile inflates Python-heavy parts
+    (imports, numba's set-up) more than the kernels."""
+    import pstats
+
+    with tempfile.TemporaryDirectory() as d:
+        prof_path = Path(d) / "cli.prof"
+        t0 = time.perf_counter()
+        res = subprocess.run([sys.executable, "-m", "cProfile", "-o", str(prof_path), "-m",
+                              "pcaflow.apps.cli", *map(str, args)], capture_output=True, text=True)
+        wall = time.perf_counter() - t0
+        if res.returncode != 0:
+            raise RuntimeError(f"pcaflow {' '.join(map(str, args))} failed: {res.stderr[-2000:]}")
+        stats = pstats.Stats(str(prof_path)).stats  # (file, line, name) -> (cc, nc, tt, ct, callers)
+
+    def cum(parts):
+        return sum(v[3] for k, v in stats.items() for end, name in parts
+                   if k[0].endswith(end) and k[2] == name)
+
+    jit = [k for k in stats if k[0].endswith("numba/core/dispatcher.py")
+           and k[2] == "_compile_for_args"]
+
+    def jit_under(parts):
+        return sum(c[3] for k in jit for caller, c in stats[k][4].items()
+                   for end, name in parts if caller[0].endswith(end) and caller[2] == name)
+
+    main = max(v[3] for v in stats.values())   # the whole module run
+    run = cum([(f"apps/cmd_{args[0].replace('-', '_')}.py", "run")])
+    out = {"wall_s": wall, "total_s": main, "start-up": main - run,
+           "numba first calls": sum(stats[k][3] for k in jit)}
+    parse_jit = jit_under([("datasets/formats/ecd.py", "_parse")])
+    for label, parts in _PARTS.items():
+        out[label] = cum(parts)
+    out["read + parse events"] -= parse_jit
+    out["filter + flow kernel"] -= jit_under(_PARTS["filter + flow kernel"])
+    log(f"pcaflow {' '.join(map(str, args))}: {main:.2f} s under cProfile ({wall:.2f} s wall "
+        f"with the profiler)")
+    for label in ("start-up", "numba first calls", *_PARTS):
+        if out[label] > 0:
+            log(f"  {label:28s} {out[label]:6.2f} s  {100 * out[label] / main:5.1f} %")
+    return out

@@ -1,0 +1,20 @@
+"""The profiling helper behind docs/benchmarks.md "Where the time goes" accounts for a real run."""
+
+from __future__ import annotations
+
+from pcaflow.apps.bench_flow import profile_cli
+from pcaflow.datasets.formats.flow_file import read_flow_file
+
+
+def test_profile_cli_splits_a_real_flow_run(shared_data, tmp_path):
+    out = tmp_path / "f.h5"
+    lines = []
+    p = profile_cli(["flow", shared_data / "ecd_windows/boxes_rotation", "--out", out],
+                    log=lines.append)
+    assert len(read_flow_file(out)["t_us"]) == 30_000
+    disjoint = ("start-up", "numba first calls", "open sequence", "read + parse events",
+                "filter + flow kernel", "normalized flow", "writing the flow file")
+    assert all(p[k] > 0 for k in disjoint), p
+    # the parts are disjoint and cover the run: nothing counted twice, little left out
+    assert 0.8 * p["total_s"] < sum(p[k] for k in disjoint) <= 1.02 * p["total_s"], p
+    assert p["VO front-end"] == 0 and "writing the flow file" in "".join(lines)
