@@ -3,7 +3,9 @@
 All methods run in one process on the same simulated sequence (checkerboard, translation),
 each ``repeats`` times after a warm-up; medians and ratios to PCA are reported. The memory run
 streams a long file (the simulated sequence tiled in time, written as HDF5) through
-``pcaflow flow`` in a fresh process and reads its peak resident set.
+``pcaflow flow`` in a fresh process and reads its peak resident set; after it,
+:func:`bench_flow_output` times ``pcaflow flow`` writing ``.npz`` against ``.h5`` and gives
+their bytes per event. :func:`profile_cli` says where the time of one command goes.
 """
 
 from __future__ import annotations
@@ -39,7 +41,10 @@ class _TiledSource(EventSource):
 
 def bench_flow(duration_s: float = 1.0, repeats: int = 5, methods=ALL_METHODS,
                memory_events: int = 50_000_000, workdir: str | None = None, log=print,
-               progress=None) -> dict:
+               progress=None, output_repeats: int = 3) -> dict:
+    """Every flow method's µs per event (medians of ``repeats``), then, when
+    ``memory_events`` > 0, the memory run and :func:`bench_flow_output` (``output_repeats``
+    runs of each output format; 0 skips it)."""
     import numba
 
     out = {"environment": environment_line()}
@@ -50,7 +55,7 @@ def bench_flow(duration_s: float = 1.0, repeats: int = 5, methods=ALL_METHODS,
         f"{ev.width}x{ev.height}; {repeats} runs per method after a warm-up; one thread "
         f"(numba {numba.__version__}, threading layer unused)")
     times = {}
-    n_steps = len(methods) + bool(memory_events)
+    n_steps = len(methods) + bool(memory_events) + bool(memory_events and output_repeats)
     for k, m in enumerate(methods):
         if progress is not None:
             progress(k, n_steps, m)
@@ -67,6 +72,12 @@ def bench_flow(duration_s: float = 1.0, repeats: int = 5, methods=ALL_METHODS,
         if progress is not None:
             progress(len(methods), n_steps, f"memory, {memory_events:,} events")
         out.update(_memory_run(ev, memory_events, workdir, log))
+        if output_repeats:
+            if progress is not None:
+                progress(len(methods) + 1, n_steps, "output .npz vs .h5")
+            out.update({k: v for k, v in bench_flow_output(output_repeats, workdir=workdir,
+                                                           log=log).items()
+                        if k != "environment"})
     return out
 
 
@@ -105,7 +116,8 @@ def _cli(*args) -> float:
 
 def bench_flow_output(repeats: int = 3, duration_s: float = 2.0, workdir: str | None = None,
                       log=print) -> dict:
-    """``pcaflow flow --method pca`` end to end writing ``.npz`` vs ``.h5``: median wall times
+    """``pcaflow flow --method pca`` end to end writing ``.npz`` vs ``.h5`` (the table "Flow
+    output" of docs/benchmarks.md): median wall times
     (fresh processes, alternating formats, ``repeats`` each), bytes per event, and the median
     whole read back (:func:`read_flow_file`), on the simulated 6-DoF checkerboard of
     ``duration_s`` seconds (ECD text with a calibration: all 13 columns)."""
