@@ -224,7 +224,10 @@ def test_imu_axes_agree_with_gravity_and_the_visual_rotation(real, tmp_path):
     a = seq.imu.accel_m_s2.mean(axis=0)
     assert a[1] < -9.5 and abs(a[0]) < 0.5 and abs(a[2]) < 0.5
     out = tmp_path / "traj.txt"
-    pcaflow("vo", real, "--vo-solver", "rotation", "--pca-max-eigen-ratio", "1", "--no-vo-use-imu",
+    # 20 ms windows without the planarity gate: 93 of 100 windows measure a rotation (the
+    # default 60 ms windows of this sparse recording are mostly PARALLEL_DIRECTIONS)
+    pcaflow("vo", real, "--vo-solver", "rotation", "--vo-max-eigen-ratio", "1",
+            "--vo-min-window-flow-events", "0", "--no-vo-use-imu",
             "--out", out)
     rows = [r for r in csv.DictReader(open(str(out) + ".windows.csv")) if r["valid"] == "1"]
     assert len(rows) >= 15
@@ -241,13 +244,15 @@ def test_vo_runs_visual_and_visual_inertial(real, tmp_path):
     hardly accelerates (the accelerometer stays at gravity within 0.02 m/s^2), so the metric
     scale is not observable: the fusion must say so in one line and keep the visual result."""
     vis = tmp_path / "v.txt"
-    res = pcaflow("vo", real, "--vo-solver", "rotation", "--pca-max-eigen-ratio", "1",
+    res = pcaflow("vo", real, "--vo-solver", "rotation", "--vo-max-eigen-ratio", "1",
+                  "--vo-min-window-flow-events", "0",
                   "--no-vo-use-imu", "--out", vis)
     assert "IMU not fused: disabled" in res.stderr and len(vis.read_text().splitlines()) > 10
     rows = list(csv.DictReader(open(str(vis) + ".windows.csv")))
     assert sum(r["valid"] == "1" for r in rows) >= 15
     vi = tmp_path / "vi.txt"
-    res = pcaflow("vo", real, "--vo-solver", "general", "--pca-max-eigen-ratio", "1", "--out", vi)
+    res = pcaflow("vo", real, "--vo-solver", "general", "--vo-max-eigen-ratio", "1",
+                  "--vo-min-window-flow-events", "0", "--out", vi)
     assert "Traceback" not in res.stderr and vi.exists()
     status = [line for line in res.stderr.splitlines() if line.startswith("IMU ")]
     assert len(status) == 1

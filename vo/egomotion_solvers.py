@@ -26,7 +26,7 @@ import dataclasses
 import enum
 
 import numpy as np
-from scipy import stats
+from scipy import special
 
 from pcaflow._jit import njit
 from pcaflow.geometry import tangent_basis, vee
@@ -339,7 +339,7 @@ def f_test(cost_small: float, cost_big: float, extra: int, dof: int, quantile: f
     if dof <= 0 or extra <= 0:
         return np.nan, False
     F = ((cost_small - cost_big) / extra) / max(cost_big / dof, 1e-300)
-    return float(F), bool(F > stats.f.ppf(quantile, extra, dof))
+    return float(F), bool(F > special.fdtri(extra, dof, quantile))
 
 
 def translation_f_test(b, m, inliers, residuals, extra: int, p: int, opts, bt=None,
