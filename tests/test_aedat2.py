@@ -212,6 +212,7 @@ def test_header_without_imu_settings_uses_documented_defaults(tmp_path):
     assert "default 4.5 mm" in seq.extra["camera_source"]
 
 
+@pytest.mark.slow
 def test_imu_axes_agree_with_gravity_and_the_visual_rotation(real, tmp_path):
     """The camera frame of the IMU, checked on the real recording.
 
@@ -239,6 +240,7 @@ def test_imu_axes_agree_with_gravity_and_the_visual_rotation(real, tmp_path):
     assert np.sign(mean_vis[1]) == np.sign(w_gyro[:, 1].mean()) == -1
 
 
+@pytest.mark.slow
 def test_vo_runs_visual_and_visual_inertial(real, tmp_path):
     """Visual VO with the nominal DAVIS240C camera, and VO with the file's IMU. The camera
     hardly accelerates (the accelerometer stays at gravity within 0.02 m/s^2), so the metric
@@ -262,6 +264,7 @@ def test_vo_runs_visual_and_visual_inertial(real, tmp_path):
     assert "Traceback" not in res.stderr and "scale is not observable" in res.stderr
 
 
+@pytest.mark.slow
 def test_convert_to_text_and_h5_and_back_is_lossless(real, tmp_path):
     ev = registry.read_events(real)
     pcaflow("convert", real, tmp_path / "e.txt")

@@ -23,6 +23,9 @@ from pcaflow import batch_jobs as bj  # noqa: E402
 from pcaflow.batch import load_spec, run_batch  # noqa: E402
 from pcaflow.errors import ConfigError  # noqa: E402
 
+#: end-to-end runs of several seconds each: not in the fast lane (pytest -m "not slow")
+pytestmark = pytest.mark.slow
+
 PCAFLOW = [sys.executable, "-m", "pcaflow.apps.cli"]
 
 

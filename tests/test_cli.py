@@ -58,6 +58,7 @@ def test_convert_text_round_trip(shared_data, tmp_path):
     assert read_events(out).equals(read_events(src))
 
 
+@pytest.mark.slow
 def test_convert_text_to_h5_and_back_is_lossless(shared_data, tmp_path):
     src = shared_data / "ecd_windows" / "dynamic_translation" / "events.txt"
     pcaflow("convert", src, tmp_path / "e.h5")
@@ -94,6 +95,7 @@ def test_raw_without_sensor_size_is_a_clear_error(shared_data, tmp_path):
     assert "--sensor" in res.stderr
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("which", ["io", "flow", "vo"])
 def test_bench_quick_runs_and_records(tmp_path, which):
     rec = tmp_path / "bench.md"

@@ -13,6 +13,9 @@ from pcaflow.datasets import read_events
 from pcaflow.datasets.formats.flow_file import read_flow_npz
 from pcaflow.vo.rerun_bridge import read_entities
 
+#: end-to-end runs of several seconds each: not in the fast lane (pytest -m "not slow")
+pytestmark = pytest.mark.slow
+
 SEQ = "ecd_windows/shapes_translation"
 
 

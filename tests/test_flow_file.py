@@ -71,6 +71,7 @@ def test_npz_and_h5_hold_the_same_columns(shared_data, tmp_path):
         _same(whole, joined, float32_in_b=False)
 
 
+@pytest.mark.slow
 def test_cli_writes_h5_and_refuses_other_suffixes(shared_data, tmp_path):
     def cli(*args):
         return subprocess.run([sys.executable, "-m", "pcaflow.apps.cli", *map(str, args)],

@@ -542,6 +542,7 @@ def test_fuzz_whole_file(tmp_path, suffix, head, lines, tail):
 
 
 # -- sensor size from the plugin / system ID ----------------------------------------------------
+@pytest.mark.slow
 def test_evt3_sample_without_sensor_converts_like_with_it(shared_data, tmp_path):
     import subprocess
     import sys

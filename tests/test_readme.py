@@ -10,6 +10,9 @@ from pathlib import Path
 
 import pytest
 
+#: end-to-end runs of several seconds each: not in the fast lane (pytest -m "not slow")
+pytestmark = pytest.mark.slow
+
 ROOT = Path(__file__).resolve().parents[1]
 
 #: Commands that take minutes (they regenerate the results docs, benchmark or start Ray): only

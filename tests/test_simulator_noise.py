@@ -230,6 +230,7 @@ def test_davis240c_preset(tmp_path):
         assert load_ecd_calib(calib[0]) == opt.camera()
 
 
+@pytest.mark.slow
 def test_cli_writes_a_davis240c_sequence_info_can_report(tmp_path):
     out = tmp_path / "seq"
     proc = subprocess.run([sys.executable, "-m", "pcaflow.apps.cli", "simulate", str(out), "--preset",

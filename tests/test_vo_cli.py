@@ -16,6 +16,9 @@ from pcaflow.datasets.sim.simulator import run_simulation
 from pcaflow.datasets.formats.trajectory_io import read_tum
 from pcaflow.vo.rerun_bridge import read_entities
 
+#: end-to-end runs of several seconds each: not in the fast lane (pytest -m "not slow")
+pytestmark = pytest.mark.slow
+
 
 def pcaflow(*args, check=True):
     res = subprocess.run([sys.executable, "-m", "pcaflow.apps.cli", *map(str, args)],

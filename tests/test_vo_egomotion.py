@@ -413,6 +413,7 @@ def test_general_noisy_with_20_percent_outliers():
     assert np.linalg.norm(ls.omega_rad_s - OMEGA) > 5 * max(w_err)
 
 
+@pytest.mark.slow
 def test_general_covariance_monte_carlo():
     rng = np.random.default_rng(14)
     x, y, rho = _random_depth_points(rng, 5000)

@@ -19,6 +19,9 @@ from pcaflow.datasets.sim.simulator import run_simulation
 from pcaflow.vo.pipeline import default_vo_options, run_vo
 from pcaflow.vo.trajectory_metrics import evaluate_trajectory
 
+#: end-to-end runs of several seconds each: not in the fast lane (pytest -m "not slow")
+pytestmark = pytest.mark.slow
+
 
 @pytest.fixture(scope="module")
 def demo_sequence(tmp_path_factory):

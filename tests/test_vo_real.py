@@ -73,6 +73,7 @@ def test_a_short_recording_gets_shorter_windows_where_its_flow_fills_them():
     assert _window_length(2_600, 5_000, vo, whole=False) == 20_000
 
 
+@pytest.mark.slow
 @pytest.mark.realdata
 @pytest.mark.parametrize("name", ["boxes_rotation", "poster_rotation", "shapes_translation"])
 def test_default_vo_on_the_short_real_ecd_windows(shared_data, name):
@@ -116,6 +117,7 @@ def test_default_vo_on_the_real_ecd_rotation_window_against_mocap(shared_data):
     assert err < 0.15
 
 
+@pytest.mark.slow
 @pytest.mark.realdata
 def test_real_eval_reports_every_recording_and_method(shared_data, tmp_path):
     import subprocess
