@@ -8,11 +8,12 @@ time base of the recording, not shifted to zero).
 from __future__ import annotations
 
 import colorsys
-import os
+import contextlib
 from pathlib import Path
 
 import numpy as np
 
+from pcaflow.atomic import atomic_path
 from pcaflow.datasets.events import EventArray
 
 
@@ -39,20 +40,23 @@ class _Recording:
 
         self._rr = rr
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._tmp = self.path.with_name(f".{self.path.name}.part")
+        # the temporary of pcaflow.atomic: a unique name per run, removed on every exit path
+        # Python sees, and found and removed by the next run if this one is killed
+        self._stack = contextlib.ExitStack()
+        self._tmp = self._stack.enter_context(atomic_path(self.path))
         self.rec = rr.RecordingStream(application_id)
         self.rec.save(str(self._tmp))
 
     def close(self) -> None:
         self.rec.flush()
         self.rec.disconnect()
-        os.replace(self._tmp, self.path)
+        self._stack.close()               # renames the temporary onto the path
 
     def abort(self) -> None:
         """Drop the recording (after an error): nothing is left under its name."""
         self.rec.disconnect()
-        self._tmp.unlink(missing_ok=True)
+        err = RuntimeError("recording aborted")
+        self._stack.__exit__(type(err), err, None)
 
     def __enter__(self):
         return self
