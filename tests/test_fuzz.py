@@ -114,6 +114,19 @@ def build_seeds(folder: Path) -> dict[str, Path]:
         ext = ".aedat" if kind == "aedat2" else src.suffix
         (folder / f"{kind}{ext}").write_bytes(data[:cut])
         seeds[kind] = folder / f"{kind}{ext}"
+    # AEDAT 3.1: no real file exists; polarity, IMU6 and special packets written from the
+    # format's specification (tests/naive_aedat.py)
+    import naive_aedat as NA
+    rng = np.random.default_rng(5)
+    n = 600
+    ts = 1_000_000 + np.cumsum(rng.integers(0, 300, n))
+    body = NA.polarity_events(rng.integers(0, 240, n), rng.integers(0, 180, n),
+                              rng.choice([-1, 1], n), ts)
+    imu = NA.imu6_events(ts[::100], [(0.0, -1.0, 0.0)] * 6, [(1.0, 2.0, 3.0)] * 6, [30.0] * 6)
+    (folder / "aedat3.aedat").write_bytes(
+        NA.aedat3_header() + NA.aedat3_packet(1, body, 8) + NA.aedat3_packet(3, imu, 36)
+        + NA.aedat3_packet(0, NA.special_events(ts[:3], [1, 2, 3]), 8))
+    seeds["aedat3"] = folder / "aedat3.aedat"
     # side files
     seeds["calib_ecd"] = SHARED / "ecd_windows" / "shapes_translation" / "calib.txt"
     cam = (SHARED / "ecd_windows" / "shapes_translation" / "calib.txt").read_text().split()
@@ -299,6 +312,7 @@ KINDS: dict[str, Kind] = {
     "evt3": Kind(_read_sequence),
     "dat": Kind(_read_sized(480, 360)),  # N-CARS .dat files state no sensor size
     "aedat2": Kind(_read_module("aedat2")),
+    "aedat3": Kind(_read_module("aedat3")),
     "ros1": Kind(_read_sequence),
     "ros2_db3": Kind(_read_sequence, in_dir=True),
     "ros2_mcap": Kind(_read_sequence, in_dir=True),
