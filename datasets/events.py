@@ -114,6 +114,14 @@ class EventArray:
             np.array_equal(getattr(self, f), getattr(other, f)) for f in "txyp")
 
 
+def require_file(path) -> str:
+    """``path`` as a string if it is a regular file; EventFileError naming it otherwise."""
+    if not os.path.isfile(path):
+        raise EventFileError(path, "no such file" if not os.path.exists(path) else
+                             "not a regular file")
+    return os.fspath(path)
+
+
 class EventSource:
     """A stream of events from one file or sequence, read chunk by chunk.
 

@@ -26,7 +26,7 @@ import numpy as np
 
 from pcaflow.datasets.formats import aedat_kernels as K
 from pcaflow.datasets.events import (DEFAULT_CHUNK_EVENTS, P_DTYPE, T_DTYPE, XY_DTYPE, EventArray,
-                                     EventSource)
+                                     EventSource, require_file)
 from pcaflow.datasets.imu import ImuSamples
 from pcaflow.datasets.sequence import Sequence
 from pcaflow.errors import ConfigError, EventFileError
@@ -232,7 +232,7 @@ class Aedat2Source(EventSource):
                  height: int | None = None, sort: bool = False, drop_off_sensor: bool = False,
                  block_bytes: int = DEFAULT_BLOCK_BYTES, chunk_events: int = DEFAULT_CHUNK_EVENTS,
                  reset_backstep_us: int = K.RESET_BACKSTEP_US):
-        path = _existing_file(path)
+        path = require_file(path)
         self.header = read_header(path)
         geometry = chip_geometry(self.header.chip_class)
         if (width is None) != (height is None):
@@ -379,13 +379,6 @@ class Aedat2Source(EventSource):
             "imu_gyro_full_scale": f"{scale.gyro_full_scale_deg_s} deg/s ({scale.gyro_source})",
             "imu_accel_full_scale": f"{scale.accel_full_scale_g} g ({scale.accel_source})",
         }
-
-
-def _existing_file(path) -> str:
-    p = Path(path)
-    if not p.is_file():
-        raise EventFileError(p, "no such file" if not p.exists() else "not a regular file")
-    return os.fspath(p)
 
 
 def open_events(path: str | os.PathLike, *, width: int | None = None, height: int | None = None,

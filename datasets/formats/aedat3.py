@@ -21,7 +21,6 @@ import os
 import re
 import struct
 from collections.abc import Iterator
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -29,7 +28,7 @@ import numpy as np
 from pcaflow.datasets.formats import aedat_kernels as K
 from pcaflow.datasets.formats.aedat2 import STANDARD_GRAVITY_M_S2, chip_geometry
 from pcaflow.datasets.events import (DEFAULT_CHUNK_EVENTS, P_DTYPE, T_DTYPE, XY_DTYPE, EventArray,
-                                     EventSource)
+                                     EventSource, require_file)
 from pcaflow.datasets.imu import ImuSamples
 from pcaflow.datasets.sequence import Sequence
 from pcaflow.errors import ConfigError, EventFileError
@@ -136,7 +135,7 @@ class Aedat3Source(EventSource):
                  height: int | None = None, sort: bool = False, drop_off_sensor: bool = False,
                  chunk_events: int = DEFAULT_CHUNK_EVENTS, source_id: int | None = None,
                  reset_backstep_us: int = K.RESET_BACKSTEP_US):
-        path = _existing_file(path)
+        path = require_file(path)
         self.header_lines, self.data_offset = read_header(path)
         self.sources = header_sources(self.header_lines)
         if (width is None) != (height is None):
@@ -234,13 +233,6 @@ class Aedat3Source(EventSource):
         return {"format": "cAER AEDAT 3.1", "chip": self.chip, "sources": self.sources,
                 "sensor_source": self.sensor_source, "events_source_id": self.source_id,
                 "data_offset": self.data_offset}
-
-
-def _existing_file(path) -> str:
-    p = Path(path)
-    if not p.is_file():
-        raise EventFileError(p, "no such file" if not p.exists() else "not a regular file")
-    return os.fspath(p)
 
 
 def open_events(path: str | os.PathLike, *, width: int | None = None, height: int | None = None,

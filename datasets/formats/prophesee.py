@@ -26,7 +26,7 @@ import numpy as np
 
 from pcaflow.datasets.formats import prophesee_kernels as K
 from pcaflow.datasets.events import (DEFAULT_CHUNK_EVENTS, P_DTYPE, T_DTYPE, XY_DTYPE, EventArray,
-                                     EventSource)
+                                     EventSource, require_file)
 from pcaflow.datasets.sequence import Sequence
 from pcaflow.errors import ConfigError, EventFileError
 
@@ -371,7 +371,7 @@ class PropheseeRawSource(_PropheseeSource):
     def __init__(self, path: str | os.PathLike, *, width: int | None = None,
                  height: int | None = None, sort: bool = False, drop_off_sensor: bool = False,
                  block_bytes: int = DEFAULT_BLOCK_BYTES, chunk_events: int = DEFAULT_CHUNK_EVENTS):
-        path = _existing_file(path)
+        path = require_file(path)
         header = read_header(path)
         if not header.lines:
             raise EventFileError(path, "no '%' header: a Prophesee RAW file starts with lines such "
@@ -391,7 +391,7 @@ class PropheseeDatSource(_PropheseeSource):
     def __init__(self, path: str | os.PathLike, *, width: int | None = None,
                  height: int | None = None, sort: bool = False, drop_off_sensor: bool = False,
                  block_bytes: int = DEFAULT_BLOCK_BYTES, chunk_events: int = DEFAULT_CHUNK_EVENTS):
-        path = _existing_file(path)
+        path = require_file(path)
         header = read_header(path)
         if not header.lines:
             raise EventFileError(path, "no '%' header: a Prophesee DAT file starts with lines "
@@ -434,13 +434,6 @@ class PropheseeDatSource(_PropheseeSource):
         return meta
 
 
-def _existing_file(path) -> str:
-    p = Path(path)
-    if not p.is_file():
-        raise EventFileError(p, "no such file" if not p.exists() else "not a regular file")
-    return os.fspath(p)
-
-
 def open_events(path: str | os.PathLike, *, width: int | None = None, height: int | None = None,
                 sort: bool = False, drop_off_sensor: bool = False) -> EventSource:
     """Open a Prophesee ``.dat`` or ``.raw`` (EVT 2.0 / 3.0) file as a streaming source.
@@ -454,7 +447,7 @@ def open_events(path: str | os.PathLike, *, width: int | None = None, height: in
         return PropheseeRawSource(path, **options)
     if suffix == ".dat":
         return PropheseeDatSource(path, **options)
-    header = read_header(_existing_file(path))
+    header = read_header(require_file(path))
     is_raw = _field(header, "evt") is not None or _field(header, "format") is not None
     return (PropheseeRawSource if is_raw else PropheseeDatSource)(path, **options)
 
