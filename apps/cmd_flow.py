@@ -10,8 +10,8 @@ from pcaflow.apps.common import (Progress, event_total, add_reader_options, add_
 from pcaflow.apps.options_cli import add_options_arguments, flag, overrides_from_args
 from pcaflow.config import apply_overrides, load_toml, to_toml
 from pcaflow.errors import ConfigError
+from pcaflow.flow.estimator import METHODS
 
-METHODS = ("pca", "pca-weighted", "pca-levels", "plane", "plane-sg", "lk")
 METHOD_HELP = {
     "pca": "PCA plane fit with filtering (paper Algorithm 1)",
     "pca-weighted": "PCA with the weighted 'active flow' regularization (eq. 13)",

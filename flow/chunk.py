@@ -31,7 +31,7 @@ class FlowChunk:
         return len(self.events)
 
     def columns(self) -> dict[str, np.ndarray]:
-        """The per-event columns of the flow file (``datasets.flow_file``), without the events'
+        """The per-event columns of the flow file (``datasets.formats.flow_file``), without the events'
         own: ``vx``, ``vy``, ``lifetime_s``, ``valid``, ``reason``, and where present ``vx_n``,
         ``vy_n``, ``t_ref_us``, ``planarity``."""
         f = self.flow

@@ -1,4 +1,7 @@
-"""Streaming a sequence through a flow method: chunks of events in, :class:`FlowChunk` out."""
+"""Streaming a sequence through a flow method: chunks of events in, :class:`FlowChunk` out.
+
+``default_options`` (the option dataclasses of a method, by component name) is the estimator
+registry's, re-exported here for the callers of :func:`run_flow`."""
 
 from __future__ import annotations
 
@@ -7,13 +10,10 @@ from collections.abc import Callable, Iterator
 from pcaflow.datasets.events import DEFAULT_CHUNK_EVENTS, EventArray, EventSource
 from pcaflow.errors import ConfigError
 from pcaflow.flow.chunk import FlowChunk
-from pcaflow.flow.estimator import make_estimator, with_normalized_flow
+from pcaflow.flow.estimator import default_options, make_estimator, with_normalized_flow
+
+__all__ = ["default_options", "estimate_flow", "run_flow"]
 from pcaflow.flow.result import FlowResult
-
-
-def default_options(method: str) -> dict:
-    """The option dataclasses of ``method`` with their defaults, by component name."""
-    return make_estimator(method, 16, 16).options()
 
 
 def run_flow(source: EventSource | EventArray, method: str = "pca", *,

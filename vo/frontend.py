@@ -23,6 +23,7 @@ import numpy as np
 
 from pcaflow.errors import ConfigError
 from pcaflow.flow.chunk import FlowChunk
+from pcaflow.flow.estimator import METHODS
 from pcaflow.vo.egomotion import (DepthScaleTracker, EgoMotionEstimate, EgoMotionOptions,
                                   PlanarTracker, estimate_window, relative_pose)
 from pcaflow.vo.fusion import RelativePoseMeasurement
@@ -110,7 +111,7 @@ class VoOptions:
     def validate(self) -> "VoOptions":
         def bad(name, expected):
             raise ConfigError(f"option vo.{name}={getattr(self, name)!r} is invalid: expected {expected}")
-        if self.flow_method not in ("pca", "pca-weighted", "pca-levels", "plane", "plane-sg", "lk"):
+        if self.flow_method not in METHODS:
             bad("flow_method", "a flow method name")
         if not (isinstance(self.window_us, int) and self.window_us >= 500):
             bad("window_us", "an integer >= 500 µs")
