@@ -13,6 +13,7 @@ in :attr:`EventSource.repairs`.
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import os
 from collections.abc import Iterator
@@ -112,6 +113,40 @@ class EventArray:
     def equals(self, other: "EventArray") -> bool:
         return (self.width, self.height) == (other.width, other.height) and all(
             np.array_equal(getattr(self, f), getattr(other, f)) for f in "txyp")
+
+
+class ByteOffsets:
+    """Where the events of a binary reader came from, for error messages: the exact byte of
+    every event of the latest chunk, and the byte range of each earlier chunk (three integers
+    per chunk, so the bookkeeping stays bounded for any stream length)."""
+
+    def __init__(self):
+        self.reset()
+
+    def reset(self) -> None:
+        self._chunk_first: list[int] = []
+        self._chunk_bytes: list[tuple[int, int, int]] = []   # (events, first byte, last byte)
+        self._last_first = 0
+        self._last_offsets = np.empty(0, np.int64)
+
+    def record(self, first: int, offsets: np.ndarray) -> None:
+        """The chunk of events ``first, first + 1, ...`` came from bytes ``offsets``."""
+        if len(offsets):
+            self._chunk_first.append(first)
+            self._chunk_bytes.append((len(offsets), int(offsets[0]), int(offsets[-1])))
+        self._last_first, self._last_offsets = first, offsets
+
+    def position_of(self, event_index: int) -> str:
+        """``byte N`` of event ``event_index`` (exact in the latest chunk), else the byte
+        range of its chunk, else its index."""
+        i = event_index - self._last_first
+        if 0 <= i < len(self._last_offsets):
+            return f"byte {int(self._last_offsets[i])}"
+        k = bisect.bisect_right(self._chunk_first, event_index) - 1
+        if k >= 0 and event_index < self._chunk_first[k] + self._chunk_bytes[k][0]:
+            _, a, b = self._chunk_bytes[k]
+            return f"event #{event_index}, bytes {a}-{b}"
+        return f"event #{event_index}"
 
 
 def require_file(path) -> str:

@@ -13,7 +13,6 @@ Sensor size: ``width`` / ``height`` when given, else the chip table (:data:`CHIP
 
 from __future__ import annotations
 
-import bisect
 import dataclasses
 import math
 import os
@@ -25,8 +24,8 @@ from typing import Any
 import numpy as np
 
 from pcaflow.datasets.formats import aedat_kernels as K
-from pcaflow.datasets.events import (DEFAULT_CHUNK_EVENTS, P_DTYPE, T_DTYPE, XY_DTYPE, EventArray,
-                                     EventSource, require_file)
+from pcaflow.datasets.events import (DEFAULT_CHUNK_EVENTS, P_DTYPE, T_DTYPE, XY_DTYPE,
+                                     ByteOffsets, EventArray, EventSource, require_file)
 from pcaflow.datasets.imu import ImuSamples
 from pcaflow.datasets.sequence import Sequence
 from pcaflow.errors import ConfigError, EventFileError
@@ -258,10 +257,7 @@ class Aedat2Source(EventSource):
         self.chunk_events = int(chunk_events)
         self.reset_backstep_us = int(reset_backstep_us)
         self.counts: dict[str, int] = {}
-        self._chunk_first: list[int] = []
-        self._chunk_bytes: list[tuple[int, int, int]] = []
-        self._last_first = 0
-        self._last_offsets = np.empty(0, np.int64)
+        self._offsets = ByteOffsets()
 
     # -- decoding -----------------------------------------------------------------------------
     def _raw_chunks(self) -> Iterator[EventArray]:
@@ -280,8 +276,7 @@ class Aedat2Source(EventSource):
                np.empty(cap, P_DTYPE), np.empty(cap, np.int64))
         imu = (np.empty(imu_cap, np.int64), np.empty((imu_cap, K.IMU_WORDS), np.int16),
                np.empty(imu_cap, np.int64))
-        self._chunk_first, self._chunk_bytes = [], []
-        self._last_first, self._last_offsets = 0, np.empty(0, np.int64)
+        self._offsets.reset()
         emitted = 0
         n = m = 0
         block = self.block_bytes - self.block_bytes % RECORD_BYTES
@@ -340,10 +335,7 @@ class Aedat2Source(EventSource):
 
     def _emit(self, out, n: int, first: int) -> EventArray:
         t, x, y, p, off = (a[:n].copy() for a in out)
-        if n:
-            self._chunk_first.append(first)
-            self._chunk_bytes.append((n, int(off[0]), int(off[-1])))
-        self._last_first, self._last_offsets = first, off
+        self._offsets.record(first, off)
         return EventArray(t, x, y, p, self.width, self.height)
 
     @staticmethod
@@ -355,14 +347,7 @@ class Aedat2Source(EventSource):
     # -- EventSource API ----------------------------------------------------------------------
     def position_of(self, event_index: int) -> str:
         """``byte N`` of the record of event ``event_index`` (exact in the latest chunk)."""
-        i = event_index - self._last_first
-        if 0 <= i < len(self._last_offsets):
-            return f"byte {int(self._last_offsets[i])}"
-        k = bisect.bisect_right(self._chunk_first, event_index) - 1
-        if k >= 0 and event_index < self._chunk_first[k] + self._chunk_bytes[k][0]:
-            _, a, b = self._chunk_bytes[k]
-            return f"event #{event_index}, bytes {a}-{b}"
-        return f"event #{event_index}"
+        return self._offsets.position_of(event_index)
 
     def metadata(self) -> dict[str, Any]:
         size = os.path.getsize(self.path)

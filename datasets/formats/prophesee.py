@@ -14,7 +14,6 @@ asking for ``--sensor WxH``.
 
 from __future__ import annotations
 
-import bisect
 import dataclasses
 import os
 import re
@@ -25,8 +24,8 @@ from typing import Any
 import numpy as np
 
 from pcaflow.datasets.formats import prophesee_kernels as K
-from pcaflow.datasets.events import (DEFAULT_CHUNK_EVENTS, P_DTYPE, T_DTYPE, XY_DTYPE, EventArray,
-                                     EventSource, require_file)
+from pcaflow.datasets.events import (DEFAULT_CHUNK_EVENTS, P_DTYPE, T_DTYPE, XY_DTYPE,
+                                     ByteOffsets, EventArray, EventSource, require_file)
 from pcaflow.datasets.sequence import Sequence
 from pcaflow.errors import ConfigError, EventFileError
 
@@ -245,10 +244,7 @@ class _PropheseeSource(EventSource):
         self.block_bytes = int(block_bytes)
         self.chunk_events = int(chunk_events)
         self._kernel, self._word_dtype = K.DECODERS[self.encoding]
-        self._chunk_first: list[int] = []
-        self._chunk_bytes: list[tuple[int, int, int]] = []   # (events, first byte, last byte)
-        self._last_first = 0
-        self._last_offsets = np.empty(0, np.int64)
+        self._offsets = ByteOffsets()
 
     # -- decoding -----------------------------------------------------------------------------
     def _raw_chunks(self) -> Iterator[EventArray]:
@@ -264,8 +260,7 @@ class _PropheseeSource(EventSource):
         skipped = np.zeros(K.N_SKIP, np.int64)
         out = (np.empty(cap, T_DTYPE), np.empty(cap, XY_DTYPE), np.empty(cap, XY_DTYPE),
                np.empty(cap, P_DTYPE), np.empty(cap, np.int64))
-        self._chunk_first, self._chunk_bytes = [], []
-        self._last_first, self._last_offsets = 0, np.empty(0, np.int64)
+        self._offsets.reset()
         emitted = 0
         n = 0
         with open(self.path, "rb") as f:
@@ -309,9 +304,7 @@ class _PropheseeSource(EventSource):
 
     def _emit(self, out, n: int, first: int) -> tuple[EventArray, np.ndarray]:
         t, x, y, p, off = (a[:n].copy() for a in out)
-        self._chunk_first.append(first)
-        self._chunk_bytes.append((n, int(off[0]), int(off[-1])))
-        self._last_first, self._last_offsets = first, off
+        self._offsets.record(first, off)
         return EventArray(t, x, y, p, self.width, self.height), off
 
     def _set_skipped(self, skipped: np.ndarray) -> None:
@@ -340,14 +333,7 @@ class _PropheseeSource(EventSource):
         Exact for the most recently decoded chunk; for earlier chunks the byte range of the
         chunk (``bytes A-B``), so the mapping costs three integers per chunk.
         """
-        i = event_index - self._last_first
-        if 0 <= i < len(self._last_offsets):
-            return f"byte {int(self._last_offsets[i])}"
-        k = bisect.bisect_right(self._chunk_first, event_index) - 1
-        if k >= 0 and event_index < self._chunk_first[k] + self._chunk_bytes[k][0]:
-            _, a, b = self._chunk_bytes[k]
-            return f"event #{event_index}, bytes {a}-{b}"
-        return f"event #{event_index}"
+        return self._offsets.position_of(event_index)
 
     def metadata(self) -> dict[str, Any]:
         size = os.path.getsize(self.path)
