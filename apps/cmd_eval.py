@@ -9,6 +9,8 @@ from pathlib import Path
 
 
 def add_parser(sub) -> None:
+    from pcaflow.apps.common import add_verbosity_options
+    from pcaflow.vo.align import MAX_ALIGN_ROT_SIGMA_DEG, ON_DEGENERATE
     p = sub.add_parser("eval", help="trajectory errors (ATE, RPE, drift) of an estimate against "
                        "ground truth, with an HTML/Markdown report",
                        description="Arguments in evo's order: the reference (ground truth) "
@@ -33,11 +35,20 @@ def add_parser(sub) -> None:
     p.add_argument("--estimate-offset", action="store_true", help="estimate the time offset first "
                    "(angular-velocity correlation) and use it")
     p.add_argument("--rpe-delta", type=float, default=1.0, help="RPE time delta, s (default: %(default)s)")
+    p.add_argument("--max-align-sigma-deg", type=float, default=MAX_ALIGN_ROT_SIGMA_DEG,
+                   metavar="DEG", help="an alignment whose rotation the positions determine "
+                   "only to more than this (1 sigma, degrees) is degenerate: too short a path or "
+                   "too little motion across its main direction (default: %(default)s)")
+    p.add_argument("--on-degenerate", default="origin", choices=list(ON_DEGENERATE),
+                   help="what a degenerate alignment gets: origin = align the first pose instead "
+                   "(SE(3), or position and yaw for posyaw; evo's --align_origin), keep = keep it "
+                   "with the warning, error = stop (default: %(default)s)")
     p.add_argument("--gt-format", default=None, help="ground-truth format, if detection is wrong "
                    "(tum, ecd, euroc, motive, vicon, bag)")
     p.add_argument("--gt-t0", type=float, default=None, help="for Motive/Vicon exports: time of their "
                    "first frame in the recording's time base, s")
     p.add_argument("--gt-body", default=None, help="rigid body name in a mocap export")
+    add_verbosity_options(p)
     p.set_defaults(run=run)
 
 
@@ -62,6 +73,7 @@ def ref_and_est(args) -> tuple[str, str]:
 
 
 def run(args) -> int:
+    from pcaflow.apps.common import note
     from pcaflow.datasets.formats.trajectory_io import read_tum
     from pcaflow.datasets.registry import read_trajectory
     from pcaflow.vo.trajectory_metrics import evaluate_trajectory
@@ -75,15 +87,26 @@ def run(args) -> int:
         from pcaflow.vo.handeye import estimate_time_offset
         off = estimate_time_offset(est, gt, center_us=offset_us)
         offset_us = off.offset_us
-        print(f"estimated time offset: {off.offset_us / 1000:.3f} ms", file=sys.stderr)
+        note(args, f"estimated time offset: {off.offset_us / 1000:.3f} ms")
     e = evaluate_trajectory(est, gt, align=args.align, n_align=args.n_align,
                             max_diff_us=int(round(args.max_diff_ms * 1000)), offset_us=offset_us,
-                            rpe_delta_s=args.rpe_delta)
+                            rpe_delta_s=args.rpe_delta, max_align_rot_sigma_deg=args.max_align_sigma_deg,
+                            on_degenerate=args.on_degenerate)
+    for w in e.warnings:
+        note(args, f"pcaflow: warning: {w}")
     from pcaflow.apps.eval_report import error_summary, write_report
     summary = error_summary(e) if not args.report else write_report(
         e, Path(args.report), title="pcaflow trajectory evaluation", est_path=est_path, gt_path=ref_path)
     for k, v in summary.items():
-        print(f"{k:<40} {v:.6g}" if isinstance(v, float) else f"{k:<40} {v}")
+        if k == "rpe_segments":
+            for s in v:
+                name = f"rpe_over_{s['length_m']:g}m"
+                print(f"{name:<40} {s['trans_percent_median']:.6g} % of length, "
+                      f"{s['rot_deg_per_m_median']:.6g} deg/m (medians of {s['pairs']} pairs)")
+        elif k == "alignment_warning":
+            continue
+        else:
+            print(f"{k:<40} {v:.6g}" if isinstance(v, float) else f"{k:<40} {v}")
     if args.report:
-        print(f"report: {Path(args.report).resolve() / 'report.html'}", file=sys.stderr)
+        note(args, f"report: {Path(args.report).resolve() / 'report.html'}")
     return 0

@@ -18,30 +18,162 @@ from pcaflow.atomic import atomic_dir, atomic_open, atomic_path
 from pcaflow.vo.trajectory_metrics import TrajectoryErrors
 
 
+#: Readable names of the alignment methods.
+ALIGN_NAMES = {"sim3": "Sim(3)", "se3": "SE(3)", "posyaw": "position and yaw (4-DoF)",
+               "none": "none"}
+
+#: (readable name, unit) of each scalar of :func:`error_summary`, in the order of the tables;
+#: "{d}" is the RPE time delta.
+FIELDS = {
+    "alignment_requested": ("alignment requested", ""),
+    "alignment": ("alignment applied", ""),
+    "alignment_poses": ("poses the alignment used", ""),
+    "alignment_rot_sigma_deg": ("rotation uncertainty of the requested alignment (1 sigma)",
+                                "deg"),
+    "alignment_degenerate": ("alignment degenerate", ""),
+    "scale": ("scale of the alignment", ""),
+    "poses_compared": ("poses compared", ""),
+    "path_length_m": ("ground-truth path length", "m"),
+    "ate_trans_rmse_m": ("ATE translation RMSE", "m"),
+    "ate_trans_mean_m": ("ATE translation mean", "m"),
+    "ate_trans_max_m": ("ATE translation max", "m"),
+    "ate_trans_rmse_percent_of_path": ("ATE translation RMSE / path length", "%"),
+    "ate_rot_rmse_deg": ("ATE rotation RMSE", "deg"),
+    "drift_percent": ("drift: mean position error / path length", "%"),
+    "final_drift_percent": ("final position error / path length", "%"),
+    "rpe_delta_s": ("RPE time delta", "s"),
+    "rpe_pairs": ("RPE pose pairs", ""),
+    "rpe_trans_rmse_m": ("RPE translation RMSE over {d} s", "m"),
+    "rpe_rot_rmse_deg": ("RPE rotation RMSE over {d} s", "deg"),
+}
+
+
+def alignment_text(e: TrajectoryErrors) -> str:
+    """How the estimate was aligned, as a phrase for captions: "after Sim(3) alignment on 74
+    poses", "after aligning the first pose (SE(3))", "without alignment"."""
+    a = e.alignment
+    if a.method == "none":
+        return "without alignment"
+    if a.n_used == 1:
+        return f"after aligning the first pose ({ALIGN_NAMES[a.method]})"
+    return f"after {ALIGN_NAMES[a.method]} alignment on {a.n_used} poses"
+
+
+def _legend(e: TrajectoryErrors) -> str:
+    a = e.alignment
+    if a.method == "none":
+        return "estimate, not aligned"
+    return "estimate, first pose aligned" if a.n_used == 1 else \
+        f"estimate, {ALIGN_NAMES[a.method]}-aligned"
+
+
 def error_summary(e: TrajectoryErrors) -> dict:
-    """The headline numbers of an evaluation, as plain floats."""
+    """The numbers of an evaluation, typed: str for names, int for counts, bool, float (NaN
+    where undefined; :func:`json_ready` makes it null). ``rpe_segments``: one dict per
+    sub-trajectory length (``length_m``, ``fraction_of_path``, ``pairs``, medians of
+    ``trans_percent`` and ``rot_deg_per_m``). Keys and units: :data:`FIELDS`."""
+    c = e.alignment_check
     out = {
+        "alignment_requested": e.options.align,
         "alignment": e.alignment.method,
+        "alignment_poses": int(e.alignment.n_used),
+        "alignment_rot_sigma_deg": float(c.rot_sigma_deg) if c is not None else float("nan"),
+        "alignment_degenerate": bool(c is not None and c.degenerate),
+        "alignment_warning": c.message if c is not None else "",
         "scale": float(e.alignment.scale),
         "poses_compared": int(len(e.t_us)),
         "path_length_m": float(e.path_length_m),
         "ate_trans_rmse_m": float(e.ate_trans.rmse),
         "ate_trans_mean_m": float(e.ate_trans.mean),
         "ate_trans_max_m": float(e.ate_trans.max),
-        "ate_rot_rmse_deg": float(e.ate_rot.rmse),
         "ate_trans_rmse_percent_of_path": float(100 * e.ate_trans.rmse / e.path_length_m) if e.path_length_m > 0 else float("nan"),
+        "ate_rot_rmse_deg": float(e.ate_rot.rmse),
         "drift_percent": float(e.drift_percent),
         "final_drift_percent": float(e.final_drift_percent),
     }
     if e.rpe_time is not None and len(e.rpe_time.trans_m):
-        out["rpe_delta"] = f"{e.rpe_time.delta} {e.rpe_time.unit}"
+        out["rpe_delta_s"] = float(e.rpe_time.delta)
+        out["rpe_pairs"] = int(len(e.rpe_time.trans_m))
         out["rpe_trans_rmse_m"] = float(np.sqrt(np.mean(e.rpe_time.trans_m ** 2)))
         out["rpe_rot_rmse_deg"] = float(np.sqrt(np.mean(e.rpe_time.rot_deg ** 2)))
-    for s in e.rpe_segments:
-        if len(s.trans_percent):
-            out[f"rpe_{s.distance_m:g}m_trans_percent_median"] = float(np.median(s.trans_percent))
-            out[f"rpe_{s.distance_m:g}m_rot_deg_per_m_median"] = float(np.median(s.rot_deg_per_m))
+    out["rpe_segments"] = [
+        {"length_m": float(s.distance_m),
+         "fraction_of_path": None if s.fraction is None else float(s.fraction),
+         "pairs": int(s.n),
+         "trans_percent_median": float(np.median(s.trans_percent)),
+         "rot_deg_per_m_median": float(np.median(s.rot_deg_per_m))}
+        for s in e.rpe_segments if len(s.trans_percent)]
     return out
+
+
+def json_ready(value):
+    """``value`` with every non-finite float replaced by None (JSON has no NaN)."""
+    if isinstance(value, dict):
+        return {k: json_ready(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [json_ready(v) for v in value]
+    if isinstance(value, float) and not np.isfinite(value):
+        return None
+    return value
+
+
+def _value(v) -> str:
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        return "n/a" if not np.isfinite(v) else f"{v:.6g}"
+    return str(v)
+
+
+def summary_rows(summary: dict) -> list[tuple[str, str, str]]:
+    """(readable name, value, unit) of each scalar of ``summary``, in :data:`FIELDS` order."""
+    d = _value(summary.get("rpe_delta_s", ""))
+    rows = []
+    for k, (name, unit) in FIELDS.items():
+        if k in summary:
+            v = summary[k]
+            if k in ("alignment", "alignment_requested"):
+                v = ALIGN_NAMES.get(v, v) + (", first pose" if k == "alignment" and v != "none"
+                                             and summary.get("alignment_poses") == 1 else "")
+            rows.append((name.format(d=d), _value(v), unit))
+    return rows
+
+
+def segment_rows(summary: dict) -> list[tuple[str, str, str, str, str]]:
+    """Rows of the sub-trajectory table: length (m), share of the path (%), pairs, median
+    translation error (% of the length), median rotation error (deg/m)."""
+    return [(f"{s['length_m']:g}", "" if s["fraction_of_path"] is None
+             else f"{100 * s['fraction_of_path']:g}", str(s["pairs"]),
+             _value(s["trans_percent_median"]), _value(s["rot_deg_per_m_median"]))
+            for s in summary["rpe_segments"]]
+
+
+SEGMENT_HEADER = ("sub-trajectory length (m)", "share of path (%)", "pairs",
+                  "translation error, median (% of length)", "rotation error, median (deg/m)")
+
+
+def headline(summary: dict) -> str:
+    """One sentence: ATE as % of the path, rotation, drift and RPE, in evo's units."""
+    def f(k, fmt):
+        v = summary.get(k, float("nan"))
+        return "n/a" if not np.isfinite(v) else format(v, fmt)
+    al = summary["alignment"]
+    how = "without alignment" if al == "none" else f"after {ALIGN_NAMES.get(al, al)} alignment"
+    if al != "none" and summary["alignment_poses"] == 1:
+        how = f"after aligning the first pose ({ALIGN_NAMES.get(al, al)})"
+    text = (f"ATE {f('ate_trans_rmse_percent_of_path', '.3g')} % of the "
+            f"{f('path_length_m', '.3g')} m path ({f('ate_trans_rmse_m', '.3g')} m RMSE {how}"
+            + (f", scale {summary['scale']:.4g}" if al == "sim3" else "") + "), rotation "
+            f"{f('ate_rot_rmse_deg', '.3g')} deg RMSE, drift {f('drift_percent', '.3g')} % of "
+            f"the path")
+    if "rpe_delta_s" in summary:
+        text += (f", RPE over {summary['rpe_delta_s']:g} s {f('rpe_trans_rmse_m', '.3g')} m / "
+                 f"{f('rpe_rot_rmse_deg', '.3g')} deg RMSE")
+    return text + f"; {summary['poses_compared']} poses compared."
+
+
+#: Colour-blind safe colours (Okabe and Ito): ground truth black, estimate vermillion, blue.
+_GT, _EST, _ROT = "black", "#D55E00", "#0072B2"
 
 
 def _figures(e: TrajectoryErrors, est_full=None, gt_full=None):
@@ -50,41 +182,48 @@ def _figures(e: TrajectoryErrors, est_full=None, gt_full=None):
     import matplotlib.pyplot as plt
 
     figs = []
+    how = alignment_text(e)
     pe, pg = e.est_aligned.p_w_b, e.gt.p_w_b
     fig, axes = plt.subplots(1, 2, figsize=(10, 4.2))
     for ax, (i, j, name) in zip(axes, ((0, 1, "top view (x-y)"), (0, 2, "side view (x-z)"))):
-        ax.plot(pg[:, i], pg[:, j], "k-", lw=1.2, label="ground truth")
-        ax.plot(pe[:, i], pe[:, j], "-", color="tab:red", lw=1.0, label=f"estimate ({e.alignment.method})")
+        ax.plot(pg[:, i], pg[:, j], "-", color=_GT, lw=1.2, label="ground truth")
+        ax.plot(pe[:, i], pe[:, j], "--", color=_EST, lw=1.2, label=_legend(e))
         ax.set_aspect("equal", adjustable="datalim")
         ax.set_xlabel("xyz"[i] + " (m)")
         ax.set_ylabel("xyz"[j] + " (m)")
         ax.set_title(name)
+        ax.locator_params(nbins=6)
     axes[0].legend(fontsize=8)
     fig.tight_layout()
-    figs.append(("trajectory.png", fig, "Estimated trajectory against ground truth after alignment."))
+    caption = f"Estimated trajectory against ground truth, {how}."
+    figs.append(("trajectory.png", fig, caption))
 
     t = (e.t_us - e.t_us[0]) * 1e-6
     fig, axes = plt.subplots(2, 1, figsize=(8, 4.5), sharex=True)
-    axes[0].plot(t, e.ate_trans_m * 100, color="tab:red")
+    axes[0].plot(t, e.ate_trans_m * 100, color=_EST, label="translation")
     axes[0].set_ylabel("translation error (cm)")
-    axes[1].plot(t, e.ate_rot_deg, color="tab:blue")
+    axes[1].plot(t, e.ate_rot_deg, color=_ROT, label="rotation")
     axes[1].set_ylabel("rotation error (deg)")
     axes[1].set_xlabel(f"time since {e.t_us[0] * 1e-6:.6f} s (s)")
     fig.tight_layout()
-    figs.append(("errors_over_time.png", fig, "Absolute translation and rotation error over time."))
+    figs.append(("errors_over_time.png", fig, "Absolute translation and rotation error of each "
+                 f"pose over time, {how}."))
 
     segs = [s for s in e.rpe_segments if len(s.trans_percent)]
     if segs:
         fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
-        labels = [f"{s.distance_m:g} m" for s in segs]
+        labels = [f"{s.distance_m:g}" for s in segs]
         axes[0].boxplot([s.trans_percent for s in segs], tick_labels=labels, showfliers=False)
-        axes[0].set_ylabel("translation error (% of distance)")
+        axes[0].set_ylabel("translation error (% of length)")
         axes[1].boxplot([s.rot_deg_per_m for s in segs], tick_labels=labels, showfliers=False)
         axes[1].set_ylabel("rotation error (deg/m)")
         for ax in axes:
-            ax.set_xlabel("sub-trajectory length")
+            ax.set_xlabel("sub-trajectory length (m)")
         fig.tight_layout()
-        figs.append(("rpe_boxplots.png", fig, "Relative errors over sub-trajectories of 10-50 % of the path length."))
+        share = ", ".join(f"{100 * s.fraction:g}" for s in segs if s.fraction is not None)
+        figs.append(("rpe_boxplots.png", fig, "Relative errors over sub-trajectories "
+                     + (f"of {share} % of the path length" if share else "")
+                     + " (boxes: quartiles and median; whiskers: 1.5 IQR)."))
     return figs
 
 
@@ -98,16 +237,35 @@ def write_report(e: TrajectoryErrors, report_dir: Path, *, title: str, est_path:
         return _write_report(e, tmp, title=title, est_path=est_path, gt_path=gt_path)
 
 
+def _md_table(header, rows) -> list[str]:
+    return (["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+            + ["| " + " | ".join(r) + " |" for r in rows])
+
+
+def _html_table(header, rows) -> str:
+    head = "".join(f"<th>{html.escape(h)}</th>" for h in header)
+    body = "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>" for r in rows)
+    return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
+
+
 def _write_report(e: TrajectoryErrors, report_dir: Path, *, title: str, est_path: str,
                   gt_path: str) -> dict:
     import matplotlib.pyplot as plt
 
     summary = error_summary(e)
-    rows = [(k, v) for k, v in summary.items()]
+    rows = summary_rows(summary)
+    segs = segment_rows(summary)
+    header = ("quantity", "value", "unit")
+    lead = headline(summary)
+    warning = summary["alignment_warning"]
     md = [f"# {title}", "", f"Estimate: `{est_path}`  ", f"Ground truth: `{gt_path}`", "",
-          "| quantity | value |", "|---|---|"]
-    md += [f"| {k} | {v:.6g} |" if isinstance(v, float) else f"| {k} | {v} |" for k, v in rows]
-    md.append("")
+          f"**Summary.** {lead}", ""]
+    if warning:
+        md += [f"> **Warning:** {warning}.", ""]
+    md += _md_table(header, rows) + [""]
+    if segs:
+        md += ["Relative errors over sub-trajectories (rpg_trajectory_evaluation):", ""]
+        md += _md_table(SEGMENT_HEADER, segs) + [""]
     imgs = []
     for name, fig, caption in _figures(e):
         with atomic_path(report_dir / name) as tmp:
@@ -119,17 +277,20 @@ def _write_report(e: TrajectoryErrors, report_dir: Path, *, title: str, est_path
         md += [f"![{caption}]({name})", "", caption, ""]
     with atomic_open(report_dir / "report.md") as f:
         f.write("\n".join(md))
-    table = "".join(f"<tr><td>{html.escape(k)}</td><td>{v:.6g}</td></tr>" if isinstance(v, float)
-                    else f"<tr><td>{html.escape(k)}</td><td>{html.escape(str(v))}</td></tr>" for k, v in rows)
     figs = "".join(f'<figure><img src="data:image/png;base64,{b}" alt="{html.escape(c)}">'
                    f"<figcaption>{html.escape(c)}</figcaption></figure>" for _, c, b in imgs)
+    warn = (f"<p class='warn'><b>Warning:</b> {html.escape(warning)}.</p>" if warning else "")
+    seg_html = (f"<p>Relative errors over sub-trajectories (rpg_trajectory_evaluation):</p>"
+                f"{_html_table(SEGMENT_HEADER, segs)}" if segs else "")
     page = (f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
-            "<style>body{font-family:sans-serif;max-width:60em;margin:2em auto}td{padding:2px 10px}"
-            "table{border-collapse:collapse}tr:nth-child(even){background:#f3f3f3}img{max-width:100%}</style>"
+            "<style>body{font-family:sans-serif;max-width:60em;margin:2em auto}td,th{padding:2px 10px;"
+            "text-align:left}table{border-collapse:collapse;margin:1em 0}tr:nth-child(even){background:#f3f3f3}"
+            "img{max-width:100%}.warn{border-left:4px solid #D55E00;padding:0.5em 1em;background:#fff4ec}</style>"
             f"</head><body><h1>{html.escape(title)}</h1><p>Estimate: <code>{html.escape(est_path)}</code><br>"
-            f"Ground truth: <code>{html.escape(gt_path)}</code></p><table>{table}</table>{figs}</body></html>")
+            f"Ground truth: <code>{html.escape(gt_path)}</code></p><p><b>Summary.</b> {html.escape(lead)}</p>"
+            f"{warn}{_html_table(header, rows)}{seg_html}{figs}</body></html>")
     with atomic_open(report_dir / "report.html") as f:
         f.write(page)
     with atomic_open(report_dir / "errors.json") as f:
-        json.dump(summary, f, indent=2)
+        json.dump(json_ready(summary), f, indent=2, allow_nan=False)
     return summary

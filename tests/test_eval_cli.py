@@ -52,3 +52,65 @@ def test_eval_cli_says_when_reference_and_estimate_look_swapped(tmp_path):
                           str(tmp_path)], capture_output=True, text=True, timeout=300)
     assert res.returncode == 2 and "look swapped" in res.stderr and "REF EST" in res.stderr
     assert res.stderr.count("\n") == 1 and res.stdout == ""
+
+
+def _cli(*args):
+    return subprocess.run([sys.executable, "-m", "pcaflow.apps.cli", "eval", *map(str, args)],
+                          capture_output=True, text=True, timeout=300)
+
+
+def test_a_degenerate_alignment_is_reported_and_replaced(tmp_path):
+    """A 0.1 s clip that mostly rotates (9 mm of path): Sim(3) on its positions is not
+    determined; eval says so on stderr, in the report and in errors.json, and aligns the first
+    pose instead."""
+    n = 6
+    t = 1_000_000 + 20_000 * np.arange(n, dtype=np.int64)
+    s = np.arange(n) / (n - 1)
+    p = np.stack([0.009 * s, 0.001 * np.sin(3 * s), 0.0005 * s ** 2], axis=1)
+    rot = Rotation.from_rotvec(np.outer(s, np.radians([0.5, 3.0, 1.0])))
+    rng = np.random.default_rng(4)
+    write_ecd_groundtruth(tmp_path / "groundtruth.txt", Trajectory(t, p, rot.as_quat()))
+    write_tum(tmp_path / "est.txt", Trajectory(t, p + rng.normal(0, 0.0006, p.shape), rot.as_quat()))
+    res = _cli(tmp_path / "groundtruth.txt", tmp_path / "est.txt", "--report", tmp_path / "rep")
+    assert res.returncode == 0, res.stderr
+    assert "warning: sim3 alignment is degenerate" in res.stderr and "first pose" in res.stderr
+    summary = json.loads((tmp_path / "rep" / "errors.json").read_text())
+    assert summary["alignment_requested"] == "sim3" and summary["alignment"] == "se3"
+    assert summary["alignment_poses"] == 1 and summary["alignment_degenerate"] is True
+    assert summary["alignment_rot_sigma_deg"] > 2 and summary["ate_rot_rmse_deg"] < 1e-6
+    md = (tmp_path / "rep" / "report.md").read_text()
+    assert "**Warning:** sim3 alignment is degenerate" in md
+    assert "after aligning the first pose (SE(3))" in md
+    assert "alignment_degenerate" in res.stdout and "True" in res.stdout
+    res = _cli(tmp_path / "groundtruth.txt", tmp_path / "est.txt", "--on-degenerate", "error")
+    assert res.returncode == 2 and "degenerate" in res.stderr and "Traceback" not in res.stderr
+    res = _cli(tmp_path / "groundtruth.txt", tmp_path / "est.txt", "--on-degenerate", "keep")
+    assert res.returncode == 0 and "degenerate" in res.stderr
+    assert "alignment_poses                          6" in res.stdout
+
+
+def test_report_tables_have_headers_units_and_typed_numbers(tmp_path):
+    gt = _helix()
+    rng = np.random.default_rng(2)
+    est = Trajectory(gt.t_us, gt.p_w_b + rng.normal(0, 0.002, gt.p_w_b.shape), gt.quat_xyzw)
+    write_tum(tmp_path / "est.txt", est)
+    write_ecd_groundtruth(tmp_path / "groundtruth.txt", gt)
+    res = _cli(tmp_path, tmp_path / "est.txt", "--align", "none", "--report", tmp_path / "rep")
+    assert res.returncode == 0, res.stderr
+    assert "warning" not in res.stderr
+    summary = json.loads((tmp_path / "rep" / "errors.json").read_text())
+    # numbers are numbers: the RPE delta in seconds, not "1.0 s"
+    assert summary["rpe_delta_s"] == 1.0 and isinstance(summary["rpe_pairs"], int)
+    assert summary["alignment_degenerate"] is False and summary["alignment_warning"] == ""
+    segs = summary["rpe_segments"]
+    assert [s["fraction_of_path"] for s in segs] == [0.1, 0.2, 0.3, 0.4, 0.5]
+    assert all(isinstance(s["trans_percent_median"], float) for s in segs)
+    md = (tmp_path / "rep" / "report.md").read_text()
+    assert "| quantity | value | unit |" in md and "| ATE translation RMSE |" in md
+    assert "| RPE translation RMSE over 1 s |" in md and "rpe_0." not in md
+    assert "| sub-trajectory length (m) | share of path (%) |" in md
+    # no alignment: captions and legends say so
+    assert "after alignment" not in md and "without alignment" in md
+    assert md.index("**Summary.** ATE") < md.index("| quantity |")
+    html = (tmp_path / "rep" / "report.html").read_text()
+    assert "<th>quantity</th><th>value</th><th>unit</th>" in html

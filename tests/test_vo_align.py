@@ -6,7 +6,8 @@ from scipy.spatial.transform import Rotation
 
 from pcaflow.datasets.trajectory import Trajectory
 from pcaflow.errors import ConfigError, TrajectoryError
-from pcaflow.vo.align import (Alignment, align_trajectory, associate, best_yaw, nearest_matches,
+from pcaflow.vo.align import (Alignment, align_checked, align_trajectory, associate, best_yaw,
+                              nearest_matches,
                               umeyama, yaw_alignment)
 
 
@@ -251,3 +252,88 @@ def test_align_rejects_bad_options():
         align_trajectory(gt, gt[1:], "se3")
     a, out = align_trajectory(gt, gt, "none")
     assert a.scale == 1.0 and np.array_equal(out.p_w_b, gt.p_w_b)
+
+
+# -- degenerate alignments ------------------------------------------------------------------------
+def _short_rotating_clip(seed=4, n=6):
+    """A camera that mostly rotates: n poses 20 ms apart, about 9 mm of path and 3 degrees of
+    rotation (as the real ECD shapes_rotation clip), and an estimate whose positions carry
+    0.6 mm of noise and whose orientations 0.3 degrees."""
+    rng = np.random.default_rng(seed)
+    t = T0 + 20_000 * np.arange(n, dtype=np.int64)
+    s = np.arange(n) / (n - 1)
+    p = np.stack([0.009 * s, 0.001 * np.sin(3 * s), 0.0005 * s ** 2], axis=1)
+    rot = Rotation.from_rotvec(np.outer(s, np.radians([0.5, 3.0, 1.0])))
+    gt = Trajectory(t, p, rot.as_quat())
+    noise = Rotation.from_rotvec(np.radians(0.3) * rng.normal(size=(n, 3)) / np.sqrt(3))
+    est = Trajectory(t, p + rng.normal(0, 0.0006, p.shape), (rot * noise).as_quat())
+    return est, gt
+
+
+def test_a_well_excited_alignment_is_determined():
+    gt = smooth_trajectory(T0 + np.arange(0, 10_000_000, 50_000), seed=2)
+    rng = np.random.default_rng(2)
+    est = Trajectory(gt.t_us, gt.p_w_b + rng.normal(0, 0.01, gt.p_w_b.shape), gt.quat_xyzw)
+    for method in ("sim3", "se3", "posyaw"):
+        a, est_al, check = align_checked(est, gt, method)
+        assert not check.degenerate and check.message == "" and check.used == method
+        assert 0 < check.rot_sigma_deg < 0.5 and a.n_used == len(gt)
+        assert check.residual_m == pytest.approx(0.01, rel=0.15)
+
+
+def test_rotation_sigma_of_the_check_matches_the_spread_of_refits():
+    """The linearised 1-sigma about the least determined axis against 300 refits of a thin,
+    noisy point set (its principal axis x): within 25 %."""
+    rng = np.random.default_rng(7)
+    n = 40
+    p = np.stack([np.linspace(-1, 1, n), 0.05 * rng.normal(size=n), 0.03 * rng.normal(size=n)], 1)
+    gt = Trajectory(T0 + 10_000 * np.arange(n, dtype=np.int64), p, np.tile([0, 0, 0, 1.0], (n, 1)))
+    sigma = 0.004
+    angles, predicted = [], []
+    for _ in range(300):
+        est = Trajectory(gt.t_us, p + rng.normal(0, sigma, p.shape), gt.quat_xyzw)
+        a, _, check = align_checked(est, gt, "se3", limit_deg=90)
+        angles.append(Rotation.from_matrix(a.R_gt_est).as_rotvec()[0])
+        predicted.append(check.rot_sigma_deg)
+    assert np.degrees(np.std(angles)) == pytest.approx(np.median(predicted), rel=0.25)
+
+
+def test_a_short_rotating_clip_falls_back_to_the_first_pose():
+    est, gt = _short_rotating_clip()
+    kept, kept_al, check = align_checked(est, gt, "sim3", on_degenerate="keep")
+    assert check.degenerate and check.used == "sim3" and check.rot_sigma_deg > 2.0
+    # the position fit turns the estimate far away from the orientations it should match
+    kept_rot = np.degrees((kept_al.rotations().inv() * gt.rotations()).magnitude()).max()
+    assert kept_rot > 10
+    a, est_al, check = align_checked(est, gt, "sim3")
+    assert check.degenerate and check.used == "se3" and a.n_used == 1 and a.scale == 1.0
+    assert "degenerate" in check.message and "first pose" in check.message
+    assert "limit 2 deg" in check.message and "6 poses" in check.message
+    origin_rot = np.degrees((est_al.rotations().inv() * gt.rotations()).magnitude()).max()
+    assert origin_rot < 1.5
+    np.testing.assert_allclose(est_al.p_w_b[0], gt.p_w_b[0], atol=1e-12)
+    with pytest.raises(TrajectoryError, match="degenerate"):
+        align_checked(est, gt, "sim3", on_degenerate="error")
+    a, _, check = align_checked(est, gt, "posyaw")
+    assert check.used == "posyaw" and a.n_used == 1 and "position and yaw" in check.action
+
+
+def test_alignments_the_fit_cannot_make_are_degenerate_too():
+    gt = smooth_trajectory(T0 + np.arange(0, 2_000_000, 100_000))
+    a, est_al, check = align_checked(gt[:2], gt[:2], "sim3")
+    assert check.degenerate and "at least 3" in check.message and a.n_used == 1
+    line = Trajectory(gt.t_us, np.outer(np.arange(len(gt)), [1.0, 0, 0]), gt.quat_xyzw)
+    a, _, check = align_checked(line, line, "se3")
+    assert "collinear" in check.reason and check.used == "se3" and a.n_used == 1
+    with pytest.raises(TrajectoryError, match="collinear"):
+        align_checked(line, line, "se3", on_degenerate="keep")
+    # the check never excuses a wrong option
+    with pytest.raises(ConfigError, match="n_align"):
+        align_checked(gt, gt, "sim3", n_align=0)
+    with pytest.raises(ConfigError, match="on_degenerate"):
+        align_checked(gt, gt, "sim3", on_degenerate="ignore")
+    with pytest.raises(ConfigError, match="alignment method"):
+        align_checked(gt, gt, "sim4")
+    # "none" and one-pose alignments are always determined
+    assert not align_checked(gt[:2], gt[:2], "none")[2].degenerate
+    assert not align_checked(gt[:2], gt[:2], "se3", n_align=1)[2].degenerate

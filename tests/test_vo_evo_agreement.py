@@ -122,7 +122,11 @@ def test_ate_matches_evo(data, align, correct_scale, n_align):
     ref_e, est_e = evo_pair(est, gt)
     est_e = copy.deepcopy(est_e)
     est_e.align(ref_e, correct_scale=correct_scale, n=-1 if n_align is None else n_align)
-    ours = evaluate_trajectory(est, gt, align=align, n_align=n_align)
+    # evo aligns whatever it is given; the first 40 poses (1.3 s) determine the rotation only
+    # to 6 deg (Sim(3)) and 64 deg (SE(3) of a 0.37-scaled estimate), which our check would
+    # replace by the first pose's: keep them to compare the arithmetic
+    ours = evaluate_trajectory(est, gt, align=align, n_align=n_align, on_degenerate="keep")
+    assert ours.alignment_check.degenerate == (n_align is not None or align == "se3")
     for relation, value in ((metrics.PoseRelation.translation_part, ours.ate_trans_rmse_m),
                             (metrics.PoseRelation.rotation_angle_deg, ours.ate_rot_rmse_deg)):
         ape = metrics.APE(relation)

@@ -131,7 +131,36 @@ def test_constant_rotation_error_is_the_ate_rotation():
 def test_straight_line_cannot_be_rotationally_aligned():
     gt = straight_line(5.0)
     with pytest.raises(TrajectoryError, match="collinear"):
-        evaluate_trajectory(gt, gt, align="se3")
+        evaluate_trajectory(gt, gt, align="se3", on_degenerate="keep")
+    with pytest.raises(TrajectoryError, match="degenerate.*collinear"):
+        evaluate_trajectory(gt, gt, align="se3", on_degenerate="error")
+    # by default the first pose is aligned instead, and the result says so
+    e = evaluate_trajectory(gt, gt, align="se3")
+    assert e.alignment.n_used == 1 and e.alignment.method == "se3"
+    assert len(e.warnings) == 1 and "collinear" in e.warnings[0] and e.ate_trans.max < 1e-12
+
+
+@pytest.mark.realdata
+def test_a_short_real_mocap_clip_is_not_turned_by_a_degenerate_sim3(shared_data):
+    """The issue's case: 0.1 s of the real ECD shapes_rotation mocap (5 poses 20 ms apart, as
+    the VO's keyframes) against an estimate with 0.5 mm of position and 0.3 deg of rotation
+    noise. Sim(3) on those positions turns the estimate by degrees (5.1 deg with this seed; the
+    check puts its 1-sigma at 18 deg); the check says so and aligns the first pose, whose
+    rotation error is the noise's."""
+    from pcaflow.datasets.registry import read_trajectory
+    gt = read_trajectory(shared_data / "ecd_mocap" / "shapes_rotation_2s" / "groundtruth.txt")
+    t = gt.t_us[0] + 600_000 + 20_000 * np.arange(5, dtype=np.int64)
+    ref = Trajectory(t, gt.interpolate(t).p_w_b, gt.interpolate(t).quat_xyzw)
+    rng = np.random.default_rng(5)
+    noise = Rotation.from_rotvec(np.radians(0.3) * rng.normal(size=(5, 3)) / np.sqrt(3))
+    est = Trajectory(t, ref.p_w_b + rng.normal(0, 0.0005, (5, 3)),
+                     (ref.rotations() * noise).as_quat())
+    kept = evaluate_trajectory(est, gt, align="sim3", on_degenerate="keep")
+    assert kept.alignment_check.degenerate and kept.ate_rot.rmse > 3
+    e = evaluate_trajectory(est, gt, align="sim3")
+    none = evaluate_trajectory(est, gt, align="none")
+    assert e.alignment.n_used == 1 and e.warnings and "first pose" in e.warnings[0]
+    assert e.ate_rot.rmse < 1.0 and none.ate_rot.rmse < 1.0
 
 
 # -- time offset, association in evaluate ---------------------------------------------------------

@@ -306,3 +306,163 @@ def align_trajectory(est: Trajectory, gt: Trajectory, method: str = "sim3",
         R, t, s = umeyama(est.p_w_b[:m], gt.p_w_b[:m], with_scale=method == "sim3", path=path)
         a = Alignment(method, R, t, s, m)
     return a, a.apply(est)
+
+
+# -- is the alignment determined? -------------------------------------------------------------
+#: Largest 1-sigma uncertainty (degrees) of an alignment's rotation about its least determined
+#: axis for which the alignment counts as determined. The alignment's rotation error goes into
+#: every pose's rotation error; a well-excited run gives tenths of a degree (0.19 deg on the
+#: simulator's 1.5 s 6-DoF run), a 1.5 s real ECD clip that only rotates 22 deg.
+MAX_ALIGN_ROT_SIGMA_DEG = 2.0
+#: What :func:`align_checked` does with a degenerate alignment: "origin" aligns the first pose
+#: instead (evo's ``--align_origin``: ``T_gt0 T_est0^-1``; for "posyaw" its position and yaw),
+#: "keep" keeps the requested one (the check still says it is degenerate), "error" raises.
+ON_DEGENERATE = ("origin", "keep", "error")
+#: Parameters of each fitted alignment (rotation, translation, scale).
+_ALIGN_DOF = {"sim3": 7, "se3": 6, "posyaw": 4}
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class AlignmentCheck:
+    """How well the positions used determine an alignment (:func:`check_alignment`).
+
+    ``requested``: the method asked for; ``n_used``: poses the fit used; ``path_length_m``,
+    ``spread_m``: ground-truth path over those poses and the RMS distance of their positions
+    from their centroid (m); ``singular_values_m2``: (3,) of Umeyama's centred cross-covariance
+    of the positions used (eq. 38, m^2; a small second one: collinear, a small first one: they
+    coincide); ``residual_m``: per-coordinate RMS residual of the fit, over its ``3 n - dof``
+    degrees of freedom (m); ``rot_sigma_deg``: linearised 1-sigma of the fitted rotation about
+    its least determined axis (deg; see :func:`check_alignment`); ``limit_deg``: the limit it
+    was held to; ``degenerate``, ``reason`` (why, "" when determined); ``action``: what was
+    done instead ("" when nothing was); ``used``: the method of the alignment applied.
+    """
+
+    requested: str
+    n_used: int
+    path_length_m: float
+    spread_m: float
+    singular_values_m2: np.ndarray
+    residual_m: float
+    rot_sigma_deg: float
+    limit_deg: float
+    degenerate: bool
+    reason: str = ""
+    action: str = ""
+    used: str = ""
+
+    @property
+    def message(self) -> str:
+        """One line for the user: "" when the alignment is determined."""
+        if not self.degenerate:
+            return ""
+        return f"{self.requested} alignment is degenerate: {self.reason}" + \
+            (f"; {self.action}" if self.action else "")
+
+
+def _length(x_m: float) -> str:
+    return f"{x_m:.3g} m" if abs(x_m) >= 1 else f"{x_m * 1000:.3g} mm"
+
+
+def check_alignment(est: Trajectory, gt: Trajectory, alignment: Alignment, *,
+                    limit_deg: float = MAX_ALIGN_ROT_SIGMA_DEG) -> AlignmentCheck:
+    """Whether the first ``alignment.n_used`` positions of associated ``est`` and ``gt``
+    determine ``alignment`` (fitted by :func:`align_trajectory`).
+
+    A position fit determines a rotation only as far as the points spread across each axis:
+    with residual ``sigma`` per coordinate (``|gt - S est|^2`` summed over the ``n`` poses,
+    over ``3 n - dof`` degrees of freedom, dof 7 / 6 / 4), the rotation's information about
+    an axis is ``n (tr C - u^T C u) / sigma^2`` for the covariance ``C`` of the aligned
+    positions, least about the principal axis: ``sigma_theta = sigma / sqrt(n (l2 + l3))``
+    (eigenvalues l1 >= l2 >= l3 of C); for "posyaw" ``sigma / sqrt(n (Cxx + Cyy))``. A Sim(3)
+    scale's relative 1-sigma, ``sigma / sqrt(n tr C)``, is never larger than ``sigma_theta``
+    in radians, so the rotation decides. Degenerate when ``sigma_theta > limit_deg``, or when
+    there are no residual degrees of freedom to tell. "none" and one-pose alignments are
+    always determined.
+    """
+    m = alignment.n_used
+    pe, pg = est.p_w_b[:m], gt.p_w_b[:m]
+    length = float(np.linalg.norm(np.diff(pg, axis=0), axis=1).sum()) if m > 1 else 0.0
+    spread = float(np.sqrt(np.mean(np.sum((pg - pg.mean(axis=0)) ** 2, axis=1)))) if m else 0.0
+    sv = (np.linalg.svd((pg - pg.mean(axis=0)).T @ (pe - pe.mean(axis=0)) / m, compute_uv=False)
+          if m else np.zeros(3))
+    base = dict(requested=alignment.method, n_used=m, path_length_m=length, spread_m=spread,
+                singular_values_m2=sv, limit_deg=float(limit_deg), used=alignment.method)
+    dof = _ALIGN_DOF.get(alignment.method)
+    if dof is None or m <= 1:
+        return AlignmentCheck(**base, residual_m=float("nan"), rot_sigma_deg=0.0, degenerate=False)
+    model = alignment.scale * pe @ alignment.R_gt_est.T + alignment.t_gt_est_m
+    free = 3 * m - dof
+    if free < 1:
+        return AlignmentCheck(**base, residual_m=float("nan"), rot_sigma_deg=float("inf"),
+                              degenerate=True, reason=f"{m} poses leave no residual to tell "
+                              f"whether its {dof} parameters are determined")
+    sigma = float(np.sqrt(np.sum((pg - model) ** 2) / free))
+    xa = model - model.mean(axis=0)
+    C = xa.T @ xa / m
+    if alignment.method == "posyaw":
+        info = m * (C[0, 0] + C[1, 1])
+        across = "in x-y"
+    else:
+        lam = np.sort(np.linalg.eigvalsh(C))
+        info = m * max(lam[0] + lam[1], 0.0)
+        across = "across their main axis"
+    rot_sigma = float(np.degrees(sigma / np.sqrt(info))) if info > 0 else float("inf")
+    if sigma == 0.0:
+        rot_sigma = 0.0
+    bad = not rot_sigma <= limit_deg
+    reason = ""
+    if bad:
+        reason = (f"the {m} poses used move {_length(length)} (ground truth) and spread "
+                  f"{_length(float(np.sqrt(info / m)))} {across}: they determine its rotation "
+                  f"only to ±{rot_sigma:.3g} deg (1 sigma; limit {limit_deg:g} deg) at a "
+                  f"residual of {_length(sigma)}")
+    return AlignmentCheck(**base, residual_m=sigma, rot_sigma_deg=rot_sigma, degenerate=bad,
+                          reason=reason)
+
+
+def align_checked(est: Trajectory, gt: Trajectory, method: str = "sim3",
+                  n_align: int | None = None, *, limit_deg: float = MAX_ALIGN_ROT_SIGMA_DEG,
+                  on_degenerate: str = "origin") -> tuple[Alignment, Trajectory, AlignmentCheck]:
+    """:func:`align_trajectory`, then :func:`check_alignment`; a degenerate alignment (also
+    one the fit cannot make: fewer than 3 poses, collinear or coinciding positions) is handled
+    as ``on_degenerate`` says (:data:`ON_DEGENERATE`): "origin" aligns the first pose instead
+    (SE(3) ``T_gt0 T_est0^-1``, scale 1; for "posyaw" the first position and yaw), "keep"
+    keeps it (raising the fit's own error when there is none), "error" raises
+    TrajectoryError. Returns the alignment applied, the aligned estimate and the check (its
+    ``action`` and ``used`` say what was done)."""
+    if on_degenerate not in ON_DEGENERATE:
+        raise ConfigError(f"on_degenerate {on_degenerate!r}; expected one of {ON_DEGENERATE}")
+    if not (np.isfinite(limit_deg) and limit_deg > 0):
+        raise ConfigError(f"the alignment's rotation limit must be positive degrees, got "
+                          f"{limit_deg!r}")
+    if n_align is not None and (isinstance(n_align, bool) or int(n_align) != n_align
+                                or n_align < 1):
+        raise ConfigError(f"n_align must be a positive integer or None, got {n_align!r}")
+    m = len(est) if n_align is None else min(int(n_align), len(est))
+    try:
+        if method in ("sim3", "se3") and 1 < m < 3:
+            raise TrajectoryError(est.info.get("path"), f"{m} poses to align: a {method} fit "
+                                  "needs at least 3")
+        a, est_al = align_trajectory(est, gt, method, n_align)
+        check = check_alignment(est, gt, a, limit_deg=limit_deg)
+        failed = None
+    except (TrajectoryError, ConfigError) as exc:
+        if method not in ALIGN_METHODS or on_degenerate == "keep":
+            raise
+        a = est_al = None
+        failed = exc
+        check = AlignmentCheck(method, m, float("nan"), float("nan"), np.full(3, np.nan),
+                               float("nan"), float("inf"), float(limit_deg), True,
+                               reason=str(getattr(exc, "detail", exc)))
+    if not check.degenerate or on_degenerate == "keep":
+        return a, est_al, check
+    if on_degenerate == "error":
+        raise TrajectoryError(est.info.get("path"), check.message + " (align on more poses, "
+                              "choose another alignment, or accept the first pose's)") from failed
+    first = "posyaw" if method == "posyaw" else "se3"
+    a, est_al = align_trajectory(est, gt, first, n_align=1)
+    what = ("its position and yaw" if first == "posyaw"
+            else "SE(3), scale 1, as evo's --align_origin")
+    check = dataclasses.replace(check, used=first, action=f"aligned the first pose instead "
+                                f"({what})")
+    return a, est_al, check

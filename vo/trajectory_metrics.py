@@ -30,8 +30,9 @@ from scipy.spatial.transform import Rotation
 
 from pcaflow.datasets.trajectory import Trajectory
 from pcaflow.errors import ConfigError
-from pcaflow.vo.align import (ALIGN_METHODS, ASSOCIATION_METHODS, DEFAULT_MAX_DIFF_US, Alignment,
-                              Association, align_trajectory, associate)
+from pcaflow.vo.align import (ALIGN_METHODS, ASSOCIATION_METHODS, DEFAULT_MAX_DIFF_US,
+                              MAX_ALIGN_ROT_SIGMA_DEG, ON_DEGENERATE, Alignment, AlignmentCheck,
+                              Association, align_checked, associate)
 
 #: Sub-trajectory lengths as fractions of the path (rpg_trajectory_evaluation's default).
 DEFAULT_RPE_FRACTIONS = (0.1, 0.2, 0.3, 0.4, 0.5)
@@ -316,7 +317,10 @@ class EvaluationOptions:
     to the estimate's times, int us; ``association``: "nearest" or "interpolate";
     ``rpe_fractions``: sub-trajectory lengths as fractions of the path (0.1 ... 0.5);
     ``rpe_delta_s``: RPE time delta, seconds (None: no time RPE); ``rpe_all_pairs``: every
-    start pose (True) or consecutive non-overlapping pairs.
+    start pose (True) or consecutive non-overlapping pairs; ``max_align_rot_sigma_deg``: the
+    largest 1-sigma of the alignment's rotation for which it counts as determined (2 deg);
+    ``on_degenerate``: what a degenerate alignment gets, "origin" (the first pose's instead,
+    the default), "keep" or "error" (:func:`~pcaflow.vo.align.align_checked`).
     """
 
     align: str = "sim3"
@@ -327,6 +331,8 @@ class EvaluationOptions:
     rpe_fractions: tuple[float, ...] = DEFAULT_RPE_FRACTIONS
     rpe_delta_s: float | None = 1.0
     rpe_all_pairs: bool = True
+    max_align_rot_sigma_deg: float = MAX_ALIGN_ROT_SIGMA_DEG
+    on_degenerate: str = "origin"
 
     def __post_init__(self):
         if self.align not in ALIGN_METHODS:
@@ -341,6 +347,12 @@ class EvaluationOptions:
         if self.rpe_delta_s is not None and not (np.isfinite(self.rpe_delta_s)
                                                  and self.rpe_delta_s > 0):
             raise ConfigError(f"RPE time delta must be positive seconds, got {self.rpe_delta_s!r}")
+        if self.on_degenerate not in ON_DEGENERATE:
+            raise ConfigError(f"on_degenerate {self.on_degenerate!r}; expected one of "
+                              f"{ON_DEGENERATE}")
+        if not (np.isfinite(self.max_align_rot_sigma_deg) and self.max_align_rot_sigma_deg > 0):
+            raise ConfigError(f"max_align_rot_sigma_deg must be positive degrees, got "
+                              f"{self.max_align_rot_sigma_deg!r}")
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -355,7 +367,9 @@ class TrajectoryErrors:
     associated poses. ``drift_percent``: ``100 mean(ate_trans_m) / path_length_m``;
     ``final_drift_percent``: ``100 ate_trans_m[-1] / path_length_m``. ``rpe_time``: relative
     errors over ``rpe_delta_s`` (None when not asked for); ``rpe_segments``: one
-    :class:`SegmentErrors` per sub-trajectory length.
+    :class:`SegmentErrors` per sub-trajectory length. ``alignment_check``: whether the
+    requested alignment was determined and what was done instead
+    (:class:`~pcaflow.vo.align.AlignmentCheck`; its ``message`` is the warning to show).
     """
 
     options: EvaluationOptions
@@ -373,6 +387,13 @@ class TrajectoryErrors:
     final_drift_percent: float
     rpe_time: RelativeErrors | None
     rpe_segments: tuple[SegmentErrors, ...]
+    alignment_check: AlignmentCheck | None = None
+
+    @property
+    def warnings(self) -> tuple[str, ...]:
+        """What a reader of these numbers must be told (a degenerate alignment)."""
+        c = self.alignment_check
+        return (c.message,) if c is not None and c.degenerate else ()
 
     @property
     def ate_trans_rmse_m(self) -> float:
@@ -393,11 +414,17 @@ def evaluate_trajectory(est: Trajectory, gt: Trajectory, *, align: str = "sim3",
                         n_align: int | None = None, max_diff_us: int = DEFAULT_MAX_DIFF_US,
                         offset_us: int = 0, association: str = "nearest",
                         rpe_fractions=DEFAULT_RPE_FRACTIONS, rpe_delta_s: float | None = 1.0,
-                        rpe_all_pairs: bool = True) -> TrajectoryErrors:
+                        rpe_all_pairs: bool = True,
+                        max_align_rot_sigma_deg: float = MAX_ALIGN_ROT_SIGMA_DEG,
+                        on_degenerate: str = "origin") -> TrajectoryErrors:
     """Associate, align and compute every error of ``est`` against ``gt``.
 
     ``align``: "sim3", "se3", "posyaw" or "none" with ``n_align`` poses (None: all), see
-    :func:`~pcaflow.vo.align.align_trajectory`; ``max_diff_us``, ``offset_us`` (added to the
+    :func:`~pcaflow.vo.align.align_trajectory`; an alignment the positions do not determine
+    (rotation 1-sigma above ``max_align_rot_sigma_deg``, too few or collinear poses) is
+    replaced by the first pose's, kept, or refused as ``on_degenerate`` says
+    (:func:`~pcaflow.vo.align.align_checked`; ``alignment_check`` of the result tells);
+    ``max_diff_us``, ``offset_us`` (added to the
     estimate's times), ``association`` ("nearest" or "interpolate"): see
     :func:`~pcaflow.vo.align.associate`. Relative errors are computed on the aligned estimate
     (so a Sim(3) alignment corrects their scale; SE(3) and yaw alignments do not change them):
@@ -408,9 +435,12 @@ def evaluate_trajectory(est: Trajectory, gt: Trajectory, *, align: str = "sim3",
     **dataclasses.asdict(options))``.
     """
     o = EvaluationOptions(align, n_align, max_diff_us, offset_us, association,
-                          tuple(rpe_fractions), rpe_delta_s, rpe_all_pairs)
+                          tuple(rpe_fractions), rpe_delta_s, rpe_all_pairs,
+                          max_align_rot_sigma_deg, on_degenerate)
     a = associate(est, gt, max_diff_us=o.max_diff_us, offset_us=o.offset_us, method=o.association)
-    alignment, est_al = align_trajectory(a.est, a.gt, o.align, o.n_align)
+    alignment, est_al, check = align_checked(a.est, a.gt, o.align, o.n_align,
+                                             limit_deg=o.max_align_rot_sigma_deg,
+                                             on_degenerate=o.on_degenerate)
     gt_a = a.gt
     trans, rot = absolute_errors(est_al, gt_a)
     length = path_length(gt_a.p_w_b)
@@ -429,4 +459,4 @@ def evaluate_trajectory(est: Trajectory, gt: Trajectory, *, align: str = "sim3",
                      if d > 0)
     return TrajectoryErrors(o, a, alignment, est_al, gt_a, est_al.t_us.copy(), trans, rot,
                             ErrorStats.of(trans), ErrorStats.of(rot), length, drift, final,
-                            rpe_time, segments)
+                            rpe_time, segments, check)
