@@ -95,6 +95,16 @@ def event_total(source) -> int | None:
     return None
 
 
+def _bar_width() -> dict:
+    """tqdm's size options: follow the terminal, or 80 x 24 where it reports 0 x 0 (a
+    pseudo-terminal nobody sized: tqdm would take 0 rows and hide the bar)."""
+    try:
+        cols = os.get_terminal_size(sys.stderr.fileno()).columns
+    except (OSError, ValueError):
+        cols = 0
+    return {"dynamic_ncols": True} if cols > 0 else {"ncols": 80, "nrows": 24}
+
+
 class Progress:
     """A progress bar on stderr (tqdm): with a total, the bar, %, ETA and rate (events/s);
     without one, the count and rate.
@@ -115,7 +125,7 @@ class Progress:
         fmt = ("{desc}: {percentage:3.0f}%|{bar}| [{elapsed}<{remaining}]" if fraction else None)
         self._bar = tqdm(total=total or None, desc=label, unit=" " + unit.lstrip() if not fraction else unit,
                          unit_scale=not fraction, file=sys.stderr, disable=not self.enabled,
-                         mininterval=0.2, dynamic_ncols=True, leave=True,
+                         mininterval=0.2, leave=True, **_bar_width(),
                          **({"bar_format": fmt} if fmt else {}))
 
     def __call__(self, value: float) -> None:
@@ -149,7 +159,7 @@ class Steps:
             return
         from tqdm import tqdm
         if self._bar is None:
-            self._bar = tqdm(total=n, desc=self.label, file=sys.stderr, dynamic_ncols=True,
+            self._bar = tqdm(total=n, desc=self.label, file=sys.stderr, **_bar_width(),
                              bar_format="{desc}: {n_fmt} of {total_fmt}{postfix} |{bar}| "
                                         "[{elapsed}<{remaining}]")
         self._bar.total = n

@@ -142,3 +142,41 @@ def test_help_teaches_without_markup(name):
 def test_unknown_option_shows_the_commands_usage():
     res = pcaflow("flow", "seq", "--out", "x.npz", "--bogus", check=False)
     assert res.returncode == 2 and "usage: pcaflow flow" in res.stderr and "--bogus" in res.stderr
+
+
+def _on_a_terminal(*args, size=(24, 100)):
+    """Run the CLI with stderr on a pseudo-terminal of ``size`` (rows, columns; 0 x 0 as an
+    unsized one); returns (exit code, what the terminal showed, stdout)."""
+    import fcntl
+    import os
+    import pty
+    import struct
+    import termios
+    master, slave = pty.openpty()
+    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", *size, 0, 0))
+    proc = subprocess.Popen([sys.executable, "-m", "pcaflow.apps.cli", *map(str, args)],
+                            stdout=subprocess.PIPE, stderr=slave, text=True)
+    os.close(slave)
+    out, shown = proc.communicate(timeout=600)[0], b""
+    while True:
+        try:
+            data = os.read(master, 1 << 16)
+        except OSError:
+            break
+        if not data:
+            break
+        shown += data
+    os.close(master)
+    return proc.returncode, shown.decode("utf-8", "replace"), out
+
+
+@pytest.mark.parametrize("size", [(24, 100), (0, 0)])
+def test_convert_to_h5_shows_a_bar_on_a_terminal_only(shared_data, tmp_path, size):
+    src = shared_data / "ecd_mocap" / "shapes_rotation_2s"
+    code, shown, _ = _on_a_terminal("convert", src, tmp_path / "a.h5", size=size)
+    assert code == 0 and "converting: 100%" in shown and "20.0k/20.0k" in shown
+    assert "events/s" in shown and "wrote" in shown
+    code, shown, _ = _on_a_terminal("convert", src, tmp_path / "b.h5", "--quiet", size=size)
+    assert code == 0 and shown == ""
+    res = pcaflow("convert", src, tmp_path / "c.h5", "--compression", "blosc")
+    assert "converting" not in res.stderr and res.stderr.startswith("wrote")

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import h5py
 import hdf5plugin
 import numpy as np
@@ -262,3 +265,50 @@ def test_off_sensor(tmp_path):
     assert src.read().x.tolist() == [10, 99]
     assert src.repairs["dropped_off_sensor"] == 2
     assert hdf5.open_events(path, width=200, height=200).read().equals(ev)
+
+
+# -- convert to HDF5: compression and progress ----------------------------------------------------
+
+@pytest.mark.parametrize("compression, filters", [(None, ["shuffle", "deflate"]),
+                                                  ("gzip", ["shuffle", "deflate"]),
+                                                  ("blosc", ["blosc"]), ("none", [])])
+def test_convert_compressions_and_what_reads_them(tmp_path, compression, filters):
+    from pcaflow.datasets.convert import convert
+    rng = np.random.default_rng(8)
+    n = 200_000
+    ev = EventArray.from_arrays(np.sort(rng.integers(0, 3_000_000, n)) + 10**9, rng.integers(0, 240, n),
+                    rng.integers(0, 180, n), rng.choice([-1, 1], n), 240, 180)
+    src = tmp_path / "in.h5"
+    hdf5.write_h5(src, ev, compression=None)
+    out = tmp_path / "out.h5"
+    seen = []
+    convert(src, out, compression=compression, progress=seen.append)
+    assert seen and seen[-1] == n
+    with h5py.File(out) as f:
+        assert hdf5._filter_names(f["events/x"]) == filters
+    assert np.array_equal(hdf5.open_events(out).read().t, ev.t)
+    # gzip and none open in an h5py that has never seen hdf5plugin's filters
+    code = ("import h5py, sys; f = h5py.File(sys.argv[1]); print(int(f['events/x'][:].sum()))")
+    res = subprocess.run([sys.executable, "-c", code, str(out)], capture_output=True, text=True,
+                         timeout=120)
+    if compression == "blosc":
+        assert res.returncode != 0
+    else:
+        assert res.returncode == 0 and int(res.stdout) == int(ev.x.astype(np.int64).sum())
+
+
+def test_write_h5_reports_progress_per_chunk(tmp_path):
+    ev = EventArray.from_arrays(np.arange(10**6, 10**6 + 2_500), np.zeros(2_500), np.zeros(2_500),
+                                np.ones(2_500), 4, 4)
+    seen = []
+    assert hdf5.write_h5(tmp_path / "e.h5", ev, chunk_events=1_000, progress=seen.append) == 2_500
+    assert seen == [1_000, 2_000, 2_500]
+
+
+def test_convert_refuses_compression_it_cannot_apply(tmp_path):
+    from pcaflow.datasets.convert import convert
+    hdf5.write_h5(tmp_path / "in.h5", EventArray.empty(4, 4))
+    with pytest.raises(ConfigError, match="for HDF5 outputs"):
+        convert(tmp_path / "in.h5", tmp_path / "out.txt", compression="gzip")
+    with pytest.raises(ConfigError, match="expected one of gzip, blosc, none"):
+        convert(tmp_path / "in.h5", tmp_path / "out.h5", compression="lzma")

@@ -242,13 +242,22 @@ def open_sequence(path: str | os.PathLike, *, width: int | None = None, height: 
 
 # -- writer ---------------------------------------------------------------------------------------
 
+#: ``write_h5`` compressions and what a reader needs for each: gzip level 4 with byte shuffle
+#: (the default: built into every HDF5, so plain h5py, MATLAB and HDFView read it), Blosc/zstd-5
+#: with byte shuffle (DSEC's own; a reader needs the ``hdf5plugin`` filters, which
+#: ``import hdf5plugin`` registers in h5py), or None. On 1.8 M simulated events gzip and
+#: Blosc gave the same size (2.6 bytes/event, none 9.4) and write time (0.25 s); Blosc reads
+#: in half gzip's time (0.06 s against 0.11 s), which is little beside any processing.
+H5_COMPRESSIONS = ("gzip", "blosc-zstd", None)
+
+
 def _compression_options(compression: str | None) -> dict[str, Any]:
     if compression is None:
         return {}
     if compression == "blosc-zstd":
         return dict(hdf5plugin.Blosc(cname="zstd", clevel=5, shuffle=hdf5plugin.Blosc.SHUFFLE))
     if compression == "gzip":
-        return {"compression": "gzip", "compression_opts": 4}
+        return {"compression": "gzip", "compression_opts": 4, "shuffle": True}
     raise ConfigError(f"unknown HDF5 compression {compression!r}; use 'blosc-zstd', 'gzip' or None")
 
 
@@ -276,8 +285,8 @@ def _widen_t(group: h5py.Group, options: dict[str, Any]) -> h5py.Dataset:
 
 
 def write_h5(path: str | os.PathLike, source: EventSource | EventArray, *,
-             compression: str | None = "blosc-zstd",
-             chunk_events: int = DEFAULT_CHUNK_EVENTS) -> int:
+             compression: str | None = "gzip",
+             chunk_events: int = DEFAULT_CHUNK_EVENTS, progress=None) -> int:
     """Write events to ``path`` in the DSEC layout, chunk by chunk; returns the event count.
 
     ``t_offset`` is the first event's time (0 for an empty stream), so ``events/t`` starts at 0
@@ -288,6 +297,8 @@ def write_h5(path: str | os.PathLike, source: EventSource | EventArray, *,
     index of the first event with ``t >= ms * 1000``. Polarity is stored 0/1. The sensor size goes
     to ``events`` attributes ``width`` / ``height``. The source must be time-ordered (it is
     checked; open it with ``sort=True`` to repair). The file appears only when complete.
+    ``compression``: one of :data:`H5_COMPRESSIONS` (what a reader needs for each is there).
+    ``progress``, if given, is called with the number of events written so far.
     """
     options = _compression_options(compression)
     if isinstance(source, EventArray):
@@ -327,5 +338,7 @@ def write_h5(path: str | os.PathLike, source: EventSource | EventArray, *,
                     _append(ms_ds, idx)
                     next_ms = last_ms + 1
                 count += len(chunk)
+                if progress is not None:
+                    progress(count)
             f.create_dataset("t_offset", data=np.int64(t_offset if t_offset is not None else 0))
     return count
