@@ -41,7 +41,8 @@ def add_parser(sub) -> None:
                    "too little motion across its main direction (default: %(default)s)")
     p.add_argument("--on-degenerate", default="origin", choices=list(ON_DEGENERATE),
                    help="what a degenerate alignment gets: origin = align the first pose instead "
-                   "(SE(3), or position and yaw for posyaw; evo's --align_origin), keep = keep it "
+                   "(evo's --align_origin; for sim3 its rotation with scale and translation "
+                   "fitted to the positions, for posyaw its position and yaw), keep = keep it "
                    "with the warning, error = stop (default: %(default)s)")
     p.add_argument("--gt-format", default=None, help="ground-truth format, if detection is wrong "
                    "(tum, ecd, euroc, motive, vicon, bag)")

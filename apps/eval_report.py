@@ -54,6 +54,8 @@ def alignment_text(e: TrajectoryErrors) -> str:
     a = e.alignment
     if a.method == "none":
         return "without alignment"
+    if a.n_used == 1 and a.method == "sim3":
+        return "after aligning the first pose's rotation (scale and translation fitted)"
     if a.n_used == 1:
         return f"after aligning the first pose ({ALIGN_NAMES[a.method]})"
     return f"after {ALIGN_NAMES[a.method]} alignment on {a.n_used} poses"
@@ -160,7 +162,8 @@ def headline(summary: dict) -> str:
     al = summary["alignment"]
     how = "without alignment" if al == "none" else f"after {ALIGN_NAMES.get(al, al)} alignment"
     if al != "none" and summary["alignment_poses"] == 1:
-        how = f"after aligning the first pose ({ALIGN_NAMES.get(al, al)})"
+        how = ("after aligning the first pose's rotation" if al == "sim3"
+               else f"after aligning the first pose ({ALIGN_NAMES.get(al, al)})")
     text = (f"ATE {f('ate_trans_rmse_percent_of_path', '.3g')} % of the "
             f"{f('path_length_m', '.3g')} m path ({f('ate_trans_rmse_m', '.3g')} m RMSE {how}"
             + (f", scale {summary['scale']:.4g}" if al == "sim3" else "") + "), rotation "

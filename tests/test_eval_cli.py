@@ -75,12 +75,12 @@ def test_a_degenerate_alignment_is_reported_and_replaced(tmp_path):
     assert res.returncode == 0, res.stderr
     assert "warning: sim3 alignment is degenerate" in res.stderr and "first pose" in res.stderr
     summary = json.loads((tmp_path / "rep" / "errors.json").read_text())
-    assert summary["alignment_requested"] == "sim3" and summary["alignment"] == "se3"
+    assert summary["alignment_requested"] == "sim3" and summary["alignment"] == "sim3"
     assert summary["alignment_poses"] == 1 and summary["alignment_degenerate"] is True
     assert summary["alignment_rot_sigma_deg"] > 2 and summary["ate_rot_rmse_deg"] < 1e-6
     md = (tmp_path / "rep" / "report.md").read_text()
     assert "**Warning:** sim3 alignment is degenerate" in md
-    assert "after aligning the first pose (SE(3))" in md
+    assert "after aligning the first pose's rotation" in md
     assert "alignment_degenerate" in res.stdout and "True" in res.stdout
     res = _cli(tmp_path / "groundtruth.txt", tmp_path / "est.txt", "--on-degenerate", "error")
     assert res.returncode == 2 and "degenerate" in res.stderr and "Traceback" not in res.stderr

@@ -305,13 +305,18 @@ def test_a_short_rotating_clip_falls_back_to_the_first_pose():
     # the position fit turns the estimate far away from the orientations it should match
     kept_rot = np.degrees((kept_al.rotations().inv() * gt.rotations()).magnitude()).max()
     assert kept_rot > 10
-    a, est_al, check = align_checked(est, gt, "sim3")
+    a, est_al, check = align_checked(est, gt, "se3")
     assert check.degenerate and check.used == "se3" and a.n_used == 1 and a.scale == 1.0
+    np.testing.assert_allclose(est_al.p_w_b[0], gt.p_w_b[0], atol=1e-12)
+    # sim3: the first pose's rotation, scale and translation from the positions
+    scaled = Alignment("x", np.eye(3), np.zeros(3), 0.5, 0).apply(est)
+    a, est_al, check = align_checked(scaled, gt, "sim3")
+    assert check.degenerate and check.used == "sim3" and a.n_used == 1
+    assert a.scale == pytest.approx(2.0, rel=0.15) and "scale" in check.action
     assert "degenerate" in check.message and "first pose" in check.message
     assert "limit 2 deg" in check.message and "6 poses" in check.message
     origin_rot = np.degrees((est_al.rotations().inv() * gt.rotations()).magnitude()).max()
     assert origin_rot < 1.5
-    np.testing.assert_allclose(est_al.p_w_b[0], gt.p_w_b[0], atol=1e-12)
     with pytest.raises(TrajectoryError, match="degenerate"):
         align_checked(est, gt, "sim3", on_degenerate="error")
     a, _, check = align_checked(est, gt, "posyaw")
@@ -322,6 +327,7 @@ def test_alignments_the_fit_cannot_make_are_degenerate_too():
     gt = smooth_trajectory(T0 + np.arange(0, 2_000_000, 100_000))
     a, est_al, check = align_checked(gt[:2], gt[:2], "sim3")
     assert check.degenerate and "at least 3" in check.message and a.n_used == 1
+    np.testing.assert_allclose(est_al.p_w_b, gt[:2].p_w_b, atol=1e-12)
     line = Trajectory(gt.t_us, np.outer(np.arange(len(gt)), [1.0, 0, 0]), gt.quat_xyzw)
     a, _, check = align_checked(line, line, "se3")
     assert "collinear" in check.reason and check.used == "se3" and a.n_used == 1

@@ -145,8 +145,8 @@ def test_a_short_real_mocap_clip_is_not_turned_by_a_degenerate_sim3(shared_data)
     """The issue's case: 0.1 s of the real ECD shapes_rotation mocap (5 poses 20 ms apart, as
     the VO's keyframes) against an estimate with 0.5 mm of position and 0.3 deg of rotation
     noise. Sim(3) on those positions turns the estimate by degrees (5.1 deg with this seed; the
-    check puts its 1-sigma at 18 deg); the check says so and aligns the first pose, whose
-    rotation error is the noise's."""
+    check puts its 1-sigma at 18 deg); the check says so and aligns the first pose's rotation,
+    whose rotation error is the noise's."""
     from pcaflow.datasets.registry import read_trajectory
     gt = read_trajectory(shared_data / "ecd_mocap" / "shapes_rotation_2s" / "groundtruth.txt")
     t = gt.t_us[0] + 600_000 + 20_000 * np.arange(5, dtype=np.int64)

@@ -315,8 +315,9 @@ def align_trajectory(est: Trajectory, gt: Trajectory, method: str = "sim3",
 #: simulator's 1.5 s 6-DoF run), a 1.5 s real ECD clip that only rotates 22 deg.
 MAX_ALIGN_ROT_SIGMA_DEG = 2.0
 #: What :func:`align_checked` does with a degenerate alignment: "origin" aligns the first pose
-#: instead (evo's ``--align_origin``: ``T_gt0 T_est0^-1``; for "posyaw" its position and yaw),
-#: "keep" keeps the requested one (the check still says it is degenerate), "error" raises.
+#: instead (evo's ``--align_origin``: ``T_gt0 T_est0^-1``; for "posyaw" its position and yaw;
+#: for "sim3" its rotation, with scale and translation fitted to the positions), "keep" keeps
+#: the requested one (the check still says it is degenerate), "error" raises.
 ON_DEGENERATE = ("origin", "keep", "error")
 #: Parameters of each fitted alignment (rotation, translation, scale).
 _ALIGN_DOF = {"sim3": 7, "se3": 6, "posyaw": 4}
@@ -426,7 +427,9 @@ def align_checked(est: Trajectory, gt: Trajectory, method: str = "sim3",
     """:func:`align_trajectory`, then :func:`check_alignment`; a degenerate alignment (also
     one the fit cannot make: fewer than 3 poses, collinear or coinciding positions) is handled
     as ``on_degenerate`` says (:data:`ON_DEGENERATE`): "origin" aligns the first pose instead
-    (SE(3) ``T_gt0 T_est0^-1``, scale 1; for "posyaw" the first position and yaw), "keep"
+    (SE(3) ``T_gt0 T_est0^-1``, scale 1; for "posyaw" the first position and yaw; for "sim3"
+    the first pose's rotation ``R_gt0 R_est0^-1`` with the least-squares scale and translation
+    of the positions given it, so that an estimate of unknown scale still gets one), "keep"
     keeps it (raising the fit's own error when there is none), "error" raises
     TrajectoryError. Returns the alignment applied, the aligned estimate and the check (its
     ``action`` and ``used`` say what was done)."""
@@ -463,6 +466,21 @@ def align_checked(est: Trajectory, gt: Trajectory, method: str = "sim3",
     a, est_al = align_trajectory(est, gt, first, n_align=1)
     what = ("its position and yaw" if first == "posyaw"
             else "SE(3), scale 1, as evo's --align_origin")
+    if method == "sim3" and m >= 2:
+        # an estimate of unknown scale still needs one: the positions fix a scale (and
+        # translation) far better than a rotation, given the first pose's rotation
+        src = est.p_w_b[:m] @ a.R_gt_est.T
+        dst = gt.p_w_b[:m]
+        xs, xd = src - src.mean(axis=0), dst - dst.mean(axis=0)
+        ss = float(np.sum(xs * xs))
+        scale = float(np.sum(xs * xd) / ss) if ss > 0 else 0.0
+        if scale > 0:
+            a = Alignment("sim3", a.R_gt_est, dst.mean(axis=0) - scale * src.mean(axis=0),
+                          scale, 1)
+            est_al = a.apply(est)
+            first = "sim3"
+            what = (f"its rotation, with scale {scale:.4g} and translation fitted to the "
+                    f"{m} positions")
     check = dataclasses.replace(check, used=first, action=f"aligned the first pose instead "
                                 f"({what})")
     return a, est_al, check
