@@ -1,4 +1,4 @@
-"""``pcaflow flow-eval``: the paper's flow experiments, written as ``docs/results/flow.md``.
+"""``pcaflow flow-eval``: the paper's flow experiments, written to ``--out``
 
 Runs :mod:`pcaflow.flow.experiments` on the simulator (checkerboard translation and rotation,
 stripes) and on the real ``stripes.mat``, then writes Markdown tables laid out like the paper's
@@ -188,21 +188,29 @@ def run_flow_eval(out_md: Path, *, duration_s: float = 1.0, repeats: int = 3, se
 
     # -- figures -----------------------------------------------------------------------------
     figs = []
+    # colour-blind safe (Okabe and Ito), with line styles for the methods beyond its 7 colours
+    from cycler import cycler
+    okabe_ito = ["#0072B2", "#D55E00", "#009E73", "#CC79A7", "#E69F00", "#56B4E9", "#000000"]
+    styles = (cycler(linestyle=["-", "--", ":"]) * cycler(color=okabe_ito))
     life_src = real_runs if real_runs is not None else sim_life_runs
-    fig, ax = plt.subplots(figsize=(6, 3.5))
+    fig, ax = plt.subplots(figsize=(6, 3.8))
+    ax.set_prop_cycle(styles)
     for m, run in life_src.items():
         lt = run.result.lifetime_s[run.result.valid] * 1e3
         ax.hist(lt[(lt > 0) & (lt < 25)], bins=250, density=True, histtype="step", label=m)
     for v in (6.0, 12.0):
         ax.axvline(v, color="k", lw=0.6, ls="--")
     ax.set_xlabel("estimated lifetime (ms)")
-    ax.set_ylabel("PDF")
+    ax.set_ylabel("probability density (1/ms)")
     ax.set_title("Lifetime PDF, " + ("real stripes.mat" if real_runs is not None else "simulated stripes"))
     ax.legend()
+    fig.tight_layout()
     figs.append(("lifetime_pdf.png", fig, "Lifetime PDF (as the paper's Fig. 5); dashed: 6 and 12 ms."))
 
     sim, rows, runs = acc["translation"]
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
+    for ax in axes:
+        ax.set_prop_cycle(styles)
     for m, run in runs.items():
         r = run.result
         ok = r.valid & ~sim.is_noise & (np.hypot(*sim.normal_flow_px_s.T) > 0)
@@ -210,13 +218,22 @@ def run_flow_eval(out_md: Path, *, duration_s: float = 1.0, repeats: int = 3, se
         e = np.hypot(r.vx[ok] - g[:, 0], r.vy[ok] - g[:, 1]) / np.hypot(g[:, 0], g[:, 1])
         c = (r.vx[ok] * g[:, 0] + r.vy[ok] * g[:, 1]) / (np.hypot(r.vx[ok], r.vy[ok]) * np.hypot(g[:, 0], g[:, 1]))
         a = np.degrees(np.arccos(np.clip(c, -1, 1)))
-        axes[0].hist(np.clip(e, 0, 1), bins=100, histtype="step", density=True, label=m)
-        axes[1].hist(a, bins=90, range=(0, 90), histtype="step", density=True, label=m)
+        # cumulative: nine methods stay apart where nine densities overlap
+        for ax, v in ((axes[0], np.clip(e, 0, 1)), (axes[1], a)):
+            v = np.sort(v)
+            ax.plot(v, np.arange(1, len(v) + 1) / max(len(v), 1), lw=1.2, label=m)
     axes[0].set_xlabel("relative end-point error (clipped at 1)")
     axes[1].set_xlabel("angular error (deg)")
-    axes[0].legend(fontsize=7)
+    axes[1].set_xlim(0, 90)
+    for ax in axes:
+        ax.set_ylabel("share of events with a smaller error")
+        ax.set_ylim(0, 1)
+        ax.grid(alpha=0.3)
+    axes[1].legend(fontsize=7, loc="center left", bbox_to_anchor=(1.02, 0.5), title="method")
     fig.tight_layout()
-    figs.append(("error_histograms.png", fig, "Error distributions against normal flow, translation sequence."))
+    figs.append(("error_histograms.png", fig, "Cumulative error distributions against normal "
+                 "flow, translation sequence: the higher a curve, the more events have small "
+                 "errors."))
 
     ev = sim.events
     t_mid = ev.t[len(ev) // 2]
@@ -224,19 +241,29 @@ def run_flow_eval(out_md: Path, *, duration_s: float = 1.0, repeats: int = 3, se
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     for ax, m in zip(axes, ("pca", "pca-levels" if "pca-levels" in runs else "pca")):
         r = runs[m].result
-        ax.scatter(ev.x[w], ev.y[w], s=0.3, c=np.where(ev.p[w] > 0, "tab:red", "tab:blue"))
+        ax.scatter(ev.x[w], ev.y[w], s=0.3, c=np.where(ev.p[w] > 0, "#E69F00", "#56B4E9"))
         sel = np.flatnonzero(w & r.valid)[::15]
         gsel = sel
-        ax.quiver(ev.x[sel], ev.y[sel], r.vx[sel], r.vy[sel], color="k", angles="xy",
+        ax.quiver(ev.x[sel], ev.y[sel], r.vx[sel], r.vy[sel], color="black", angles="xy",
                   scale_units="xy", scale=20, width=0.002)
         ax.quiver(ev.x[gsel], ev.y[gsel], sim.normal_flow_px_s[gsel, 0], sim.normal_flow_px_s[gsel, 1],
-                  color="tab:green", angles="xy", scale_units="xy", scale=20, width=0.002, alpha=0.6)
+                  color="#009E73", angles="xy", scale_units="xy", scale=20, width=0.002, alpha=0.7)
         ax.set_xlim(0, ev.width)
         ax.set_ylim(ev.height, 0)
         ax.set_aspect("equal")
-        ax.set_title(f"{m} (black), true normal flow (green)", fontsize=9)
-    fig.tight_layout()
-    figs.append(("flow_field.png", fig, "Flow over a 10 ms window of events (translation), every 15th estimate; arrows = flow x 50 ms."))
+        ax.set_title(m, fontsize=9)
+        ax.set_xlabel("x (px)")
+        ax.set_ylabel("y (px)")
+    from matplotlib.lines import Line2D
+    handles = [Line2D([], [], ls="", marker="o", ms=4, color="#E69F00", label="event, brighter (+1)"),
+               Line2D([], [], ls="", marker="o", ms=4, color="#56B4E9", label="event, darker (-1)"),
+               Line2D([], [], color="black", label="estimated flow"),
+               Line2D([], [], color="#009E73", label="true normal flow")]
+    fig.legend(handles=handles, loc="lower center", ncol=4, fontsize=8, frameon=False)
+    fig.tight_layout(rect=(0, 0.06, 1, 1))
+    figs.append(("flow_field.png", fig, "Flow over a 10 ms window of events (translation), every "
+                 "15th estimate; dots: the window's events by polarity; arrows: flow x 50 ms, "
+                 "estimated (black) and true normal flow (green)."))
 
     for name, fig, caption in figs:
         with atomic_path(fig_dir / name) as tmp:
