@@ -3,6 +3,7 @@
 #               simulated sequence and print where its outputs are
 #   make test   create or update .venv with the test extras and run the whole test suite
 #   make fuzz   the large mutation-fuzzing campaign over every reader (FUZZ_MUTANTS per input kind)
+#   make docs   regenerate docs/results/{flow,vo,real}.md and their figures (minutes)
 PYTHON ?= python3
 VENV   ?= .venv
 BIN    := $(VENV)/bin
@@ -10,7 +11,7 @@ DEMO_OUT ?= demo_out
 FUZZ_MUTANTS ?= 1000
 FUZZ_SEED ?= 1
 
-.PHONY: demo test fuzz venv venv-test clean
+.PHONY: demo test fuzz docs venv venv-test clean
 
 $(BIN)/python:
 	$(PYTHON) -c 'import sys; assert sys.version_info >= (3, 11), "pcaflow needs Python 3.11 or newer"'
@@ -37,6 +38,12 @@ test: venv-test
 
 fuzz: venv-test
 	$(BIN)/python tests/test_fuzz.py --mutants $(FUZZ_MUTANTS) --seed $(FUZZ_SEED)
+
+# Regenerate the tracked results pages (minutes each); the commands alone write under out/.
+docs: venv
+	$(BIN)/pcaflow flow-eval --out docs/results/flow.md
+	$(BIN)/pcaflow vo-eval --out docs/results/vo.md
+	$(BIN)/pcaflow real-eval --out docs/results/real.md
 
 clean:
 	rm -rf $(VENV) $(DEMO_OUT) .pytest_cache

@@ -36,10 +36,11 @@ COMMANDS = {
                  "directory with ground truth)"),
     "flow": ("cmd_flow", "per-event optical flow and lifetime (flow-only mode for debugging)"),
     "flow-eval": ("cmd_flow_eval", "reproduce the paper's flow experiments and write "
-                  "docs/results/flow.md"),
+                  "a report (out/results/flow.md; make docs: docs/results/flow.md)"),
     "vo": ("cmd_vo", "visual odometry: estimated camera trajectory (TUM) from per-event flow"),
     "vo-eval": ("cmd_vo_eval", "VO accuracy on simulated sequences and velocities on the real "
-                "ECD windows; writes docs/results/vo.md"),
+                "ECD windows; writes a report (out/results/vo.md; make docs: "
+                "docs/results/vo.md)"),
     "real-eval": ("cmd_real_eval", "VO and flow on the real recordings against their motion "
                   "capture and gyro; writes docs/results/real.md"),
     "eval": ("cmd_eval", "trajectory errors (ATE, RPE, drift) of an estimate against ground "

@@ -12,7 +12,7 @@ DEFAULT_STRIPES = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
 def add_parser(sub) -> None:
     p = sub.add_parser("flow-eval", help="reproduce the paper's flow experiments and write "
-                       "docs/results/flow.md",
+                       "a report (out/results/flow.md; make docs: docs/results/flow.md)",
                        description="Simulate checkerboard sequences with translation- and "
                        "rotation-dominant motion and the stripes scene, run every flow method, "
                        "and measure AEPE, relative AEPE, relative magnitude error, AAE (against "
@@ -20,7 +20,9 @@ def add_parser(sub) -> None:
                        "coverage, lifetime statistics (Table 1, also on the real stripes.mat) and "
                        "time per event. Writes Markdown tables laid out like the paper's with its "
                        "numbers beside ours, and figures beside the report.")
-    p.add_argument("--out", default="docs/results/flow.md", help="report path (default: %(default)s)")
+    p.add_argument("--out", default="out/results/flow.md", help="report path, figures beside it "
+                   "in figures/ (default: %(default)s, git-ignored; `make docs` writes the "
+                   "tracked docs/results/flow.md)")
     p.add_argument("--duration", type=float, default=1.0, help="seconds per simulated sequence "
                    "(default: %(default)s)")
     p.add_argument("--repeats", type=int, default=3, help="timed runs per method (default: %(default)s)")

@@ -11,12 +11,14 @@ DEFAULT_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / 
 
 def add_parser(sub) -> None:
     p = sub.add_parser("vo-eval", help="VO accuracy on simulated sequences and velocities on the "
-                       "real ECD windows; writes docs/results/vo.md",
+                       "real ECD windows; writes a report (out/results/vo.md; make docs: "
+                       "docs/results/vo.md)",
                        description="Simulate the checkerboard scene with each motion preset and "
                        "seed, run visual(-inertial) odometry, evaluate against the simulator's "
                        "poses (ATE, rotation, angular velocity, metric scale), then estimate "
                        "angular velocities on the real ECD windows, and write a Markdown report.")
-    p.add_argument("--out", default="docs/results/vo.md", help="report path (default: %(default)s)")
+    p.add_argument("--out", default="out/results/vo.md", help="report path (default: "
+                   "%(default)s, git-ignored; `make docs` writes the tracked docs/results/vo.md)")
     p.add_argument("--seeds", type=int, nargs="+", default=list(DEFAULT_SEEDS),
                    help=f"simulator seeds (default: {' '.join(map(str, DEFAULT_SEEDS))})")
     p.add_argument("--duration", type=float, default=2.0, help="seconds per sequence (default: %(default)s)")

@@ -1,5 +1,5 @@
 """``pcaflow vo-eval``: VO accuracy on the simulator and velocities on the real ECD windows,
-written as ``docs/results/vo.md``.
+written to ``--out`` (``out/results/vo.md``; ``make docs``: ``docs/results/vo.md``).
 
 For every motion preset and seed: simulate 2 s of the checkerboard scene, run the VO pipeline
 (visual-inertial, which also yields the visual-only graph), and evaluate against the
@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -68,7 +69,9 @@ def simulated_rows(motions=("6dof", "rotation", "translation"), seeds=DEFAULT_SE
                        "vis_ate_pct": 100 * e_sim3.ate_trans.rmse / e_sim3.path_length_m,
                        "vis_rot_anchored_deg": e_anch.ate_rot.rmse,
                        "omega_err_pct": 100 * _omega_error(res, gt),
-                       "degenerate": f"{res.degenerate}/{len(res.windows)}", "imu": res.imu_status}
+                       "degenerate": f"{res.degenerate}/{len(res.windows)}",
+                       # the simulation's temporary folder would make every report differ
+                       "imu": res.imu_status.replace(str(Path(d)) + os.sep, "")}
                 if res.imu is not None:
                     e_m = evaluate_trajectory(res.trajectory, gt, align="none")
                     e_s = evaluate_trajectory(res.trajectory, gt, align="sim3")
@@ -208,6 +211,7 @@ def run_vo_eval(out_md: Path, data_dir: Path | None, seeds=DEFAULT_SEEDS, durati
         L.append(f"| {r['name']} | " + " | ".join(f"{r[k][0]:.0f} / {r[k][1]:.2f} / {r[k][2]:.3f}"
                                                   for k in IMAGE_KINDS) + " |")
     L.append("")
+    Path(out_md).parent.mkdir(parents=True, exist_ok=True)
     with atomic_open(out_md) as f:
         f.write("\n".join(L) + "\n")
     log(f"wrote {out_md}")

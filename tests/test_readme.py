@@ -17,8 +17,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 #: Commands that take minutes (they regenerate the results docs, benchmark or start Ray): only
 #: their --help is run.
-LONG = {"flow-eval": "regenerates docs/results/flow.md (minutes)",
-        "vo-eval": "regenerates docs/results/vo.md (minutes)",
+LONG = {"flow-eval": "writes out/results/flow.md (minutes; make docs regenerates the docs')",
+        "vo-eval": "writes out/results/vo.md (minutes; make docs regenerates the docs')",
         "real-eval": "regenerates docs/results/real.md (minutes)",
         "bench": "benchmarks take 20-60 s each",
         "batch": "needs a spec file and starts Ray"}
