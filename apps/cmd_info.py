@@ -14,7 +14,7 @@ def add_parser(sub) -> None:
                        "sequence carries",
                        description="Print sensor size and where it came from (option, header "
                        "field, chip or plugin table, default), event count, duration, mean and "
-                       "peak event rate (10 ms bins), polarity balance, largest coordinates, "
+                       "peak event rate (the busiest of ~10 ms bins tiling the recording), polarity balance, largest coordinates, "
                        "whether the sequence has calibration, IMU, frames, triggers and "
                        "ground-truth poses, and the counted repairs and skipped records. "
                        f"Readable: {SUPPORTED}.")
@@ -40,7 +40,9 @@ def run(args) -> int:
     print(f"time            {info['t_first_us']} .. {info['t_last_us']} us")
     print(f"duration        {info['duration_s']:.6f} s")
     print(f"mean rate       {num(info['mean_rate_ev_s'], ',.0f')} ev/s")
-    print(f"peak rate       {num(info['peak_rate_ev_s'], ',.0f')} ev/s (10 ms bins)")
+    w = info.get("peak_window_s")
+    print(f"peak rate       {num(info['peak_rate_ev_s'], ',.0f')} ev/s"
+          + (f" (the busiest of the bins of {w * 1e3:.3g} ms tiling the recording)" if w else ""))
     print(f"positive        {num(info['positive_fraction'], '.3f')} of events")
     print(f"largest x, y    {num(info['max_x'], 'd')}, {num(info['max_y'], 'd')}")
     print(f"calibration     {'yes' if info['calibration'] else 'no'}")
@@ -51,7 +53,7 @@ def run(args) -> int:
     print(f"repairs         {_counts(info['repairs'])}")
     print(f"skipped         {_counts(info['skipped'])}")
     shown = {"path", "sensor", "sensor_source", "events", "t_first_us", "t_last_us", "duration_s",
-             "mean_rate_ev_s", "peak_rate_ev_s", "positive_fraction", "max_x", "max_y",
+             "mean_rate_ev_s", "peak_rate_ev_s", "peak_window_s", "positive_fraction", "max_x", "max_y",
              "calibration", "imu_samples", "frames", "triggers", "groundtruth_poses", "repairs",
              "skipped", "meta_sensor_source"}
     for k, v in info.items():

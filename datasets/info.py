@@ -8,6 +8,25 @@ from pcaflow.datasets.sequence import Sequence
 
 #: Bin width of the peak event rate, microseconds.
 PEAK_BIN_US = 10_000
+#: Cells the peak-rate bins are made of, microseconds.
+_CELL_US = 1_000
+
+
+def _peak_rate(cells: np.ndarray, duration_us: int) -> tuple[float | None, float | None]:
+    """(peak rate ev/s, bin width s) of per-``_CELL_US`` counts over ``duration_us``; see
+    :func:`sequence_info`. None, None when the duration is zero."""
+    if duration_us <= 0 or not cells.size:
+        return None, None
+    k = -(-duration_us // PEAK_BIN_US)
+    edges = np.round(np.arange(k + 1) * (cells.size / k)).astype(np.int64)
+    edges[-1] = cells.size
+    csum = np.concatenate([[0], np.cumsum(cells)])
+    counts = csum[edges[1:]] - csum[edges[:-1]]
+    widths = np.diff(edges) * _CELL_US
+    widths[-1] = duration_us - edges[-2] * _CELL_US      # the last ends at the last event
+    ok = widths > 0
+    return float((counts[ok] / widths[ok]).max() * 1e6), float(duration_us / k / 1e6)
+
 
 #: Where the sensor size comes from, for readers whose metadata does not say (by module).
 _SENSOR_SOURCE_BY_READER = {
@@ -37,8 +56,11 @@ def sequence_info(seq: Sequence, progress=None, size_from_option: bool = False) 
     largest coordinates, what else the sequence carries (calibration, IMU, frames, triggers,
     poses), counted repairs and skipped records, and the reader's metadata.
 
-    The peak rate is the largest event count in any ``PEAK_BIN_US`` bin (aligned to the first
-    event), divided by the bin width. ``progress`` is called with the events read so far.
+    The peak rate is the largest rate over ``k = ceil(duration / PEAK_BIN_US)`` bins of equal
+    width (``peak_window_s``, at most ``PEAK_BIN_US``, in whole milliseconds but the last) that
+    tile the recording from its first event to its last: their counts sum to the event count
+    and their widths to the duration, so the largest rate is never below the mean (a recording
+    shorter than one bin is one bin: peak = mean). Counted in 1 ms cells, streaming. ``progress`` is called with the events read so far.
     ``size_from_option``: the caller gave the sensor size (``--sensor``).
     """
     src = seq.events
@@ -57,7 +79,7 @@ def sequence_info(seq: Sequence, progress=None, size_from_option: bool = False) 
         n_pos += int(np.count_nonzero(chunk.p > 0))
         max_x = max(max_x, int(chunk.x.max()))
         max_y = max(max_y, int(chunk.y.max()))
-        bins = (chunk.t - t_first) // PEAK_BIN_US
+        bins = (chunk.t - t_first) // _CELL_US
         c = np.bincount(bins - bins[0])
         lo = int(bins[0])
         if counts.size < lo + c.size:
@@ -66,6 +88,7 @@ def sequence_info(seq: Sequence, progress=None, size_from_option: bool = False) 
         if progress is not None:
             progress(n)
     duration_us = (t_last - t_first) if n else 0
+    peak, window_s = _peak_rate(counts, duration_us)
     info = {
         "path": seq.path,
         "sensor": f"{src.width}x{src.height}",
@@ -75,7 +98,8 @@ def sequence_info(seq: Sequence, progress=None, size_from_option: bool = False) 
         "t_last_us": t_last,
         "duration_s": duration_us / 1e6,
         "mean_rate_ev_s": (n / (duration_us / 1e6)) if duration_us > 0 else None,
-        "peak_rate_ev_s": (int(counts.max()) * 1e6 / PEAK_BIN_US) if n else None,
+        "peak_rate_ev_s": peak,
+        "peak_window_s": window_s,
         "positive_fraction": (n_pos / n) if n else None,
         "max_x": max_x if n else None,
         "max_y": max_y if n else None,

@@ -48,7 +48,27 @@ def test_info_on_real_window(shared_data):
     info = json.loads(res.stdout)
     assert info["events"] == 30000 and info["sensor"] == "240x180" and info["calibration"]
     assert info["t_first_us"] > 0  # time keeps its base
-    assert 0 < info["positive_fraction"] < 1 and info["peak_rate_ev_s"] >= info["mean_rate_ev_s"] * 0.5
+    assert 0 < info["positive_fraction"] < 1 and info["peak_rate_ev_s"] >= info["mean_rate_ev_s"]
+
+
+@pytest.mark.parametrize("times_us", [
+    list(range(0, 5_500, 5)),                                   # 5.5 ms: shorter than a bin
+    [0] * 500 + [15_000] * 500,                                 # 1.5 bins, events at both ends
+    list(range(0, 1_000_000, 100)) + [1_000_000 + i for i in range(3_000)]])  # a burst at the end
+def test_info_peak_rate_is_never_below_the_mean(tmp_path, times_us):
+    import numpy as np
+    from pcaflow.datasets.events import EventArray
+    from pcaflow.datasets.formats.hdf5 import write_h5
+    n = len(times_us)
+    write_h5(tmp_path / "e.h5", EventArray.from_arrays(np.array(times_us) + 10**6, np.zeros(n),
+                                                       np.zeros(n), np.ones(n), 4, 4))
+    info = json.loads(pcaflow("info", tmp_path / "e.h5", "--json").stdout)
+    assert info["peak_rate_ev_s"] >= info["mean_rate_ev_s"] * (1 - 1e-12)
+    assert 0 < info["peak_window_s"] <= 0.010
+    if times_us[-1] < 10_000:
+        assert info["peak_rate_ev_s"] == pytest.approx(info["mean_rate_ev_s"])
+    if times_us[-1] > 1_000_000:        # the 3 ms burst of 1 M ev/s shows in its 10 ms bin
+        assert info["peak_rate_ev_s"] > 2.5e5
 
 
 def test_convert_text_round_trip(shared_data, tmp_path):
