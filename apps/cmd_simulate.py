@@ -56,8 +56,11 @@ def add_parser(sub) -> None:
     g = p.add_argument_group("camera (default: 240x180 pinhole, fx = fy = 200 px * width / 240)")
     g.add_argument("--width", type=int, help="sensor width, px")
     g.add_argument("--height", type=int, help="sensor height, px")
-    for name in ("fx", "fy", "cx", "cy"):
-        g.add_argument(f"--{name}", type=float, help=f"{name}, px")
+    for name, what in (("fx", "focal length along x, px (default: 200 * width / 240)"),
+                       ("fy", "focal length along y, px (default: 200 * width / 240)"),
+                       ("cx", "principal point x, px (default: (width - 1) / 2, the centre)"),
+                       ("cy", "principal point y, px (default: (height - 1) / 2, the centre)")):
+        g.add_argument(f"--{name}", type=float, help=what)
     g.add_argument("--distortion", choices=["none", "radtan", "equidistant"],
                    help="lens model: radtan = OpenCV k1,k2,p1,p2[,k3]; equidistant = "
                         "Kannala-Brandt k1,k2,k3,k4 (written as camchain.yaml)")
