@@ -182,6 +182,42 @@ def test_zero_translation_is_flagged_and_omega_still_given(solver):
         relative_pose(est)
 
 
+def _translation_share(d, rho, v):
+    """RMS translational over rotational normal flow of the true motion at the window's points."""
+    s = np.hypot(d.vx_n, d.vy_n)
+    c, b = mf.normal_flow_rows(d.xn, d.yn, d.vx_n / s, d.vy_n / s)
+    return float(np.sqrt(np.sum((rho * (c @ v)) ** 2) / np.sum((b @ OMEGA) ** 2)))
+
+
+@pytest.mark.parametrize("solver", ["planar", "general"])
+def test_model_selection_takes_rotation_where_the_translation_is_too_small_to_tell(solver):
+    """Nearly noise-free, a translation whose flow is 5 % of the rotational one passes the
+    F-test but not the size test (min_translation_share 0.15): the window is a rotation; at
+    40 % it is the translating model; with the size test off (0) the F-test alone decides."""
+    rng = np.random.default_rng(16)
+    x, y, rho = _plane_points(rng, 3000) if solver == "planar" else _random_depth_points(rng, 3000)
+    noise = dict(magnitude_noise=0.002, direction_noise_rad=0.002)
+    for share, rotation in ((0.05, True), (0.4, False)):
+        probe = mf.synthetic_normal_flow(np.random.default_rng(1), x, y, rho, V, OMEGA)
+        v = V * share / _translation_share(probe, rho, V)
+        d = mf.synthetic_normal_flow(rng, x, y, rho, v, OMEGA, **noise)
+        assert abs(_translation_share(d, rho, v) - share) < 0.02
+        est = _run(d, _opts(solver))
+        assert est.omega_valid
+        if rotation:
+            assert not est.valid and est.reason == EgoReason.TRANSLATION_UNOBSERVABLE
+            assert "translational flow" in est.detail and est.translation_F > 30
+            # the rotation-only model absorbs the small translation into omega
+            assert np.linalg.norm(est.omega_rad_s - OMEGA) < 0.1 * np.linalg.norm(OMEGA)
+            off = _run(d, _opts(solver, min_translation_share=0.0))
+            assert off.valid and off.reason == EgoReason.OK
+        else:
+            assert est.valid and est.reason == EgoReason.OK
+            omega = (_nearest_candidate(est, PLANE_N).omega_rad_s if solver == "planar"
+                     else est.omega_rad_s)   # (planar: the true one of its two candidates)
+            assert np.linalg.norm(omega - OMEGA) < 0.01 * np.linalg.norm(OMEGA)
+
+
 # -- planar scene ----------------------------------------------------------------------------
 def test_decompose_planar_returns_the_true_and_the_swapped_solution():
     rng = np.random.default_rng(7)

@@ -78,9 +78,9 @@ def test_failed_windows_are_bridged_with_their_neighbours(vi_run):
     """Seed 0 has 8 windows with parallel flow directions; estimated together with the
     window(s) before them they enter the graph as k+1-b -> k+1 measurements (b >= 2)."""
     _, res = vi_run
-    n_failed = sum(not w.valid for w in res.windows)
+    n_failed = sum(w.reason != "OK" for w in res.windows)   # the solver's full model failed
     assert res.bridged >= 1 and res.bridged + res.degenerate == n_failed
-    failed = {w.k for w in res.windows if not w.valid}
+    failed = {w.k for w in res.windows if w.reason != "OK"}
     spans = {(m.i, m.j) for m in res.measurements}
     for k in failed:
         # the failed window's own k -> k+1 stand-in is there, plus a bridge when one worked

@@ -84,8 +84,11 @@ def test_default_vo_on_the_short_real_ecd_windows(shared_data, name):
     assert len(res.windows) >= 3
     measured = [w for w in res.windows if w.model in ("planar", "rotation")]
     assert len(measured) >= 2
+    # a window the model selection gives to the rotation-only model is measured: valid
+    assert all(w.valid for w in measured)
     if name.endswith("rotation"):
         assert {w.model for w in measured} == {"rotation"}
+        assert all(w.reason == "TRANSLATION_UNOBSERVABLE" for w in measured)
         speeds = [np.linalg.norm(w.omega_rad_s) for w in measured]
         assert min(speeds) > 3.0                        # 5.9 and 9.2 rad/s with 2 ms windows
 
@@ -117,6 +120,23 @@ def test_default_vo_on_the_real_ecd_rotation_window_against_mocap(shared_data):
     assert err < 0.15
 
 
+@pytest.mark.realdata
+def test_real_pca_speeds_match_the_mocap_motion_with_its_translation(shared_data):
+    """The ECD shapes_rotation window against the mocap's full motion (rotation and the hand's
+    0.09 m/s translation): fitting the poster's inverse depth and a free speed scale to the PCA
+    flow gives scale 1.01 at 0.59 m (pca-levels 0.99 at 0.55 m); against the rotation alone
+    the speeds read 1.26x, the translation's share. With the one fitted depth the PCA methods
+    are unbiased (median ratio 1.00) and the baselines are not."""
+    from pcaflow.apps.real_report import flow_rows
+    rows, fit = flow_rows(shared_data, log=lambda msg: None)
+    assert 0.3 < fit["depth_m"] < 1.0 and abs(fit["k_ref"] - 1) < 0.05
+    by = {r["method"]: r for r in rows}
+    for m in ("pca", "pca-weighted", "pca-levels"):
+        assert abs(by[m]["ratio"] - 1) < 0.05 and abs(by[m]["own_scale"] - 1) < 0.05
+        assert by[m]["ratio_rot"] > 1.15 and by[m]["rel_err"] < 0.15
+    assert by["lk"]["rel_err"] > 2 * by["pca"]["rel_err"]
+
+
 @pytest.mark.slow
 @pytest.mark.realdata
 def test_real_eval_reports_every_recording_and_method(shared_data, tmp_path):
@@ -127,7 +147,7 @@ def test_real_eval_reports_every_recording_and_method(shared_data, tmp_path):
                           str(shared_data), "--out", str(out)], capture_output=True, text=True)
     assert res.returncode == 0, res.stderr
     text = out.read_text()
-    for heading in ("ECD shapes_rotation window", "IMU_translBoxes", "rotational motion field"):
+    for heading in ("ECD shapes_rotation window", "IMU_translBoxes", "mocap's motion field"):
         assert heading in text
     for method in ("pca", "pca-weighted", "pca-levels", "plane", "plane-sg", "lk"):
         assert f"| {method} |" in text

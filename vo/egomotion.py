@@ -72,6 +72,26 @@ class EgoMotionOptions:
     picks the best of many ``t``): 40 zero-translation windows gave p-values down to 3.5e-5,
     while 0.1 m/s at 1-5 m (translational flow about the noise level) gave F = 2.1-2.3
     (p ~ 1e-22).
+    ``min_translation_share``: and, when above 0, the translational normal flow of the fit
+    must be at least this share of its rotational normal flow (RMS over the inliers),
+    otherwise ``TRANSLATION_UNOBSERVABLE`` too. The F-test and this size test are the
+    per-window model selection between the rotation-only model and the translating one (the
+    VO counts a window the selection gives to the rotation model as measured, model
+    ``rotation``). The F-test alone calls most pure rotations translating: the flow's errors
+    are correlated (neighbouring estimates share their support), so the residuals hold fewer
+    independent events than they count, and on pure rotations it passed 70 % (DAVIS240C
+    preset, shapes) to 100 % (ideal pinhole) of the windows, F up to 160. The size test
+    separates them: there the planar fit's translational flow is 6 % of the rotational
+    (median; 90th percentile 11-12 %), against 26-31 % on the real ECD shapes_rotation windows
+    (the mocap's 0.09 m/s at the fitted 0.56 m poster depth: 28 %) and 20-40 % at the 10th
+    percentile of the 6-DoF simulations. It is off by default because the rotation-only model
+    measures the rotation worse, even of a pure rotation: with 0.15 the pure rotations were
+    solved as rotations (98 / 98 and 91 / 99 windows) but the ideal-pinhole rotation's
+    per-window error rose from 1.9 % to 3.5 % and its trajectory's rotation error from 0.62 to
+    1.22 deg (the planar fit's extra parameters absorb part of the flow's systematic errors),
+    and over the six DAVIS240C-preset 6-DoF seeds the mean rotation error rose from 0.96 to
+    1.32 deg (ATE 0.92 -> 1.14 %), the windows it moves to the rotation model losing their
+    translation.
     ``min_positive_depth``: a plane candidate must put this share of the events in front.
     ``cell_size_n``: side of the general solver's depth cells (normalized units);
     ``min_events_per_cell``: events of sparser cells are not used. ``sphere_directions``: coarse
@@ -94,6 +114,7 @@ class EgoMotionOptions:
     min_direction_spread: float = 0.05
     max_condition: float = 1e10
     translation_f_quantile: float = 0.999999
+    min_translation_share: float = 0.0
     min_positive_depth: float = 0.9
     cell_size_n: float = 0.05
     min_events_per_cell: int = 5
@@ -122,6 +143,7 @@ class EgoMotionOptions:
                              ("min_inlier_fraction", 0.0, 1.0),
                              ("min_direction_spread", -1e-300, 1.0),
                              ("translation_f_quantile", 0.0, 1.0),
+                             ("min_translation_share", -1e-300, 1.0),
                              ("min_positive_depth", 0.5, 1.0), ("cell_size_n", 0.0, math.inf),
                              ("prior_cone_deg", 0.0, 180.0),
                              ("direction_sigma_rad", -1e-300, 1.0)):

@@ -14,8 +14,9 @@ one per event: ``rho_i c_i . v + b_i . omega = m_i`` (1/s). Shared machinery:
   factor 0.66 on Gaussian noise, so it is not used.
 * Degeneracy: too few events, flow directions nearly parallel (aperture problem over the whole
   window: smallest / largest eigenvalue of ``sum n n^T``), equilibrated normal matrix
-  ill-conditioned, too few inliers, translation not significant (F-test against the
-  rotation-only model).
+  ill-conditioned, too few inliers, translation not observed (the model selection against the
+  rotation-only model: an F-test for significance and the translational flow's share for
+  size, :class:`pcaflow.vo.egomotion.EgoMotionOptions`).
 
 The options object is :class:`pcaflow.vo.egomotion.EgoMotionOptions` (read by attribute).
 """
@@ -366,6 +367,14 @@ def translation_f_test(b, m, inliers, residuals, extra: int, p: int, opts, bt=No
     return F, significant, rot
 
 
+def translation_share(rot_flow: np.ndarray, trans_flow: np.ndarray, inliers: np.ndarray) -> float:
+    """Size of a fit's translational normal flow against its rotational one over the inliers:
+    ``sqrt(sum trans^2 / sum rot^2)``; the effect size beside the F-test's significance."""
+    num = float(np.sum(trans_flow[inliers] ** 2))
+    den = float(np.sum(rot_flow[inliers] ** 2))
+    return float(np.sqrt(num / den)) if den > 0 else (0.0 if num == 0 else np.inf)
+
+
 # -- rotation only ---------------------------------------------------------------------------
 def solve_rotation(b: np.ndarray, m: np.ndarray, opts, bt: np.ndarray | None = None
                    ) -> LinearFit:
@@ -476,12 +485,19 @@ def solve_planar(x, y, nx, ny, m, c, b, opts) -> PlanarFit:
         E = tangent_basis(N)
         sols.append(PlaneCandidate(omega, w, N, cov8[:6, :6], E @ cov8[6:, 6:] @ E.T, pos))
     sols.sort(key=lambda s: -s.positive_fraction)
+    share = np.nan
+    if significant and sols:
+        best = sols[0]
+        share = translation_share(b @ best.omega_rad_s, (xbar @ best.normal) * (c @ best.v_over_d),
+                                  lin.inliers)
+        significant = not share < opts.min_translation_share
     rot = None if significant else rot
     if rot is not None and rot.status.reason != EgoReason.OK:
         status = rot.status
     elif not significant:
         status = Status(EgoReason.TRANSLATION_UNOBSERVABLE,
-                        f"planar translation not significant (F = {F:.3g}): omega only")
+                        f"planar translation not observed (F = {F:.3g}, translational flow "
+                        f"{share:.0%} of the rotational): omega only")
     elif not sols or sols[0].positive_fraction < opts.min_positive_depth:
         best = sols[0].positive_fraction if sols else 0.0
         status = Status(EgoReason.NO_PLANE,
@@ -711,6 +727,10 @@ def solve_general(c, b, m, cell, n_cells, opts, prior_t=None) -> GeneralFit:
     inliers = np.abs(r) <= opts.inlier_sigma * scale
     n_act = int(act.sum())
     F, significant, rot = translation_f_test(b, m, inliers, r, n_act + 2, n_act + 5, opts)
+    share = np.nan
+    if significant:
+        share = translation_share(b @ omega, sig[cell] * (c @ t), inliers)
+        significant = not share < opts.min_translation_share
     try:
         cov5, E, cond = general_covariance(c, b, cell, n_cells, t, sig, act, r, w, dpsi)
         T6 = np.zeros((6, 5))
@@ -728,8 +748,8 @@ def solve_general(c, b, m, cell, n_cells, opts, prior_t=None) -> GeneralFit:
     elif not significant:
         rotation = rot
         status = Status(EgoReason.TRANSLATION_UNOBSERVABLE,
-                        f"translation not significant (F = {F:.3g} over {n_act} depth cells): "
-                        "omega only")
+                        f"translation not observed (F = {F:.3g} over {n_act} depth cells, "
+                        f"translational flow {share:.0%} of the rotational): omega only")
     elif not cond <= opts.max_condition:
         status = Status(EgoReason.ILL_CONDITIONED, f"reduced normal matrix has condition "
                                                    f"{cond:.3g} > {opts.max_condition:.3g}")

@@ -163,11 +163,15 @@ class WindowRecord:
     """One window's ego-motion, for reports: times in µs, twist in the camera frame.
 
     ``model``: what measured the window's k -> k+1 motion: the solver's (``planar``,
-    ``general``, ``rotation``) when its estimate is valid; ``rotation`` also where the full
-    model failed and the rotation-only model measured omega (e.g. the translation did not
-    pass the F-test against it: ``TRANSLATION_UNOBSERVABLE``), the rest of the twist then
-    being the previous one; ``bridge`` where the window was estimated together with the
-    windows before it; ``constant-velocity`` where nothing measured it (``reason`` says why)."""
+    ``general``, ``rotation``) when its estimate is valid; ``rotation`` where the model
+    selection chose the rotation-only model (the translation did not pass it,
+    ``reason`` ``TRANSLATION_UNOBSERVABLE``: ``EgoMotionOptions.translation_f_quantile`` and
+    ``min_translation_share``), its translation then coming from a bridge (below) or being
+    the previous one, and also where the full model failed for another reason (``reason``)
+    and the rotation-only model measured omega; ``bridge`` where the window was estimated
+    together with the windows before it;
+    ``constant-velocity`` where nothing measured it. ``valid``: the window's motion was
+    measured from its own events by the model the selection chose (the solver's, or rotation)."""
 
     k: int
     t_start_us: int
@@ -408,6 +412,9 @@ class VoFrontend:
         if self.on_window is not None:
             self.on_window(j, int(wins.t0 + (j + 1) * wins.w), est)
         model = vo.solver
+        # the model selection chose the rotation-only model (the translation did not pass it):
+        # the window's rotation is measured; its translation comes from a bridge when one works
+        rotation_chosen = not est.valid and est.omega_valid
         if est.valid:
             R, tr, cov = relative_pose(est, dt)   # (planar: its index is in _planar_taken)
             if vo.solver == "rotation":
@@ -428,11 +435,10 @@ class VoFrontend:
                 self.degenerate += 1
                 model = "constant-velocity"
             cov = big.copy()
-            if est.omega_valid:
+            if rotation_chosen:
                 omega = est.omega_rad_s
                 cov[:3, :3] = _rotation_cov(est.omega_covariance, dt, big[:3, :3])
-                if bridge is None:
-                    model = "rotation"
+                model = "rotation"
             elif bridge is not None:
                 omega = self._last_twist[0]
             else:
@@ -451,7 +457,7 @@ class VoFrontend:
             R, tr = se3_exp(omega, v, dt)
         self.measurements.append(RelativePoseMeasurement(j, j + 1, R, tr, _graph_cov(cov)))
         self.records.append(WindowRecord(j, int(wins.t0 + j * wins.w), int(wins.t0 + (j + 1) * wins.w),
-                                         n_flow, bool(est.valid), est.reason.name,
+                                         n_flow, bool(est.valid or rotation_chosen), est.reason.name,
                                          tuple(float(a) for a in omega), tuple(float(a) for a in v),
                                          int(est.n_inliers), model))
         # longer baselines: one window over the last b windows, scaled like the tracker

@@ -116,10 +116,13 @@ def run_vo(seq: Sequence, config: dict | None = None,
         raise ConfigError(f"{seq.path}: no window of {front.window_us or vo.window_us} µs with "
                           f"valid flow: the sequence is too short or has too few events for "
                           f"visual odometry")
-    # the trajectory starts at the first window with a valid estimate: before it the flow is
-    # still filling its surfaces (6-DoF seed 3: 30-84 flow events in each of the first four
-    # windows) and its keyframes would carry stand-ins only
-    k0 = next((r.k for r in records if r.valid), 0)
+    # the trajectory starts at the first window the solver's full model estimated: before it
+    # the flow is still filling its surfaces (6-DoF seed 3: 30-84 flow events in each of the
+    # first four windows) and its keyframes would carry stand-ins only, or rotations measured
+    # on a few events (starting at the first rotation-only window instead: DAVIS240C-preset
+    # 6-DoF seed 3 rotation 1.02 -> 1.16 deg); a recording the full model never estimates
+    # (a pure rotation) starts at its first window
+    k0 = next((r.k for r in records if r.reason == "OK"), 0)
     if k0 > 0:
         measurements = [dataclasses.replace(m, i=m.i - k0, j=m.j - k0) for m in measurements
                         if m.i >= k0]
