@@ -35,6 +35,13 @@ def mocap_omega(groundtruth, t0_us: int, t1_us: int) -> np.ndarray:
     return np.linalg.lstsq(A, rv, rcond=None)[0][1]
 
 
+def _count(items) -> dict:
+    out: dict = {}
+    for k in items:
+        out[k] = out.get(k, 0) + 1
+    return out
+
+
 def _relative_rotation_error(traj, groundtruth) -> tuple[float, float]:
     """(mocap rotation deg, error of the estimate deg) between the first and last keyframe."""
     from scipy.spatial.transform import Rotation, Slerp
@@ -64,7 +71,8 @@ def ecd_mocap_rows(data: Path, log=print) -> list[dict]:
         rows.append({"solver": solver, "default": solver == "planar", "windows": len(res.windows),
                      "valid": sum(w.valid for w in res.windows), "span_s":
                      (res.keyframes_us[-1] - res.keyframes_us[0]) * 1e-6, "mocap_deg": ref_deg,
-                     "err_deg": err_deg, "err_pct": 100 * err_deg / ref_deg})
+                     "err_deg": err_deg, "err_pct": 100 * err_deg / ref_deg,
+                     "models": _count(w.model for w in res.windows)})
         log(f"ECD mocap window, {solver}: rotation error {100 * err_deg / ref_deg:.1f} % of "
             f"{ref_deg:.2f} deg")
     return rows
@@ -95,10 +103,8 @@ def gyro_rows(data: Path, log=print) -> list[dict]:
         rel = err / np.linalg.norm(ref, axis=1)
         corr = [float(np.corrcoef(est[:, i], ref[:, i])[0, 1]) if len(est) > 2 else math.nan
                 for i in range(3)]
-        reasons, models = {}, {}
-        for w in res.windows:
-            reasons[w.reason] = reasons.get(w.reason, 0) + 1
-            models[w.model] = models.get(w.model, 0) + 1
+        reasons = _count(w.reason for w in res.windows)
+        models = _count(w.model for w in res.windows)
         rows.append({"solver": solver, "default": solver == "planar", "windows": len(res.windows),
                      "valid": len(est), "window_ms": (res.keyframes_us[1] - res.keyframes_us[0]) / 1e3
                      if len(res.keyframes_us) > 1 else math.nan,
@@ -112,42 +118,95 @@ def gyro_rows(data: Path, log=print) -> list[dict]:
     return rows
 
 
-def _rotational_normal_speed(xn, yn, nx, ny, omega):
-    """Normal speed (1/s) along ``(nx, ny)`` of the rotational motion field at normalized
-    points: ``u = B(x) omega`` (x right, y down, z forward)."""
+def mocap_velocity(groundtruth, t0_us: int, t1_us: int) -> np.ndarray:
+    """Linear velocity (m/s) of the camera in its own frame at the middle of ``[t0, t1]``: the
+    slope of a quadratic fit to the mocap positions, rotated by the middle pose."""
+    from scipy.spatial.transform import Rotation
+    t = groundtruth.t_us
+    m = (t >= t0_us) & (t <= t1_us)
+    if m.sum() < 4:
+        raise ValueError(f"fewer than 4 mocap poses in [{t0_us}, {t1_us}] us")
+    tc = 0.5 * (t0_us + t1_us)
+    dt = (t[m] - tc) * 1e-6
+    A = np.stack([np.ones_like(dt), dt, dt * dt], 1)
+    v_world = np.linalg.lstsq(A, groundtruth.p_w_b[m], rcond=None)[0][1]
+    R_mid = Rotation.from_quat(groundtruth.quat_xyzw[m][int(np.argmin(np.abs(dt)))])
+    return R_mid.inv().apply(v_world)
+
+
+def _normal_fields(xn, yn, nx, ny, omega, v):
+    """Normal speeds (1/s) along ``(nx, ny)`` at normalized points of the rotational motion
+    field of ``omega`` and of the translational field of ``v`` per unit inverse depth
+    (x right, y down, z forward): the true normal flow is ``rot + rho * trans``."""
     wx, wy, wz = omega
     u = xn * yn * wx - (1 + xn * xn) * wy + yn * wz
-    v = (1 + yn * yn) * wx - xn * yn * wy - xn * wz
-    return u * nx + v * ny
+    w = (1 + yn * yn) * wx - xn * yn * wy - xn * wz
+    return u * nx + w * ny, (-v[0] + xn * v[2]) * nx + (-v[1] + yn * v[2]) * ny
 
 
-def flow_rows(data: Path, log=print) -> list[dict]:
-    """Every flow method on the ECD rotation window against the rotational motion field of the
-    mocap angular velocity (pure rotation: the true flow follows from omega and the
-    calibration, whatever the depth): coverage, median ratio of the estimated to the true speed
-    along the estimated normal, median relative error of that speed, share of estimates whose
-    direction is more than 90 deg off (the true speed along it is negative)."""
+def _robust_lstsq(M: np.ndarray, b: np.ndarray, iterations: int = 30) -> np.ndarray:
+    """Cauchy IRLS (k = 2.385 robust scales) of ``M p = b``."""
+    w = np.ones(len(b))
+    for _ in range(iterations):
+        p = np.linalg.lstsq(M * w[:, None], b * w, rcond=None)[0]
+        r = b - M @ p
+        s = 1.4826 * float(np.median(np.abs(r))) + 1e-12
+        w = np.sqrt(1.0 / (1.0 + (r / (2.385 * s)) ** 2))
+    return p
+
+
+def _scale_and_inverse_depth(speed, rot, trans) -> tuple[float, float]:
+    """Fit ``speed = k (rot + rho trans)``: the estimates' speed scale ``k`` and the scene's
+    inverse depth ``rho`` (1/m), robustly."""
+    k, c = _robust_lstsq(np.stack([rot, trans], 1), speed)
+    return float(k), float(c / k)
+
+
+def flow_rows(data: Path, log=print) -> tuple[list[dict], dict]:
+    """Every flow method on the ECD window against the motion field of the mocap's motion.
+
+    The mocap gives the camera's angular and linear velocity; the one unknown of the field is
+    the depth of the poster (a plane facing the camera). Its inverse depth is fitted once, to
+    the ``pca`` estimates together with a free speed scale (so the fit does not force the
+    scale: it comes out 1.01), and every method is compared with that same field: coverage,
+    median ratio of the estimated to the true speed along the estimated normal, median
+    relative error of that speed, share of estimates whose direction is more than 90 deg off
+    (the true speed along it is negative). Also each method's own joint fit of scale and depth,
+    and its ratio against the rotational field alone (what a pure-rotation reference, as with a
+    gyro, would say)."""
     from pcaflow.datasets.registry import open_sequence
     from pcaflow.flow.run import estimate_flow
     seq = open_sequence(data / ECD_MOCAP)
     ev = seq.events.read()
-    omega = mocap_omega(seq.groundtruth, int(ev.t[0]), int(ev.t[-1]))
+    t0, t1 = int(ev.t[0]), int(ev.t[-1])
+    omega = mocap_omega(seq.groundtruth, t0, t1)
+    v = mocap_velocity(seq.groundtruth, t0, t1)
     cam = seq.camera
-    rows = []
+    per_method = {}
     for method in FLOW_METHODS:
         r = estimate_flow(ev, method=method, camera=cam)
         ok = r.valid & np.isfinite(r.vx_n)
         xy = cam.normalize_events(ev.x[ok], ev.y[ok])
         s = np.hypot(r.vx_n[ok], r.vy_n[ok])
-        true = _rotational_normal_speed(xy[:, 0], xy[:, 1], r.vx_n[ok] / s, r.vy_n[ok] / s, omega)
+        rot, trans = _normal_fields(xy[:, 0], xy[:, 1], r.vx_n[ok] / s, r.vy_n[ok] / s, omega, v)
+        per_method[method] = (float(ok.mean()), s, rot, trans)
+    _, s, rot, trans = per_method["pca"]
+    k_ref, rho = _scale_and_inverse_depth(s, rot, trans)
+    rows = []
+    for method, (coverage, s, rot, trans) in per_method.items():
+        true = rot + rho * trans
         # edges almost parallel to the field carry no speed to compare
         use = np.abs(true) > 0.05 * np.linalg.norm(omega)
-        rows.append({"method": method, "coverage": float(ok.mean()), "n": int(ok.sum()),
+        use_rot = np.abs(rot) > 0.05 * np.linalg.norm(omega)
+        k, rho_m = _scale_and_inverse_depth(s, rot, trans)
+        rows.append({"method": method, "coverage": coverage, "n": len(s),
                      "ratio": float(np.median(s[use] / np.abs(true[use]))),
                      "rel_err": float(np.median(np.abs(s[use] - true[use]) / np.abs(true[use]))),
-                     "wrong_pct": 100 * float(np.mean(true[use] < 0))})
-        log(f"flow {method}: coverage {rows[-1]['coverage']:.3f}, speed ratio {rows[-1]['ratio']:.2f}")
-    return rows, omega
+                     "wrong_pct": 100 * float(np.mean(true[use] < 0)),
+                     "own_scale": k, "own_depth_m": 1.0 / rho_m if rho_m > 0 else math.nan,
+                     "ratio_rot": float(np.median(s[use_rot] / np.abs(rot[use_rot])))})
+        log(f"flow {method}: coverage {coverage:.3f}, speed ratio {rows[-1]['ratio']:.2f}")
+    return rows, {"omega": omega, "v": v, "depth_m": 1.0 / rho, "k_ref": k_ref}
 
 
 def run_real_eval(out_md: Path, data: Path, log=print) -> None:
@@ -156,21 +215,28 @@ def run_real_eval(out_md: Path, data: Path, log=print) -> None:
     from pcaflow.atomic import atomic_open
     ecd = ecd_mocap_rows(data, log=log)
     gyro = gyro_rows(data, log=log)
-    flows, omega = flow_rows(data, log=log)
+    flows, fit = flow_rows(data, log=log)
+    omega, v = fit["omega"], fit["v"]
     L = ["# Real recordings: VO and flow against motion capture and gyro", "",
          f"Generated by `pcaflow real-eval` on {datetime.date.today()} ({environment_line()}). "
          "Default options everywhere (`pcaflow vo`, `pcaflow flow`), except the solver where a "
          "row names it.", "",
          "## ECD shapes_rotation window against the motion capture", "",
          f"`{ECD_MOCAP}`: 20,000 real events (DAVIS240C through its k1 = −0.37 lens, official "
-         "calibration), 0.1 s of a pure rotation; rotation between the first and the last "
-         "keyframe against the mocap's (one mocap pose is about 0.1° noisy, so on a 2.6° span "
-         "the reference itself is uncertain by about 5 %). Target (issue): ≤ 10 %.", "",
-         "| solver | windows valid | span (s) | mocap rotation (°) | error (°) | error (% of mocap) |",
-         "|---|---|---|---|---|---|"]
+         "calibration), 0.1 s of a hand-held rotation that translates too (0.09 m/s, a "
+         "translational flow about 28 % of the rotational one at the poster's depth: see the "
+         "flow section); rotation between the first and the last keyframe against the mocap's "
+         "(one mocap pose is about 0.1° noisy, so on a 2.6° span the reference itself is "
+         "uncertain by about 5 %). The model selection keeps the planar model in every window "
+         "here (the translation passes both its tests), and the rotation-only solver, which "
+         "must explain the translation by a rotation, is off by about that share. Target "
+         "(issue): ≤ 10 %.", "",
+         "| solver | windows valid | model per window | span (s) | mocap rotation (°) | "
+         "error (°) | error (% of mocap) |", "|---|---|---|---|---|---|---|"]
     for r in ecd:
         name = f"{r['solver']} (default)" if r["default"] else r["solver"]
-        L.append(f"| {name} | {r['valid']} / {r['windows']} | {r['span_s']:.3f} | "
+        models = ", ".join(f"{k} {v}" for k, v in sorted(r["models"].items()))
+        L.append(f"| {name} | {r['valid']} / {r['windows']} | {models} | {r['span_s']:.3f} | "
                  f"{r['mocap_deg']:.2f} | {r['err_deg']:.2f} | {r['err_pct']:.1f} |")
     L += ["", "## IMU_translBoxes (jAER AEDAT 2.0, DAVIS240C) against its gyro", "",
           f"`{AEDAT2_IMU}`: 2.07 s of a camera moving past boxes, 78 k events/s, gyro in the "
@@ -180,7 +246,7 @@ def run_real_eval(out_md: Path, data: Path, log=print) -> None:
           "≥ 90 % of windows estimated, median error ≤ 10 % of |ω_gyro|.", "",
           "| solver | windows valid | window (ms) | median ω (rad/s, x y z) | median gyro (rad/s) | "
           "median \\|ω − ω_gyro\\| (rad/s) | median error (% of \\|ω_gyro\\|) | correlation x / y / z | "
-          "failed windows | model per window |", "|---|---|---|---|---|---|---|---|---|---|"]
+          "full model not OK (reason) | model per window |", "|---|---|---|---|---|---|---|---|---|---|"]
     for r in gyro:
         name = f"{r['solver']} (default)" if r["default"] else r["solver"]
         e, g, c = r["est_median"], r["gyro_median"], r["corr"]
@@ -194,18 +260,31 @@ def run_real_eval(out_md: Path, data: Path, log=print) -> None:
           "nearly all vertical, so the normal flow points along x almost everywhere "
           "(`PARALLEL_DIRECTIONS`: the rotation about x is not observed), and the flow of the "
           "translation (about 57 px/s) is several times that of the rotation (|ω_gyro| about "
-          "0.1 rad/s, 24 px/s); the gyro's y sign is reproduced, its magnitude is not.", "",
-          "## Flow of every method against the rotational motion field", "",
-          f"The ECD rotation window: under pure rotation the flow at every pixel follows from the "
-          f"mocap angular velocity and the calibration, whatever the depth (as in Rueckauer & "
-          f"Delbruck 2016 with the gyro). ω = ({omega[0]:.3f}, {omega[1]:.3f}, {omega[2]:.3f}) "
-          "rad/s from a quadratic fit to the mocap rotations over the window. Speeds compared "
-          "along each estimate's own normal, in normalized coordinates.", "",
+          "0.1 rad/s, 24 px/s): a rotation-only model explains the translation by a rotation "
+          "about y, and the planar model, on these sparse edges, does not separate the two "
+          "(its median ω_y has the wrong sign). The target cannot be judged on this recording "
+          "as it is: the gyro's x axis alone, 0.061 rad/s of bias on a camera that does not tilt, "
+          "is 58 % of the median |ω_gyro|, and the recording has no static period to measure "
+          "it; a perfect estimate would score about 60 % here.", "",
+          "## Flow of every method against the mocap's motion field", "",
+          f"The ECD window is a hand-held rotation, and the hand translates too: the mocap gives "
+          f"ω = ({omega[0]:.3f}, {omega[1]:.3f}, {omega[2]:.3f}) rad/s and v = ({v[0]:.3f}, "
+          f"{v[1]:.3f}, {v[2]:.3f}) m/s in the camera frame (quadratic fits over the window). "
+          f"The field's one unknown, the depth of the poster, is fitted once to the `pca` "
+          f"estimates together with a free speed scale: {fit['depth_m']:.2f} m at scale "
+          f"{fit['k_ref']:.2f}, so the fit does not force the scale. Every method is compared "
+          "with that same field, speeds along each estimate's own normal, in normalized "
+          "coordinates. The last two columns: each method's own joint fit of scale and depth "
+          "(the PCA methods agree on both; a baseline needing another depth is biased), and its "
+          "ratio against the rotational field alone, as a gyro-only reference would see it: "
+          "the translation adds about a quarter to the speeds here.", "",
           "| method | coverage | estimates | median speed ratio (estimated / true) | median "
-          "relative speed error | wrong direction (%) |", "|---|---|---|---|---|---|"]
+          "relative speed error | wrong direction (%) | own fit: scale, depth (m) | ratio against "
+          "rotation only |", "|---|---|---|---|---|---|---|---|"]
     for r in flows:
         L.append(f"| {r['method']} | {r['coverage']:.3f} | {r['n']:,} | {r['ratio']:.2f} | "
-                 f"{r['rel_err']:.2f} | {r['wrong_pct']:.1f} |")
+                 f"{r['rel_err']:.2f} | {r['wrong_pct']:.1f} | {r['own_scale']:.2f}, "
+                 f"{r['own_depth_m']:.2f} | {r['ratio_rot']:.2f} |")
     L.append("")
     out_md.parent.mkdir(parents=True, exist_ok=True)
     with atomic_open(str(out_md)) as f:
