@@ -9,15 +9,17 @@ DEFAULT_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
 def add_parser(sub) -> None:
     p = sub.add_parser("real-eval", help="VO and flow on the real recordings against their motion "
-                       "capture and gyro; writes docs/results/real.md",
+                       "capture and gyro; writes a report (out/results/real.md; make docs: "
+                       "docs/results/real.md)",
                        description="Run the default VO (and each solver) on the real ECD "
                        "shapes_rotation window against its motion capture and on the jAER "
                        "IMU_translBoxes recording against its gyro, and every flow method on "
-                       "the ECD window against the rotational motion field of the mocap "
-                       "angular velocity; write a Markdown report.")
+                       "the ECD window against the motion field of the mocap's angular and "
+                       "linear velocity; write a Markdown report.")
     p.add_argument("--data", default=str(DEFAULT_DATA),
                    help="folder of the real recordings (default: %(default)s)")
-    p.add_argument("--out", default="docs/results/real.md", help="report path (default: %(default)s)")
+    p.add_argument("--out", default="out/results/real.md", help="report path (default: "
+                   "%(default)s, git-ignored; `make docs` writes the tracked docs/results/real.md)")
     p.set_defaults(run=run)
 
 
