@@ -21,6 +21,10 @@ A spec is a TOML file (paths in it are relative to its own folder)::
     [eval]                    # keywords of evaluate_trajectory
     rpe_delta_s = 0.1
 
+    [simulate.rot]            # a sequence simulated first, into OUT/simulated/rot/
+    motion = "rotation"       # any SimulatorOptions field (and preset)
+    duration_s = 0.4
+
 Job = one sequence x one configuration; it runs its tasks in one Ray task (``flow`` writes
 ``flow.npz`` with the method ``vo.flow_method``; ``vo`` writes ``traj.txt``; ``eval``
 evaluates that trajectory against the sequence's ground truth), except a sharded flow, which
@@ -38,6 +42,8 @@ import hashlib
 import itertools
 import json
 import os
+import re
+import socket
 import sys
 import time
 import warnings
@@ -46,12 +52,15 @@ from typing import Any
 
 from pcaflow.atomic import atomic_open
 from pcaflow.config import apply_overrides, load_toml, to_toml
-from pcaflow.errors import ConfigError
+from pcaflow.errors import ConfigError, one_line
 
 TASKS = ("flow", "vo", "eval")
 BATCH_KEYS = {"sequences", "tasks", "config", "shard_us", "warmup_us", "max_retries"}
-TOP_KEYS = {"batch", "config", "grid", "eval"}
+TOP_KEYS = {"batch", "config", "grid", "eval", "simulate"}
 STATUS = "status.json"
+#: Folder of OUT that holds the sequences of the spec's [simulate.NAME] tables.
+SIM_DIR = "simulated"
+_SIM_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,7 +68,8 @@ class Job:
     """One sequence x one configuration: ``name`` (the sequence's folder in OUT), ``path``,
     ``label`` (the grid values), ``overrides`` (tables on top of the defaults), ``vo_config``
     (resolved option dataclasses), ``method`` (flow method), ``eval`` (keywords of
-    ``evaluate_trajectory``), ``tasks``, ``hash`` (of the resolved configuration)."""
+    ``evaluate_trajectory``), ``tasks``, ``hash`` (of the resolved configuration),
+    ``simulated`` (the sequence is a [simulate.NAME] table: ``path`` is relative to OUT)."""
 
     name: str
     path: str
@@ -70,20 +80,27 @@ class Job:
     eval: dict
     tasks: tuple
     hash: str
+    simulated: bool = False
 
     def dir(self, out: Path) -> Path:
         return out / self.name / self.hash
 
+    def sequence(self, out: Path) -> str:
+        """Path of the job's sequence: its own, or ``OUT/simulated/<name>`` when simulated."""
+        return str(out / self.path) if self.simulated else self.path
+
 
 @dataclasses.dataclass(frozen=True)
 class BatchSpec:
-    """A validated spec: its ``jobs`` and the run settings."""
+    """A validated spec: its ``jobs``, the run settings and ``simulations`` ((name,
+    SimulatorOptions) of each [simulate.NAME] table)."""
 
     path: str
     jobs: tuple
     shard_us: int
     warmup_us: int
     max_retries: int
+    simulations: tuple = ()
 
 
 def _int_setting(src, table, key, value, minimum) -> int:
@@ -165,9 +182,10 @@ def load_spec(path: str | os.PathLike) -> BatchSpec:
         if k not in BATCH_KEYS:
             raise ConfigError(f"{src}, [batch]: unknown key {k!r}; expected one of "
                               f"{', '.join(sorted(BATCH_KEYS))}")
-    if "sequences" not in batch:
-        raise ConfigError(f"{src}, [batch]: missing key 'sequences'")
-    paths = _sequence_paths(src, base, batch["sequences"])
+    simulations = _simulations(src, data.get("simulate", {}))
+    if "sequences" not in batch and not simulations:
+        raise ConfigError(f"{src}, [batch]: missing key 'sequences' (or a [simulate.NAME] table)")
+    paths = _sequence_paths(src, base, batch["sequences"]) if "sequences" in batch else []
     tasks = batch.get("tasks", ["vo", "eval"])
     if (not isinstance(tasks, list) or not tasks or len(set(tasks)) != len(tasks)
             or not all(t in TASKS for t in tasks)):
@@ -196,23 +214,56 @@ def load_spec(path: str | os.PathLike) -> BatchSpec:
             raise ConfigError(f"{src}, [grid] {k!r}: expected a non-empty list of values")
     eval_options = _eval_options(src, data.get("eval", {}))
     keys = list(grid)
-    jobs = []
+    points = []
     for values in itertools.product(*(grid[k] for k in keys)):
         point = {comp: dict(fields) for comp, fields in overrides.items()}
         for k, v in zip(keys, values):
             _set_key(point, k, v, src)
         label = ", ".join(f"{k}={v}" for k, v in zip(keys, values)) or "base"
         cfg, method = resolve_config(point, f"{src}, [grid] {label}")
-        h = config_hash(cfg, method, eval_options)
-        for p in paths:
-            jobs.append((p, label, point, cfg, method, h))
+        points.append((label, point, cfg, method, config_hash(cfg, method, eval_options)))
     names = _names(paths)
+    for name, _ in simulations:
+        taken = [p for p in paths if names[p] == name]
+        if taken:
+            raise ConfigError(f"{src}, [simulate.{name}]: the sequence {taken[0]} has the same "
+                              f"name; rename the table")
     ev = eval_options if "eval" in tasks else {}
     out = tuple(Job(names[p], p, label, point, cfg, method, ev, tasks, h)
-                for p, label, point, cfg, method, h in jobs)
+                for label, point, cfg, method, h in points for p in paths)
+    out += tuple(Job(name, os.path.join(SIM_DIR, name), label, point, cfg, method, ev, tasks, h,
+                     simulated=True)
+                 for label, point, cfg, method, h in points for name, _ in simulations)
     if len({(j.name, j.hash) for j in out}) != len(out):
         raise ConfigError(f"{src}, [grid]: two grid points give the same configuration")
-    return BatchSpec(src, out, shard_us, warmup_us, retries)
+    return BatchSpec(src, out, shard_us, warmup_us, retries, simulations)
+
+
+def _simulations(src: str, table) -> tuple:
+    """(name, SimulatorOptions) of each [simulate.NAME] table, validated."""
+    from pcaflow.batch_jobs import datasets_module
+    sim = datasets_module("simulator")
+    if not isinstance(table, dict):
+        raise ConfigError(f"{src}, [simulate]: expected tables [simulate.NAME]")
+    fields = {f.name for f in dataclasses.fields(sim.SimulatorOptions)}
+    out = []
+    for name, keys in table.items():
+        where = f"{src}, [simulate.{name}]"
+        if not _SIM_NAME.fullmatch(name):
+            raise ConfigError(f"{where}: expected a name of letters, digits, '-', '_' and '.'")
+        if not isinstance(keys, dict):
+            raise ConfigError(f"{where}: expected a table of simulator options")
+        for k in keys:
+            if k not in fields:
+                raise ConfigError(f"{where}: unknown key {k!r}; expected one of "
+                                  f"{', '.join(sorted(fields))}")
+        try:
+            options = sim.preset_options(**{k: tuple(v) if isinstance(v, list) else v
+                                            for k, v in keys.items()})
+        except (ConfigError, TypeError, ValueError) as exc:
+            raise ConfigError(f"{where}: {one_line(exc, 300)}") from None
+        out.append((name, options))
+    return tuple(out)
 
 
 def _eval_options(src: str, table: dict) -> dict:
@@ -258,7 +309,7 @@ def write_status(job: Job, out: Path, status: str, metrics: dict, error: str | N
             f.write(tb)
     elif status == "done":
         (d / "error.txt").unlink(missing_ok=True)
-    rec = {"status": status, "sequence": job.name, "path": job.path, "config": job.hash,
+    rec = {"status": status, "sequence": job.name, "path": job.sequence(out), "config": job.hash,
            "label": job.label, "method": job.method, "tasks": list(job.tasks),
            "grid": job.overrides, "eval": job.eval, "error": error,
            "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
@@ -293,7 +344,9 @@ def run_batch(spec: BatchSpec | str | os.PathLike, out_dir: str | os.PathLike,
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     log = log or (lambda m: print(m, file=sys.stderr, flush=True))
+    sims = _simulations_to_run(spec, out)
     todo = [j for j in spec.jobs if not is_done(j, out)]
+    sims = {name: opt for name, opt in sims.items() if any(j.name == name for j in todo)}
     skipped = len(spec.jobs) - len(todo)
     if skipped:
         log(f"batch: {skipped} of {len(spec.jobs)} jobs already done in {out}, skipped")
@@ -302,7 +355,7 @@ def run_batch(spec: BatchSpec | str | os.PathLike, out_dir: str | os.PathLike,
         import ray  # noqa: F401 -- fails here, with the hint below, when the extra is missing
         started = _connect(address, num_cpus, out)
         try:
-            counts = _run_jobs(spec, todo, out, progress, log)
+            counts = _run_jobs(spec, todo, out, progress, log, sims)
         finally:
             if started:
                 import ray
@@ -311,6 +364,37 @@ def run_batch(spec: BatchSpec | str | os.PathLike, out_dir: str | os.PathLike,
     log(f"batch: {counts['done']} done, {counts['failed']} failed, {skipped} skipped; "
         f"report: {report}")
     return {**counts, "skipped": skipped, "report": str(report)}
+
+
+def _simulations_to_run(spec: BatchSpec, out: Path) -> dict:
+    """{name: SimulatorOptions} of the spec's simulations not yet in ``OUT/simulated/``; a
+    folder there that holds another simulation (or something else) is a ConfigError, so that
+    jobs done on it are never mixed with jobs on the spec's sequence."""
+    from pcaflow.batch_jobs import datasets_module
+    sim = datasets_module("simulator")
+    todo = {}
+    for name, options in spec.simulations:
+        d = out / SIM_DIR / name
+        marker = d / "simulation.toml"
+        if marker.is_file():
+            try:
+                have = sim.load_options(marker)
+            except ConfigError:
+                have = None
+            if have == options:
+                continue
+            diff = next((f"{f.name} = {getattr(have, f.name)!r} there, "
+                         f"{getattr(options, f.name)!r} in the spec"
+                         for f in dataclasses.fields(options)
+                         if have is not None and getattr(have, f.name) != getattr(options, f.name)),
+                        "unreadable options")
+            raise ConfigError(f"{d}: holds another simulation than [simulate.{name}] of "
+                              f"{spec.path} ({diff}); remove it or use another --out")
+        if d.exists() and (not d.is_dir() or any(d.iterdir())):
+            raise ConfigError(f"{d}: exists and is not a simulation (no simulation.toml); "
+                              f"remove it or use another --out")
+        todo[name] = options
+    return todo
 
 
 def _connect(address: str | None, num_cpus: int | None, out: Path) -> bool:
@@ -326,6 +410,7 @@ def _connect(address: str | None, num_cpus: int | None, out: Path) -> bool:
         ray.init(num_cpus=num_cpus or os.cpu_count(), include_dashboard=False,
                  log_to_driver=False, configure_logging=False, **kw)
         return True
+    _check_reachable(address)
     try:
         with warnings.catch_warnings():     # the client's timeout warning repeats the error
             warnings.simplefilter("ignore")
@@ -336,15 +421,38 @@ def _connect(address: str | None, num_cpus: int | None, out: Path) -> bool:
     return True
 
 
-def _run_jobs(spec: BatchSpec, todo: list[Job], out: Path, progress: bool | None, log) -> dict:
+def _check_reachable(address: str, timeout_s: float = 5.0) -> None:
+    """ConfigError unless something accepts a TCP connection at ``HOST:PORT`` or
+    ``ray://HOST:PORT`` (``auto`` and other forms are left to Ray): ``ray.init`` on an address
+    where nothing listens waits for minutes instead of failing."""
+    m = re.fullmatch(r"(?:ray://)?(\[[^\]]+\]|[^:/\[\]]+):(\d+)", address)
+    if m is None:
+        return
+    host, port = m.group(1).strip("[]"), int(m.group(2))
+    try:
+        socket.create_connection((host, port), timeout=timeout_s).close()
+    except OSError as exc:
+        raise ConfigError(f"--address {address}: cannot join the Ray cluster (nothing answers "
+                          f"at {host}:{port}: {exc.strerror or type(exc).__name__})") from None
+
+
+def _run_jobs(spec: BatchSpec, todo: list[Job], out: Path, progress: bool | None, log,
+              sims: dict) -> dict:
     import ray
 
     from pcaflow import batch_jobs as bj
     from pcaflow.batch_progress import ProgressLine, make_tracker
     opts = {"max_retries": spec.max_retries, "num_cpus": 1}
     job_task = ray.remote(**opts)(_job_task)
-    plan_task = ray.remote(**opts)(_guarded_call)
+    plan_task = ray.remote(**opts)(_after)
     shard_task = ray.remote(**opts)(_guarded_call)
+    sim_task = ray.remote(**opts)(_guarded_call)
+    if sims:
+        log(f"batch: simulating {', '.join(sims)} into {out / SIM_DIR}")
+    # a job of a simulated sequence takes its simulation's result as an argument: Ray starts
+    # it when the simulation is done, and the job fails with the simulation's error
+    made = {name: sim_task.remote(_simulate, str(out / SIM_DIR / name), opt)
+            for name, opt in sims.items()}
     tracker = make_tracker()
     line = ProgressLine(len(todo), tracker, enabled=progress, log=log)
     pending: dict = {}          # ObjectRef -> (job, kind, extra)
@@ -360,10 +468,11 @@ def _run_jobs(spec: BatchSpec, todo: list[Job], out: Path, progress: bool | None
         rest = tuple(t for t in j.tasks if t != "flow" or not sharded)
         state[key(j)] = {"parts": (1 if rest else 0) + (1 if sharded else 0), "metrics": {},
                          "error": None, "tb": None, "t0": time.monotonic()}
+        seq, dep = j.sequence(out), made.get(j.name)
         if rest:
-            pending[job_task.remote(j, jd, rest, tracker)] = (j, "job", None)
+            pending[job_task.remote(j, seq, jd, rest, tracker, dep)] = (j, "job", None)
         if sharded:
-            pending[plan_task.remote(bj.time_range, j.path)] = (j, "plan", None)
+            pending[plan_task.remote(dep, bj.time_range, seq)] = (j, "plan", None)
 
     def part_done(j, metrics=None, error=None, tb=None):
         st = state[key(j)]
@@ -372,11 +481,14 @@ def _run_jobs(spec: BatchSpec, todo: list[Job], out: Path, progress: bool | None
             st["error"], st["tb"] = error, tb
         st["parts"] -= 1
         if st["parts"] == 0:
-            wall = time.monotonic() - st["t0"]
             m = st["metrics"]
-            m["wall_s"] = wall
+            # wall_s: seconds of work in the workers (queueing and a simulation excluded), so
+            # that events_per_s is a job's own rate; elapsed_s: from submission to the end
+            m["elapsed_s"] = time.monotonic() - st["t0"]
+            m["wall_s"] = (m.get("task_s", 0.0) + m.get("shard_wall_s", 0.0)
+                           + m.get("merge_wall_s", 0.0)) or m["elapsed_s"]
             if m.get("events"):
-                m["events_per_s"] = m["events"] / wall
+                m["events_per_s"] = m["events"] / m["wall_s"]
             status = "failed" if st["error"] else "done"
             write_status(j, out, status, m, st["error"], st["tb"])
             line.finished(j, status, st["error"])
@@ -401,11 +513,13 @@ def _run_jobs(spec: BatchSpec, todo: list[Job], out: Path, progress: bool | None
                 bounds = bj.shard_bounds(first, last, spec.shard_us)
                 options = bj.flow_options(j.method, j.overrides)
                 warm = spec.warmup_us or bj.default_warmup_us(j.method, options)
-                refs = [shard_task.remote(bj.flow_shard, j.path, str(j.dir(out)), j.method,
+                seq = j.sequence(out)
+                refs = [shard_task.remote(bj.flow_shard, seq, str(j.dir(out)), j.method,
                                           j.overrides, k, b, first, warm)
                         for k, b in enumerate(bounds)]
                 merge = ray.remote(**opts)(_merge_task)
-                pending[merge.remote(j, str(j.dir(out)), bounds, first, *refs)] = (j, "merge", None)
+                pending[merge.remote(j, seq, str(j.dir(out)), bounds, first, *refs)] = (
+                    j, "merge", None)
             elif kind == "merge":
                 part_done(j, res["result"])
     line.close()
@@ -417,31 +531,56 @@ def _guarded_call(fn, *args):
     return bj.guarded(fn, *args)
 
 
-def _job_task(job: Job, job_dir: str, tasks: tuple, tracker) -> dict:
-    """The tasks of one job in one worker (flow unsharded, then VO, then evaluation)."""
+def _after(dep, fn, *args):
+    """``fn(*args)`` guarded, unless ``dep`` (a simulation's result, or None) failed."""
+    if dep is not None and not dep["ok"]:
+        return _simulation_failed(dep)
+    return _guarded_call(fn, *args)
+
+
+def _simulate(seq_dir: str, options) -> dict:
     from pcaflow import batch_jobs as bj
+    return bj.simulate_sequence(seq_dir, options)
+
+
+def _simulation_failed(dep: dict) -> dict:
+    return {**dep, "error": f"simulation failed: {dep['error']}"}
+
+
+def _job_task(job: Job, seq_path: str, job_dir: str, tasks: tuple, tracker, dep=None) -> dict:
+    """The tasks of one job in one worker (flow unsharded, then VO, then evaluation), after
+    ``dep`` (its sequence's simulation, or None). ``task_s``: seconds in this worker;
+    ``node``: the Ray node that ran it."""
+    import ray
+
+    from pcaflow import batch_jobs as bj
+    if dep is not None and not dep["ok"]:
+        return _simulation_failed(dep)
 
     def run():
+        t0 = time.monotonic()
         report = tracker.reporter(f"{job.name}/{job.hash}")
         metrics = {}
         try:
             if "flow" in tasks:
-                metrics.update(bj.run_flow_task(job.path, job_dir, job.method, job.overrides,
+                metrics.update(bj.run_flow_task(seq_path, job_dir, job.method, job.overrides,
                                                 progress=report))
             if "vo" in tasks or "eval" in tasks:
-                metrics.update(bj.run_vo_task(job.path, job_dir, job.vo_config,
+                metrics.update(bj.run_vo_task(seq_path, job_dir, job.vo_config,
                                               job.eval if "eval" in tasks else None,
                                               progress=report))
         finally:
             report.close()
+        metrics["task_s"] = time.monotonic() - t0
+        metrics["node"] = ray.get_runtime_context().get_node_id()
         return metrics
     return bj.guarded(run)
 
 
-def _merge_task(job: Job, job_dir: str, bounds, first_us, *shards) -> dict:
+def _merge_task(job: Job, seq_path: str, job_dir: str, bounds, first_us, *shards) -> dict:
     from pcaflow import batch_jobs as bj
     failed = [s for s in shards if not s["ok"]]
     if failed:
         return failed[0]
-    return bj.guarded(bj.merge_shards, job.path, job_dir, job.method, job.overrides,
+    return bj.guarded(bj.merge_shards, seq_path, job_dir, job.method, job.overrides,
                       [s["result"] for s in shards], bounds, first_us)

@@ -321,6 +321,17 @@ def merge_shards(seq_path: str, job_dir: str, method: str, overrides: dict, shar
             "shard_wall_s": sum(s["wall_s"] for s in shards), "merge_wall_s": time.monotonic() - t0}
 
 
+# -- simulated sequences -----------------------------------------------------------------------
+def simulate_sequence(seq_dir: str, options) -> dict:
+    """Simulate ``options`` (SimulatorOptions) into ``seq_dir``, an ECD folder that appears
+    whole or not at all (:func:`write_simulation`); returns its event count and seconds."""
+    sim = datasets_module("simulator")
+    t0 = time.monotonic()
+    result = sim.simulate(options)
+    sim.write_simulation(seq_dir, result)
+    return {"events": len(result.events), "wall_s": time.monotonic() - t0}
+
+
 # -- VO and evaluation ----------------------------------------------------------------------------
 def omega_error(result, gt) -> float:
     """Median over the valid windows of |omega_est - omega_gt| / |omega_gt| (the ground truth's

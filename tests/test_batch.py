@@ -94,6 +94,13 @@ def _rows(out: Path) -> list[dict]:
     ('[batch]\nsequences = ["{root}/a"]\ntasks = ["vo", "dance"]\n', r"\[batch\] tasks"),
     ('[batch]\nsequences = ["{root}/a"]\n[eval]\nalign = "wobble"\n', r"\[eval\]"),
     ('[batch]\nsequences = ["{root}/a"]\n[other]\nx = 1\n', r"unknown table \[other\]"),
+    ('[batch]\ntasks = ["vo"]\n', r"missing key 'sequences' \(or a \[simulate.NAME\] table\)"),
+    ('[batch]\n[simulate.s]\nbogus = 1\n', r"\[simulate.s\]: unknown key 'bogus'; expected one "),
+    ('[batch]\n[simulate.s]\nmotion = "wobble"\n', r"\[simulate.s\]: simulator option motion"),
+    ('[batch]\n[simulate.s]\nduration_s = "long"\n', r"\[simulate.s\]: simulator option dur"),
+    ('[batch]\n[simulate."s/t"]\n', r"\[simulate.s/t\]: expected a name of letters"),
+    ('[batch]\n[simulate]\ns = 1\n', r"\[simulate.s\]: expected a table of simulator options"),
+    ('[batch]\nsequences = ["{root}/a"]\n[simulate.a]\n', r"\[simulate.a\]: the sequence .* same name"),
 ])
 def test_spec_errors_name_file_and_key(tmp_path, seqs, text, match):
     spec = _spec(tmp_path / "bad.toml", text.format(root=seqs))
@@ -119,6 +126,50 @@ def test_cli_embedded_instance(tmp_path, seqs):
     res = _cli("batch", spec, "--out", tmp_path / "o", "--num-cpus", "1")
     assert "1 done, 0 failed" in res.stderr
     assert (tmp_path / "o" / "b").is_dir() and (tmp_path / "o" / "report.html").is_file()
+
+
+EXAMPLE = "pcaflow batch examples/batch.toml --out out/batch"
+
+
+def test_example_spec_runs_from_the_project_root(tmp_path):
+    """examples/batch.toml, as the README runs it: it simulates its two sequences into
+    OUT/simulated/, runs 2 sequences x 2 configurations x flow, vo, eval, and a re-run
+    neither simulates nor runs anything again; a changed simulation is refused up front."""
+    root = Path(__file__).resolve().parents[1]
+    assert EXAMPLE in (root / "README.md").read_text(), "the README shows another command"
+    out = tmp_path / "out"
+    res = subprocess.run([*PCAFLOW, "batch", "examples/batch.toml", "--out", str(out)],
+                         cwd=root, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    spec = load_spec(root / "examples" / "batch.toml")
+    sims = dict(spec.simulations)
+    assert len(sims) >= 2 and len({j.hash for j in spec.jobs}) >= 2
+    assert set(spec.jobs[0].tasks) == {"flow", "vo", "eval"}
+    from pcaflow.batch_jobs import datasets_module
+    load_options = datasets_module("simulator").load_options
+    for name, options in sims.items():
+        assert load_options(out / "simulated" / name / "simulation.toml") == options
+    rows = _rows(out)
+    assert sorted((r["sequence"], r["config"]) for r in rows) == sorted(
+        (j.name, j.hash) for j in spec.jobs)
+    for r in rows:
+        assert r["status"] == "done", r
+        # measured: omega 0.03-0.05, rotation 0.2-3.7 deg, coverage 0.18-0.31
+        assert float(r["omega_err"]) < 0.15 and float(r["rot_deg"]) < 8, r
+        assert 0.1 < float(r["flow_coverage"]) < 0.5 and float(r["events_per_s"]) > 0, r
+        if "6dof" in r["sequence"]:     # a translating path: ATE in % of it is meaningful
+            assert float(r["ate_percent"]) < 2, r
+    stamps = {p: p.stat().st_mtime_ns for p in out.glob("simulated/*/simulation.toml")}
+    res = _cli("batch", root / "examples" / "batch.toml", "--out", out)
+    assert f"{len(rows)} of {len(rows)} jobs already done" in res.stderr
+    assert "simulating" not in res.stderr
+    assert stamps == {p: p.stat().st_mtime_ns for p in out.glob("simulated/*/simulation.toml")}
+    changed = tmp_path / "changed.toml"
+    changed.write_text((root / "examples" / "batch.toml").read_text()
+                       .replace("seed = 0", "seed = 5", 1))
+    res = _cli("batch", changed, "--out", out, check=False)
+    assert res.returncode == 2 and res.stderr.count("\n") == 1, res.stderr
+    assert "holds another simulation" in res.stderr and "seed = 0 there, 5 in the spec" in res.stderr
 
 
 # -- on the fixture's cluster --------------------------------------------------------------------
