@@ -102,10 +102,20 @@ def run(args) -> int:
         write_tum(out.with_suffix(".visual.txt"), result.visual.as_trajectory())
         note(args, f"IMU fused: metric scale {result.imu.scale:.4f} ± {result.imu.scale_std:.4f} m "
                    f"per visual unit")
+    if result.scene_model is not None:
+        chosen, ratio, n = result.scene_model
+        note(args, f"scene model: {chosen} (solver auto: planar / general residual ratio "
+                   f"{ratio:.2f} over {n} probe windows, general from "
+                   f"{cfg['vo'].scene_model_ratio:g})")
     if result.imu is None:
         note(args, f"IMU not fused: {result.imu_status}")
     report_repairs(seq.events, args)
+    models: dict = {}
+    for r in result.windows:
+        models[r.model] = models.get(r.model, 0) + 1
     note(args, f"wrote {out}: {len(result.trajectory)} keyframes from {result.n_events:,} events; "
-          f"{result.degenerate} of {len(result.windows)} windows degenerate (constant-velocity "
-          f"stand-in)" + (f"; rerun recording {args.rerun}" if args.rerun else ""))
+          f"{sum(r.valid for r in result.windows)} of {len(result.windows)} windows measured "
+          f"(models: " + ", ".join(f"{k} {v}" for k, v in sorted(models.items())) + "), "
+          f"{result.degenerate} with a constant-velocity translation"
+          + (f"; rerun recording {args.rerun}" if args.rerun else ""))
     return 0

@@ -13,7 +13,7 @@ import numpy as np
 ECD_MOCAP = "ecd_mocap/shapes_rotation_2s"
 AEDAT2_IMU = "aedat2/IMU_translBoxes.aedat"
 FLOW_METHODS = ("pca", "pca-weighted", "pca-levels", "plane", "plane-sg", "lk")
-SOLVERS = ("planar", "rotation", "general")
+SOLVERS = ("auto", "planar", "rotation", "general")
 
 
 def mocap_omega(groundtruth, t0_us: int, t1_us: int) -> np.ndarray:
@@ -33,6 +33,14 @@ def mocap_omega(groundtruth, t0_us: int, t1_us: int) -> np.ndarray:
     dt = (t[m] - tc) * 1e-6
     A = np.stack([np.ones_like(dt), dt, dt * dt], 1)
     return np.linalg.lstsq(A, rv, rcond=None)[0][1]
+
+
+def _solver_name(solver: str, res) -> str:
+    """``auto -> planar`` with the scene model's ratio, else the solver."""
+    if solver != "auto" or res.scene_model is None:
+        return solver
+    chosen, ratio, n = res.scene_model
+    return f"auto → {chosen} (ratio {ratio:.2f}, {n} probe windows)"
 
 
 def _count(items) -> dict:
@@ -68,7 +76,8 @@ def ecd_mocap_rows(data: Path, log=print) -> list[dict]:
         cfg["vo"] = dataclasses.replace(cfg["vo"], solver=solver)
         res = run_vo(seq, cfg)
         ref_deg, err_deg = _relative_rotation_error(res.visual.as_trajectory(), seq.groundtruth)
-        rows.append({"solver": solver, "default": solver == "planar", "windows": len(res.windows),
+        rows.append({"solver": _solver_name(solver, res), "default": solver == "auto",
+                     "windows": len(res.windows),
                      "valid": sum(w.valid for w in res.windows), "span_s":
                      (res.keyframes_us[-1] - res.keyframes_us[0]) * 1e-6, "mocap_deg": ref_deg,
                      "err_deg": err_deg, "err_pct": 100 * err_deg / ref_deg,
@@ -88,7 +97,7 @@ def gyro_rows(data: Path, log=print) -> list[dict]:
     from pcaflow.vo.pipeline import default_vo_options, run_vo
     seq = open_sequence(data / AEDAT2_IMU)
     rows = []
-    for solver in ("planar", "rotation"):
+    for solver in ("auto", "rotation"):
         cfg = default_vo_options()
         cfg["vo"] = dataclasses.replace(cfg["vo"], solver=solver, use_imu=False)
         res = run_vo(seq, cfg)
@@ -105,8 +114,8 @@ def gyro_rows(data: Path, log=print) -> list[dict]:
                 for i in range(3)]
         reasons = _count(w.reason for w in res.windows)
         models = _count(w.model for w in res.windows)
-        rows.append({"solver": solver, "default": solver == "planar", "windows": len(res.windows),
-                     "valid": len(est), "window_ms": (res.keyframes_us[1] - res.keyframes_us[0]) / 1e3
+        rows.append({"solver": _solver_name(solver, res), "default": solver == "auto",
+                     "windows": len(res.windows), "valid": len(est), "window_ms": (res.keyframes_us[1] - res.keyframes_us[0]) / 1e3
                      if len(res.keyframes_us) > 1 else math.nan,
                      "median_err": float(np.median(err)) if len(err) else math.nan,
                      "median_rel_pct": 100 * float(np.median(rel)) if len(rel) else math.nan,

@@ -64,12 +64,26 @@ def test_imu_gives_metric_scale_and_rotation(vi_run):
     assert metric.ate_rot_rmse_deg <= 0.4
 
 
+def test_auto_solver_takes_the_planar_model_on_a_plane(vi_run, demo_sequence):
+    """solver auto: the probe's planar / general residual ratio (measured 1.18 on seed 0) is
+    below scene_model_ratio, and the run is the planar solver's, bit for bit."""
+    seq, res = vi_run
+    assert res.solver == "planar" and res.scene_model[0] == "planar"
+    assert 1.0 < res.scene_model[1] < default_vo_options()["vo"].scene_model_ratio
+    assert res.scene_model[2] >= 2
+    cfg = default_vo_options()
+    cfg["vo"] = dataclasses.replace(cfg["vo"], solver="planar")
+    planar = run_vo(open_sequence(demo_sequence), cfg)
+    assert planar.scene_model is None
+    np.testing.assert_array_equal(planar.visual.T_w_c, res.visual.T_w_c)
+
+
 def test_result_does_not_depend_on_flow_chunk_size(demo_sequence):
     cfg = default_vo_options()
     cfg["vo"] = dataclasses.replace(cfg["vo"], use_imu=False)
     a = run_vo(open_sequence(demo_sequence), cfg, chunk_events=1_000_000)
     b = run_vo(open_sequence(demo_sequence), cfg, chunk_events=77_777)
-    assert a.degenerate == b.degenerate
+    assert a.degenerate == b.degenerate and a.scene_model == b.scene_model
     assert [w.n_flow_events for w in a.windows] == [w.n_flow_events for w in b.windows]
     np.testing.assert_allclose(a.visual.T_w_c, b.visual.T_w_c, rtol=0, atol=1e-12)
 

@@ -151,4 +151,4 @@ def test_real_eval_reports_every_recording_and_method(shared_data, tmp_path):
         assert heading in text
     for method in ("pca", "pca-weighted", "pca-levels", "plane", "plane-sg", "lk"):
         assert f"| {method} |" in text
-    assert "| planar (default) |" in text and "model per window" in text
+    assert "| auto → " in text and "(default) |" in text and "model per window" in text

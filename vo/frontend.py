@@ -25,9 +25,13 @@ from pcaflow.errors import ConfigError
 from pcaflow.flow.chunk import FlowChunk
 from pcaflow.flow.estimator import METHODS
 from pcaflow.vo.egomotion import (DepthScaleTracker, EgoMotionEstimate, EgoMotionOptions,
-                                  PlanarTracker, estimate_window, relative_pose)
+                                  PlanarTracker, estimate_window, grid_cell_keys, relative_pose)
 from pcaflow.vo.fusion import RelativePoseMeasurement
 from pcaflow.vo.motion_field import se3_exp
+
+
+#: ``VoOptions.solver`` values.
+SOLVERS = ("auto", "planar", "general", "rotation")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -37,7 +41,19 @@ class VoOptions:
     ``flow_method``: per-event flow method (``pca`` and its variants); ``window_us``: keyframe
     spacing and ego-motion window, µs; ``solver``: ``planar`` (one scene plane; tracks its
     distance as the scale), ``general`` (unknown depths, per-cell inverse depth map carries the
-    scale) or ``rotation`` (pure rotation); ``baselines``: measured keyframe gaps (1 = k -> k+1;
+    scale), ``rotation`` (pure rotation) or ``auto``: the scene model chosen on the recording's
+    first ``window_probe_us`` (the probe that also sets the window length), per recording
+    because the tracked scale lives in one model: every probe window is fitted with the planar
+    and the general model, and the scene is taken as not one plane (``general``) where the
+    median ratio of their robust residual scales, planar over general, is at least
+    ``scene_model_ratio``, else ``planar``. The per-cell depths of the general model absorb
+    part of the flow's (spatially correlated) errors, so the ratio exceeds 1 on planes too:
+    medians 1.16-1.27 on the simulated 6-DoF and translation planes, 1.23-1.44 on the real ECD
+    poster and shapes windows, 1.58 / 1.70 on the real ECD boxes windows (the two models on the
+    same events: those in the general model's dense cells); fewer than two probe windows with
+    enough events keep ``planar``. Rotation-only or
+    translating is decided per window either way (``EgoMotionOptions``:
+    ``translation_f_quantile``, ``min_translation_share``). ``baselines``: measured keyframe gaps (1 = k -> k+1;
     2 adds k -> k+2 from windows of twice the length, ...); ``max_events_per_window``: valid-flow
     events used per window (an evenly spaced, deterministic subsample); ``robust``: kernel of the
     pose-graph factors (``huber``, ``cauchy``, ``none``); ``fusion``: ``batch`` or ``isam2``;
@@ -86,7 +102,8 @@ class VoOptions:
 
     flow_method: str = "pca"
     window_us: int = 20_000
-    solver: str = "planar"
+    solver: str = "auto"
+    scene_model_ratio: float = 1.6
     baselines: tuple[int, ...] = (1, 2)
     max_events_per_window: int = 4000
     robust: str = "huber"
@@ -115,8 +132,10 @@ class VoOptions:
             bad("flow_method", "a flow method name")
         if not (isinstance(self.window_us, int) and self.window_us >= 500):
             bad("window_us", "an integer >= 500 µs")
-        if self.solver not in ("planar", "general", "rotation"):
-            bad("solver", "planar, general or rotation")
+        if self.solver not in SOLVERS:
+            bad("solver", "auto, planar, general or rotation")
+        if not (isinstance(self.scene_model_ratio, (int, float)) and self.scene_model_ratio >= 1):
+            bad("scene_model_ratio", "a ratio >= 1")
         if not (isinstance(self.baselines, tuple) and self.baselines and self.baselines[0] == 1
                 and all(isinstance(b, int) and b >= 1 for b in self.baselines)
                 and list(self.baselines) == sorted(set(self.baselines))):
@@ -210,6 +229,10 @@ def _planar_events(data, max_ratio: float, budget: int):
     return tuple(a[keep] for a in arrs)
 
 
+#: Windows of the probe that ``solver = auto`` fits with both scene models (evenly spread).
+_PROBE_WINDOWS = 5
+
+
 class _Windows:
     """Buffers valid-flow events by window: window k holds flow times in [t0 + k w, t0 + (k+1) w).
 
@@ -283,14 +306,12 @@ class VoFrontend:
         self.camera = camera
         self.vo = vo
         self.on_window = on_window
-        if vo.solver == "planar":
-            self.tracker = PlanarTracker(ego, distance=vo.initial_scale,
-                                         normal_gain=vo.plane_normal_gain)
-        elif vo.solver == "general":
-            self.tracker = DepthScaleTracker(ego, initial_speed=vo.initial_scale)
-        else:
-            self.tracker = None
-        self.ego_solver = dataclasses.replace(ego, solver=vo.solver)
+        self.ego = ego
+        #: ``auto``: ``(chosen solver, median planar / general residual ratio, probe windows)``
+        self.scene_model: tuple[str, float, int] | None = None
+        self.tracker = None
+        if vo.solver != "auto":
+            self._use_solver(vo.solver)
         self.rotation_solver = dataclasses.replace(ego, solver="rotation")
         self.history: deque = deque(maxlen=max(max(vo.baselines), vo.bridge_windows))
         self.measurements: list[RelativePoseMeasurement] = []
@@ -306,6 +327,64 @@ class VoFrontend:
         # planar tracker: update index -> (index in measurements, index in records) of the
         # k -> k+1 measurement taken from it, so that a later branch decision revises it
         self._planar_taken: dict[int, tuple[int, int]] = {}
+
+    def _use_solver(self, solver: str) -> None:
+        vo, ego = self.vo, self.ego
+        self.vo = dataclasses.replace(vo, solver=solver)
+        if solver == "planar":
+            self.tracker = PlanarTracker(ego, distance=vo.initial_scale,
+                                         normal_gain=vo.plane_normal_gain)
+        elif solver == "general":
+            self.tracker = DepthScaleTracker(ego, initial_speed=vo.initial_scale)
+        else:
+            self.tracker = None
+        self.ego_solver = dataclasses.replace(ego, solver=solver)
+
+    def _choose_scene_model(self, w_us: int, whole: bool) -> None:
+        """``solver = auto``: planar or general from the probe's windows (:class:`VoOptions`).
+        Only windows the stream has completed (flow times lag event times by up to
+        ``max_flow_delay_us``) take part, so that the choice does not depend on the chunks."""
+        parts = [tuple(q[:6]) for q in self._pending]
+        data = tuple(np.concatenate([p[i] for p in parts]) for i in range(6))
+        k = (data[0] - self._t_first) // w_us
+        if whole:   # the stream ended within the probe: all of it is there
+            span = self._t_last - self._t_first
+        else:       # the probe's span less the flow's lag, whatever the chunks brought beyond
+            lag = self.vo.max_flow_delay_us if self.vo.flow_delay_lifetimes > 0 else 0
+            span = max(self.vo.window_probe_us - lag, w_us)
+        n_full = max(1, span // w_us)
+        planar = dataclasses.replace(self.ego, solver="planar")
+        # a residual scale needs no fine direction search: a third of the sphere grid and of
+        # the IRLS rounds (the probe then costs ~0.15 s per window instead of ~0.45 s)
+        general = dataclasses.replace(self.ego, solver="general",
+                                      sphere_directions=max(20, self.ego.sphere_directions // 3),
+                                      general_irls_rounds=max(1, self.ego.general_irls_rounds // 3))
+        ratios = []
+        for j in np.unique(np.linspace(0, n_full - 1, min(n_full, _PROBE_WINDOWS)).round().astype(int)):
+            sel = k == j
+            win = _planar_events(tuple(a[sel] for a in data), self.vo.max_eigen_ratio,
+                                 self.vo.min_planar_events)
+            t, xn, yn, vxn, vyn = _subsample(win, self.vo.max_events_per_window)
+            # both models on the same events: those of the general model's dense cells (its
+            # sparse cells' events, often isolated and noisy, would otherwise count against the
+            # planar model only)
+            _, inv, counts = np.unique(grid_cell_keys(xn, yn, self.ego.cell_size_n),
+                                       return_inverse=True, return_counts=True)
+            dense = counts[inv] >= self.ego.min_events_per_cell
+            if dense.sum() < self.ego.min_events:
+                continue
+            args = (xn[dense], yn[dense], vxn[dense], vyn[dense], t[dense].astype(np.int64))
+            sp = estimate_window(*args, planar).residual_std
+            sg = estimate_window(*args, general).residual_std
+            if sp > 0 and sg > 0 and np.isfinite(sp) and np.isfinite(sg):
+                ratios.append(sp / sg)
+        ratio = float(np.median(ratios)) if ratios else math.nan
+        # the simpler model unless at least two windows say otherwise (a short or sparse
+        # recording: one window of the real ECD boxes_rotation, a 6 rad/s rotation, gave 1.70)
+        chosen = ("general" if len(ratios) >= 2 and ratio >= self.vo.scene_model_ratio
+                  else "planar")
+        self.scene_model = (chosen, ratio, len(ratios))
+        self._use_solver(chosen)
 
     @property
     def t0_us(self) -> int | None:
@@ -366,6 +445,8 @@ class VoFrontend:
     def _start(self, whole: bool = False) -> None:
         n = sum(len(q[0]) for q in self._pending)
         w_us = _window_length(n, self._t_last - self._t_first, self.vo, whole)
+        if self.vo.solver == "auto":
+            self._choose_scene_model(w_us, whole)
         vo = self.vo
         self._windows = _Windows(w_us, vo.max_flow_delay_us if vo.flow_delay_lifetimes > 0 else 0)
         self._windows.t0 = self._t_first

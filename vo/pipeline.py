@@ -36,7 +36,9 @@ class VoResult:
     times, from the start of the first window with a valid estimate (``windows`` lists all);
     ``n_events``: events read;
     ``options``: the configuration used (component name -> options); ``imu_status``: "fused"
-    or why the IMU was not used."""
+    or why the IMU was not used; ``solver``: the translating model the run used (``auto``
+    resolved: ``planar`` or ``general``, or ``rotation``); ``scene_model``: with
+    ``solver = auto``, ``(chosen, median planar / general residual ratio, probe windows)``."""
 
     trajectory: object
     visual: FusionResult
@@ -49,6 +51,8 @@ class VoResult:
     options: dict
     imu_status: str = ""
     bridged: int = 0
+    solver: str = ""
+    scene_model: tuple | None = None
 
 
 #: Ego-motion settings of the VO pipeline: fewer LMedS draws and IRLS iterations than the
@@ -154,7 +158,8 @@ def run_vo(seq: Sequence, config: dict | None = None,
                                 info={"source": "visual-inertial pose graph"})
     config_used = {"vo": vo, "egomotion": ego, **flow_options}
     return VoResult(trajectory, visual, imu_result, records, front.degenerate, measurements, times,
-                    front.n_events, config_used, imu_note or "fused", front.bridged)
+                    front.n_events, config_used, imu_note or "fused", front.bridged,
+                    front.vo.solver, front.scene_model)
 
 
 def _anchor(seq: Sequence, vo: VoOptions, t0_us: int) -> np.ndarray:
