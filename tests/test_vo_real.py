@@ -137,6 +137,21 @@ def test_real_pca_speeds_match_the_mocap_motion_with_its_translation(shared_data
     assert by["lk"]["rel_err"] > 2 * by["pca"]["rel_err"]
 
 
+@pytest.mark.realdata
+def test_real_lk_speed_follows_its_count_window_not_the_scene(shared_data):
+    """The LK baseline on the ECD window: from 2.5 to 40 ms of count window its median speed
+    falls 14x (914 -> 65 px/s) while speed x window stays 2.3-3.5 px: it measures the count
+    band's step over the window, so no single window fits every speed (docs/results/real.md)."""
+    from pcaflow.apps.real_report import flow_rows, lk_window_rows
+    _, fit = flow_rows(shared_data, log=lambda msg: None)
+    rows = lk_window_rows(shared_data, fit, log=lambda msg: None)
+    speeds = [r["speed_px_s"] for r in rows]
+    assert all(a > b for a, b in zip(speeds, speeds[1:]))     # slower with every longer window
+    assert speeds[0] / speeds[-1] > 8
+    band = [r["speed_dt_px"] for r in rows]
+    assert max(band) / min(band) < 2
+
+
 @pytest.mark.slow
 @pytest.mark.realdata
 def test_real_eval_reports_every_recording_and_method(shared_data, tmp_path):
