@@ -16,7 +16,8 @@ _OPTION_FLAGS = {
     "noise_on_fraction": "noise_on_fraction", "hot_pixels": "hot_pixel_fraction",
     "hot_pixel_rate": "hot_pixel_rate_hz", "leak_rate": "leak_rate_hz",
     "jitter_us": "timestamp_jitter_us", "tick_us": "timestamp_tick_us",
-    "speed_scale": "motion_speed_scale",
+    "speed_scale": "motion_speed_scale", "box_count": "box_count",
+    "box_height": "box_height_fraction",
 }
 
 
@@ -28,22 +29,27 @@ def _coeffs(text: str) -> tuple[float, ...]:
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("simulate", help="simulate an event camera over a textured plane "
-                       "(writes an ECD directory with ground truth)",
+    p = sub.add_parser("simulate", help="simulate an event camera over a textured plane or "
+                       "boxes on it (writes an ECD directory with ground truth)",
                        description="ESIM-style simulation of an event camera looking at a "
-                       "textured plane along a smooth trajectory, through an optional lens and "
+                       "textured plane, or boxes standing on it, along a smooth trajectory, "
+                       "through an optional lens and "
                        "with optional sensor non-idealities. Writes the Event Camera Dataset "
                        "layout (events.txt, calib.txt, groundtruth.txt, imu.txt) plus per-event "
-                       "ground-truth flow and lifetime (groundtruth_flow.npz) and the options "
-                       "used with the sensor's noise description (simulation.toml). Options "
+                       "ground-truth flow, lifetime, depth and surface id (groundtruth_flow.npz) "
+                       "and the options used with the sensor's noise and the scene's description "
+                       "(simulation.toml). Options "
                        "not given take the preset's value, or the simulator's default.")
     p.add_argument("outdir", help="output directory (created)")
     p.add_argument("--preset", default="", choices=["", "davis240c"],
                    help="sensor preset: davis240c = 240x180, the Event Camera Dataset's lens and "
                         "literature noise values (default: the ideal pinhole simulator)")
     p.add_argument("--scene", default="checkerboard",
-                   choices=["checkerboard", "shapes", "natural", "stripes"],
-                   help="texture on the plane, or the paper's two-stripes lifetime scene "
+                   choices=["checkerboard", "shapes", "natural", "boxes", "stripes"],
+                   help="texture on the plane; boxes = the checkerboard plane with textured "
+                        "boxes standing on it toward the camera (depth 17-35 %% nearer than the "
+                        "plane, occlusions; the events' surface ids and the boxes' corners are "
+                        "in the output); or the paper's two-stripes lifetime scene "
                         "(default: %(default)s)")
     p.add_argument("--motion", default="6dof", choices=["translation", "rotation", "6dof", "forward"],
                    help="camera motion preset; forward = along the optical axis (expansion); "
@@ -51,6 +57,12 @@ def add_parser(sub) -> None:
     p.add_argument("--speed-scale", type=float, dest="speed_scale",
                    help="multiplies the motion's frequencies and so every image speed (median "
                         "~170 px/s at 1 on 240x180; 0.05: a few px/s; 15: thousands of px/s)")
+    p.add_argument("--box-count", type=int, dest="box_count",
+                   help="boxes of --scene boxes, 0..12 (default: 5)")
+    p.add_argument("--box-height", type=float, dest="box_height",
+                   help="tallest box of --scene boxes as a fraction of the 2 m plane distance "
+                        "(default: 0.35; heights drawn in [0.5, 1] times it; the camera must "
+                        "stay 0.25 x the plane distance in front of every box top)")
     p.add_argument("--duration", type=float, default=2.0, help="seconds (default: %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default: %(default)s)")
     g = p.add_argument_group("camera (default: 240x180 pinhole, fx = fy = 200 px * width / 240)")

@@ -1,21 +1,29 @@
 """Rendering kernels of the simulator: log intensity at pixel centres, and its gradient.
 
-Plane scenes: the ray of pixel ``(x, y)`` (integer = pixel centre), ``d = R_P_c (xn, yn, 1)``
-with ``(xn, yn)`` the pixel centre's undistorted normalized coordinates (the camera's
-undistortion table, :meth:`pcaflow.calib.CameraModel.undistortion_lut`; for a pinhole
-``xn = (x - cx) / fx``, ``yn = (y - cy) / fy``), meets the plane ``z_P = 0`` at ``c + s d``,
-``s = -c_z / d_z`` (which is also the point's depth ``Z`` in the camera); its texture
-coordinates ``(a, b) = (c_x + s d_x, c_y + s d_y)`` (metres) are looked up bilinearly in the
-periodic log-intensity texture (:mod:`pcaflow.datasets.sim.scene`). Through a lens the image is
-thus rendered in distorted pixels: every sensor pixel sees the scene along its own ray.
+Surface scenes (:mod:`pcaflow.datasets.sim.surfaces`: the plane scenes are one infinite
+rectangle, ``boxes`` adds the boxes' faces): the ray of pixel ``(x, y)`` (integer = pixel
+centre), ``d = R_P_c (xn, yn, 1)`` with ``(xn, yn)`` the pixel centre's undistorted normalized
+coordinates (the camera's undistortion table, :meth:`pcaflow.calib.CameraModel.undistortion_lut`;
+for a pinhole ``xn = (x - cx) / fx``, ``yn = (y - cy) / fy``), meets the plane of rectangle
+``i`` (origin ``o``, axes ``e_a``, ``e_b``, normal ``n``) at ``c + s_i d``,
+``s_i = n . (o - c) / (n . d)``; the pixel sees the nearest rectangle hit from its seen side
+(``n . (o - c) < 0``, ``n . d < 0``) within its bounds, and ``s`` is the depth ``Z`` of the
+point in the camera (the ray has ``z = 1`` in camera coordinates). Its texture coordinates
+``a = e_a . (p - o)``, ``b = e_b . (p - o)`` (metres) are looked up bilinearly in that
+rectangle's periodic log-intensity texture (:mod:`pcaflow.datasets.sim.scene`). For the plane
+(``o = 0``, ``n = -e_z``) this is ``s = -c_z / d_z``, ``(a, b) = (c_x + s d_x, c_y + s d_y)``,
+computed with the same floating-point operations. Through a lens the image is thus rendered in
+distorted pixels: every sensor pixel sees the scene along its own ray. The faces of a box are
+tested only for rays through the box's bounding sphere.
 
 The gradient of the rendered log intensity is analytic: the bilinear interpolant's derivative
-in texture coordinates times the Jacobian of the normalized -> plane map,
-``da/dxn = s (R[0, 0] - d_x R[2, 0] / d_z)`` (likewise for yn, b), then through the lens:
-``grad_px = (dn/dpx)^T grad_n``. The motion field is computed in normalized coordinates
-(Longuet-Higgins & Prazdny) and mapped to pixels by the lens Jacobian ``dpx/dn``
-(:meth:`~pcaflow.calib.CameraModel.pixel_jacobian`). A pinhole keeps the plain ``fx``, ``fy``
-arithmetic, so its output does not depend on the table.
+in texture coordinates times the Jacobian of the normalized -> surface map: the hit point moves
+by ``dp/dxn = s (R[:, 0] - d (n . R[:, 0]) / (n . d))``, ``da/dxn = e_a . dp/dxn`` (likewise
+for yn, b), then through the lens: ``grad_px = (dn/dpx)^T grad_n``. The motion field is
+computed in normalized coordinates (Longuet-Higgins & Prazdny) at the depth of the surface
+seen (so it is discontinuous at occlusion boundaries) and mapped to pixels by the lens Jacobian
+``dpx/dn`` (:meth:`~pcaflow.calib.CameraModel.pixel_jacobian`). A pinhole keeps the plain
+``fx``, ``fy`` arithmetic, so its output does not depend on the table.
 
 Stripes scene: ``L(x, y, t) = ln(lo + (hi - lo) (1/2 + 1/2 tanh(k sin(2 pi u / P))))`` with
 ``u = x - speed(y) t - offset(y)``, gradient ``(dL/du, 0)``.
@@ -31,12 +39,13 @@ import math
 import numpy as np
 
 from pcaflow._jit import njit
+from pcaflow.datasets.sim.surfaces import plane_scene
 
 
-@njit
-def _bilinear_periodic(tex, ua, vb):
-    """Value and derivatives (per texel) of the periodic bilinear interpolant at texel coords."""
-    rows, cols = tex.shape
+@njit(inline="always")
+def _bilinear_stack(textures, t, rows, cols, ua, vb):
+    """Value and derivatives (per texel) of the periodic bilinear interpolant at texel coords
+    of texture ``t`` of the stack ``textures`` (T, R, C), which holds it in ``[:rows, :cols]``."""
     fa = math.floor(ua)
     fb = math.floor(vb)
     wa = ua - fa
@@ -45,16 +54,23 @@ def _bilinear_periodic(tex, ua, vb):
     j0 = int(fb) % rows
     i1 = (i0 + 1) % cols
     j1 = (j0 + 1) % rows
-    v00 = np.float64(tex[j0, i0])
-    v01 = np.float64(tex[j0, i1])
-    v10 = np.float64(tex[j1, i0])
-    v11 = np.float64(tex[j1, i1])
+    v00 = np.float64(textures[t, j0, i0])
+    v01 = np.float64(textures[t, j0, i1])
+    v10 = np.float64(textures[t, j1, i0])
+    v11 = np.float64(textures[t, j1, i1])
     top = v00 + wa * (v01 - v00)
     bot = v10 + wa * (v11 - v10)
     value = top + wb * (bot - top)
     d_ua = (v01 - v00) + wb * ((v11 - v10) - (v01 - v00))
     d_vb = bot - top
     return value, d_ua, d_vb
+
+
+@njit
+def _bilinear_periodic(tex, ua, vb):
+    """:func:`_bilinear_stack` of one C-contiguous texture (rows, cols)."""
+    rows, cols = tex.shape
+    return _bilinear_stack(tex.reshape((1, rows, cols)), 0, rows, cols, ua, vb)
 
 
 #: Lens models of the kernels: ``lens`` argument values.
@@ -93,18 +109,100 @@ def _distort(xn, yn, lens, k):
 
 
 @njit
-def _render_plane_kernel(R, c, rays, lens, k, fx, fy, cx, cy, tex, inv_texel, prev_ab, check_prev,
-                         L_out, ab_out):
-    """Render log intensity ``L_out`` (H, W) and texture coordinates ``ab_out`` (H, W, 2), m.
+def _surface_constants(frame, group_sphere, c0, c1, c2, out, group_out):
+    """Per rectangle of ``frame`` (K, 4, 3) for a camera at ``(c0, c1, c2)``: ``out`` (K, 3)
+    = ``n . (o - c)`` (negative iff the camera is on the seen side), ``e_a . (c - o)``,
+    ``e_b . (c - o)``; per group of ``group_sphere`` (G, 4) (bounding-sphere centre, radius):
+    ``group_out`` (G, 4) = centre - c, its squared norm."""
+    for k in range(frame.shape[0]):
+        ox, oy, oz = frame[k, 0, 0], frame[k, 0, 1], frame[k, 0, 2]
+        out[k, 0] = (frame[k, 3, 0] * (ox - c0) + frame[k, 3, 1] * (oy - c1)
+                     + frame[k, 3, 2] * (oz - c2))
+        out[k, 1] = (frame[k, 1, 0] * (c0 - ox) + frame[k, 1, 1] * (c1 - oy)
+                     + frame[k, 1, 2] * (c2 - oz))
+        out[k, 2] = (frame[k, 2, 0] * (c0 - ox) + frame[k, 2, 1] * (c1 - oy)
+                     + frame[k, 2, 2] * (c2 - oz))
+    for g in range(group_sphere.shape[0]):
+        qx = group_sphere[g, 0] - c0
+        qy = group_sphere[g, 1] - c1
+        qz = group_sphere[g, 2] - c2
+        group_out[g, 0] = qx
+        group_out[g, 1] = qy
+        group_out[g, 2] = qz
+        group_out[g, 3] = qx * qx + qy * qy + qz * qz
+
+
+@njit(inline="always")
+def _nearest_hit(frame, bounds, group_sphere, group_range, consts, group_consts, dx, dy, dz):
+    """``(k, s, a, b)``: the nearest rectangle the ray ``c + s d`` (``s > 0``) meets from its
+    seen side, the ray parameter (= depth for ``d = R (xn, yn, 1)``) and the texture
+    coordinates (m) of the hit; ``k = -1`` if it meets none. ``consts``, ``group_consts``
+    from :func:`_surface_constants`. Rectangles ``group_range[g, 0] <= k < group_range[g, 1]``
+    are tested only if the ray passes through group ``g``'s bounding sphere (radius inf: always).
+    Ties keep the lower index."""
+    best = -1
+    best_s = math.inf
+    best_a = 0.0
+    best_b = 0.0
+    dd = dx * dx + dy * dy + dz * dz
+    for g in range(group_range.shape[0]):
+        r = group_sphere[g, 3]
+        if r < math.inf:
+            t = group_consts[g, 0] * dx + group_consts[g, 1] * dy + group_consts[g, 2] * dz
+            # squared distance of the sphere's centre from the ray line, times |d|^2
+            if group_consts[g, 3] * dd - t * t > r * r * dd:
+                continue
+        for k in range(group_range[g, 0], group_range[g, 1]):
+            num = consts[k, 0]
+            if not num < 0.0:
+                continue
+            den = frame[k, 3, 0] * dx + frame[k, 3, 1] * dy + frame[k, 3, 2] * dz
+            if not den < 0.0:
+                continue
+            s = num / den
+            if not s < best_s:
+                continue
+            a = consts[k, 1] + s * (frame[k, 1, 0] * dx + frame[k, 1, 1] * dy + frame[k, 1, 2] * dz)
+            if not (bounds[k, 0] <= a <= bounds[k, 1]):
+                continue
+            b = consts[k, 2] + s * (frame[k, 2, 0] * dx + frame[k, 2, 1] * dy + frame[k, 2, 2] * dz)
+            if not (bounds[k, 2] <= b <= bounds[k, 3]):
+                continue
+            best, best_s, best_a, best_b = k, s, a, b
+    return best, best_s, best_a, best_b
+
+
+@njit(inline="always")
+def _texture_at(textures, texture_shape, inv_texel, texture_index, texture_offset, k, a, b):
+    """Value and derivatives (per metre along ``e_a``, ``e_b``) of rectangle ``k``'s texture
+    at its texture coordinates ``(a, b)``, m."""
+    t = texture_index[k]
+    inv = inv_texel[t]
+    value, d_ua, d_vb = _bilinear_stack(
+        textures, t, texture_shape[t, 0], texture_shape[t, 1],
+        (a + texture_offset[k, 0]) * inv, (b + texture_offset[k, 1]) * inv)
+    return value, d_ua * inv, d_vb * inv
+
+
+@njit
+def _render_kernel(R, c, rays, lens, k, fx, fy, cx, cy, frame, bounds, group_sphere,
+                   group_range, texture_index, texture_offset, textures, texture_shape, inv_texel,
+                   prev_points, check_prev, L_out, points_out):
+    """Render log intensity ``L_out`` (H, W) and the scene point seen ``points_out`` (H, W, 3)
+    (plane frame, m) of the rectangles ``frame``, ``bounds``, ... (:meth:`SurfaceScene.
+    kernel_arrays`) from the camera ``R`` = ``R_P_c``, ``c`` = centre in the plane frame.
 
     ``rays`` (H, W, 2): undistorted normalized coordinates of every pixel centre. If
-    ``check_prev``, also project the plane points ``prev_ab`` (seen at the previous sample)
-    into this pose, through the lens (``lens``, ``k``, see :func:`_distort`), and return the
-    largest image displacement over all pixels (px); otherwise return 0. Returns -1 if a
-    pixel's ray does not meet the plane in front of the camera.
+    ``check_prev``, also project the scene points ``prev_points`` (seen at the previous
+    sample) into this pose, through the lens (``lens``, ``k``, see :func:`_distort`), and
+    return the largest image displacement over all pixels (px); otherwise return 0. Returns -1
+    if a pixel's ray meets no surface in front of the camera.
     """
     H, W = L_out.shape
     c0, c1, c2 = c[0], c[1], c[2]
+    consts = np.empty((frame.shape[0], 3))
+    group_consts = np.empty((group_sphere.shape[0], 4))
+    _surface_constants(frame, group_sphere, c0, c1, c2, consts, group_consts)
     max_disp = 0.0
     for y in range(H):
         for x in range(W):
@@ -113,21 +211,21 @@ def _render_plane_kernel(R, c, rays, lens, k, fx, fy, cx, cy, tex, inv_texel, pr
             dx = R[0, 0] * xn + R[0, 1] * yn + R[0, 2]
             dy = R[1, 0] * xn + R[1, 1] * yn + R[1, 2]
             dz = R[2, 0] * xn + R[2, 1] * yn + R[2, 2]
-            if not dz > 0.0:
+            hit, s, a, b = _nearest_hit(frame, bounds, group_sphere, group_range, consts,
+                                        group_consts, dx, dy, dz)
+            if hit < 0:
                 return -1.0
-            s = -c2 / dz
-            if not s > 0.0:
-                return -1.0
-            a = c0 + s * dx
-            b = c1 + s * dy
-            value, _, _ = _bilinear_periodic(tex, a * inv_texel, b * inv_texel)
+            value, _, _ = _texture_at(textures, texture_shape, inv_texel, texture_index,
+                                      texture_offset, hit, a, b)
             L_out[y, x] = value
-            ab_out[y, x, 0] = a
-            ab_out[y, x, 1] = b
+            # on the rectangle exactly (z_P = 0 on the plane), not c + s d
+            points_out[y, x, 0] = frame[hit, 0, 0] + a * frame[hit, 1, 0] + b * frame[hit, 2, 0]
+            points_out[y, x, 1] = frame[hit, 0, 1] + a * frame[hit, 1, 1] + b * frame[hit, 2, 1]
+            points_out[y, x, 2] = frame[hit, 0, 2] + a * frame[hit, 1, 2] + b * frame[hit, 2, 2]
             if check_prev:
-                px = prev_ab[y, x, 0] - c0
-                py = prev_ab[y, x, 1] - c1
-                pz = -c2
+                px = prev_points[y, x, 0] - c0
+                py = prev_points[y, x, 1] - c1
+                pz = prev_points[y, x, 2] - c2
                 # camera coordinates R^T (X_P - c)
                 xc = R[0, 0] * px + R[1, 0] * py + R[2, 0] * pz
                 yc = R[0, 1] * px + R[1, 1] * py + R[2, 1] * pz
@@ -148,18 +246,41 @@ def _render_plane_kernel(R, c, rays, lens, k, fx, fy, cx, cy, tex, inv_texel, pr
 
 
 @njit
-def _plane_groundtruth_kernel(x, y, rays, jac, jac_inv, pinhole, R, c, v, w, fx, fy, tex,
-                              inv_texel, flow_out, grad_out, flow_n_out, grad_n_out, depth_out):
-    """Per-event motion field and log-intensity gradient for a plane scene.
+def _depth_kernel(R, c, xn, yn, frame, bounds, group_sphere, group_range, depth_out,
+                  surface_out):
+    """Depth (m; NaN if the ray meets no surface) and surface id (-1 then) along rays
+    ``(xn, yn)`` (M,) from one camera pose ``R``, ``c``."""
+    consts = np.empty((frame.shape[0], 3))
+    group_consts = np.empty((group_sphere.shape[0], 4))
+    _surface_constants(frame, group_sphere, c[0], c[1], c[2], consts, group_consts)
+    for m in range(xn.shape[0]):
+        dx = R[0, 0] * xn[m] + R[0, 1] * yn[m] + R[0, 2]
+        dy = R[1, 0] * xn[m] + R[1, 1] * yn[m] + R[1, 2]
+        dz = R[2, 0] * xn[m] + R[2, 1] * yn[m] + R[2, 2]
+        hit, s, _, _ = _nearest_hit(frame, bounds, group_sphere, group_range, consts,
+                                    group_consts, dx, dy, dz)
+        depth_out[m] = s if hit >= 0 else np.nan
+        surface_out[m] = hit
+
+
+@njit
+def _groundtruth_kernel(x, y, rays, jac, jac_inv, pinhole, R, c, v, w, fx, fy, frame, bounds,
+                        group_sphere, group_range, texture_index, texture_offset, textures,
+                        texture_shape, inv_texel, flow_out, grad_out, flow_n_out, grad_n_out,
+                        depth_out, surface_out):
+    """Per-event motion field and log-intensity gradient of the surface each event's pixel sees.
 
     ``x``, ``y`` (N,) integer pixels; ``rays`` (H, W, 2) their undistorted normalized
     coordinates, ``jac`` (H, W, 2, 2) ``d(pixel)/d(normalized)`` and ``jac_inv`` its inverse
     (unused if ``pinhole``, where ``fx``, ``fy`` give both); ``R`` (N, 3, 3) ``R_P_c``, ``c``
     (N, 3) camera centre in the plane frame, ``v`` (N, 3) m/s and ``w`` (N, 3) rad/s the camera
-    twist in the camera frame, each at the event's time. Writes the motion field in pixels
-    (px/s) and normalized coordinates (1/s), the gradient per pixel (1/px) and per normalized
-    unit, and the depth (m). Returns 0, or -1 if a ray misses the plane.
+    twist in the camera frame, each at the event's time; the scene as for
+    :func:`_render_kernel`. Writes the motion field in pixels (px/s) and normalized coordinates
+    (1/s), the gradient per pixel (1/px) and per normalized unit, the depth (m) and the surface
+    id. Returns 0, or -1 if a ray meets no surface.
     """
+    consts = np.empty((frame.shape[0], 3))
+    group_consts = np.empty((group_sphere.shape[0], 4))
     for n in range(x.shape[0]):
         xi = x[n]
         yi = y[n]
@@ -168,27 +289,25 @@ def _plane_groundtruth_kernel(x, y, rays, jac, jac_inv, pinhole, R, c, v, w, fx,
         dx = R[n, 0, 0] * xn + R[n, 0, 1] * yn + R[n, 0, 2]
         dy = R[n, 1, 0] * xn + R[n, 1, 1] * yn + R[n, 1, 2]
         dz = R[n, 2, 0] * xn + R[n, 2, 1] * yn + R[n, 2, 2]
-        if not dz > 0.0:
-            return -1
-        s = -c[n, 2] / dz
-        if not s > 0.0:
+        _surface_constants(frame, group_sphere, c[n, 0], c[n, 1], c[n, 2], consts, group_consts)
+        hit, s, a, b = _nearest_hit(frame, bounds, group_sphere, group_range, consts,
+                                    group_consts, dx, dy, dz)
+        if hit < 0:
             return -1
         depth_out[n] = s
+        surface_out[n] = hit
         # motion field (Longuet-Higgins & Prazdny), depth Z = s
         ux = (-v[n, 0] + xn * v[n, 2]) / s + xn * yn * w[n, 0] - (1.0 + xn * xn) * w[n, 1] + yn * w[n, 2]
         uy = (-v[n, 1] + yn * v[n, 2]) / s + (1.0 + yn * yn) * w[n, 0] - xn * yn * w[n, 1] - xn * w[n, 2]
         flow_n_out[n, 0] = ux
         flow_n_out[n, 1] = uy
-        a = c[n, 0] + s * dx
-        b = c[n, 1] + s * dy
-        _, d_ua, d_vb = _bilinear_periodic(tex, a * inv_texel, b * inv_texel)
-        La = d_ua * inv_texel
-        Lb = d_vb * inv_texel
-        # d(a, b)/d(xn, yn): derivative of the ray-plane intersection
-        a_xn = s * (R[n, 0, 0] - dx * R[n, 2, 0] / dz)
-        b_xn = s * (R[n, 1, 0] - dy * R[n, 2, 0] / dz)
-        a_yn = s * (R[n, 0, 1] - dx * R[n, 2, 1] / dz)
-        b_yn = s * (R[n, 1, 1] - dy * R[n, 2, 1] / dz)
+        _, La, Lb = _texture_at(textures, texture_shape, inv_texel, texture_index,
+                                texture_offset, hit, a, b)
+        nx, ny, nz = frame[hit, 3, 0], frame[hit, 3, 1], frame[hit, 3, 2]
+        den = nx * dx + ny * dy + nz * dz
+        # d(a, b)/d(xn, yn): the hit point p = c + s d moves by dp/dxn = s (R[:, 0] - d (n . R[:, 0]) / (n . d))
+        a_xn, b_xn = _hit_derivative(frame, hit, s, dx, dy, dz, den, R[n, 0, 0], R[n, 1, 0], R[n, 2, 0])
+        a_yn, b_yn = _hit_derivative(frame, hit, s, dx, dy, dz, den, R[n, 0, 1], R[n, 1, 1], R[n, 2, 1])
         gxn = La * a_xn + Lb * b_xn
         gyn = La * a_yn + Lb * b_yn
         grad_n_out[n, 0] = gxn
@@ -197,16 +316,10 @@ def _plane_groundtruth_kernel(x, y, rays, jac, jac_inv, pinhole, R, c, v, w, fx,
             flow_out[n, 0] = fx * ux
             flow_out[n, 1] = fy * uy
             # the same derivative per pixel, in the arithmetic of the pinhole simulator
-            ddx_x = R[n, 0, 0] / fx
-            ddy_x = R[n, 1, 0] / fx
-            ddz_x = R[n, 2, 0] / fx
-            ddx_y = R[n, 0, 1] / fy
-            ddy_y = R[n, 1, 1] / fy
-            ddz_y = R[n, 2, 1] / fy
-            a_x = s * (ddx_x - dx * ddz_x / dz)
-            b_x = s * (ddy_x - dy * ddz_x / dz)
-            a_y = s * (ddx_y - dx * ddz_y / dz)
-            b_y = s * (ddy_y - dy * ddz_y / dz)
+            a_x, b_x = _hit_derivative(frame, hit, s, dx, dy, dz, den, R[n, 0, 0] / fx,
+                                       R[n, 1, 0] / fx, R[n, 2, 0] / fx)
+            a_y, b_y = _hit_derivative(frame, hit, s, dx, dy, dz, den, R[n, 0, 1] / fy,
+                                       R[n, 1, 1] / fy, R[n, 2, 1] / fy)
             grad_out[n, 0] = La * a_x + Lb * b_x
             grad_out[n, 1] = La * a_y + Lb * b_y
         else:
@@ -217,6 +330,19 @@ def _plane_groundtruth_kernel(x, y, rays, jac, jac_inv, pinhole, R, c, v, w, fx,
             grad_out[n, 0] = gxn * Ji[0, 0] + gyn * Ji[1, 0]
             grad_out[n, 1] = gxn * Ji[0, 1] + gyn * Ji[1, 1]
     return 0
+
+
+@njit(inline="always")
+def _hit_derivative(frame, k, s, dx, dy, dz, den, rx, ry, rz):
+    """``(da, db)``: change of rectangle ``k``'s texture coordinates (m) at the hit ``s`` of
+    ray ``d`` (``den = n . d``) when the ray changes by ``r`` = d(d)/d(coordinate):
+    ``dp = s (r - d (n . r) / (n . d))``, ``da = e_a . dp``, ``db = e_b . dp``."""
+    nr = frame[k, 3, 0] * rx + frame[k, 3, 1] * ry + frame[k, 3, 2] * rz
+    px = s * (rx - dx * nr / den)
+    py = s * (ry - dy * nr / den)
+    pz = s * (rz - dz * nr / den)
+    return (frame[k, 1, 0] * px + frame[k, 1, 1] * py + frame[k, 1, 2] * pz,
+            frame[k, 2, 0] * px + frame[k, 2, 1] * py + frame[k, 2, 2] * pz)
 
 
 @njit
@@ -261,20 +387,19 @@ def _stripes_gradient_kernel(x, y, t, speed, offset, period, k, log_lo, log_hi, 
 _GT_CHUNK = 1 << 18
 
 
-class PlaneRenderer:
-    """Renders a :class:`~pcaflow.datasets.sim.scene.PlaneTexture` along a camera motion.
+class SceneRenderer:
+    """Renders a :class:`~pcaflow.datasets.sim.surfaces.SurfaceScene` along a camera motion.
 
     ``camera``: a :class:`~pcaflow.calib.CameraModel` (pinhole or with a lens). :meth:`render`
     draws the image at a time and measures the largest displacement of any pixel's scene point
     since the last :meth:`commit`-ted render; :meth:`commit` accepts it.
     """
 
-    def __init__(self, motion, texture, camera):
+    def __init__(self, motion, scene, camera):
         self.motion = motion
-        self.texture = texture
+        self.scene = scene
         self.camera = camera
-        self.tex = np.ascontiguousarray(texture.log_intensity, dtype=np.float32)
-        self.inv_texel = 1.0 / float(texture.texel_m)
+        self.arrays = scene.kernel_arrays()
         self.fx, self.fy, self.cx, self.cy = camera.fx, camera.fy, camera.cx, camera.cy
         self.width, self.height = camera.width, camera.height
         self.pinhole = camera.distortion == "none"
@@ -286,8 +411,8 @@ class PlaneRenderer:
             self.jac = np.ascontiguousarray(camera.pixel_jacobian(
                 self.rays.reshape(-1, 2)).reshape(self.height, self.width, 2, 2))
             self.jac_inv = np.ascontiguousarray(camera.flow_jacobian_lut())
-        self._ab = np.zeros((self.height, self.width, 2))
-        self._ab_new = np.zeros_like(self._ab)
+        self._points = np.zeros((self.height, self.width, 3))
+        self._points_new = np.zeros_like(self._points)
         self._have_prev = False
         gx = np.linspace(0.0, self.width - 1.0, 9)
         gy = np.linspace(0.0, self.height - 1.0, 7)
@@ -303,25 +428,40 @@ class PlaneRenderer:
     def render(self, t_s: float, L_out: np.ndarray) -> float:
         """Log intensity at ``t_s`` (s since start) into ``L_out``; returns the displacement, px.
 
-        Returns -1 if some ray does not meet the plane in front of the camera.
+        Returns -1 if some ray meets no surface in front of the camera.
         """
         R, c = self.motion.pose_P(np.array([t_s]))
-        return float(_render_plane_kernel(R[0], c[0], self.rays, self.lens, self.lens_k,
-                                          self.fx, self.fy, self.cx, self.cy, self.tex,
-                                          self.inv_texel, self._ab, self._have_prev, L_out,
-                                          self._ab_new))
+        a = self.arrays
+        return float(_render_kernel(
+            R[0], c[0], self.rays, self.lens, self.lens_k, self.fx, self.fy, self.cx, self.cy,
+            a["frame"], a["bounds"], a["group_sphere"], a["group_range"], a["texture_index"],
+            a["texture_offset"], a["textures"], a["texture_shape"], a["inv_texel"], self._points,
+            self._have_prev, L_out,
+            self._points_new))
 
     def commit(self) -> None:
-        self._ab, self._ab_new = self._ab_new, self._ab
+        self._points, self._points_new = self._points_new, self._points
         self._have_prev = True
+
+    def depth_along_rays(self, t_s: float, xn: np.ndarray, yn: np.ndarray):
+        """``(depth (M,) m, surface id (M,))`` of the scene along normalized rays ``(xn, yn)``
+        at ``t_s`` (NaN and -1 where a ray meets no surface in front of the camera)."""
+        R, c, _, _ = self.motion.state(np.array([t_s]))
+        xn = np.ascontiguousarray(xn, np.float64).reshape(-1)
+        yn = np.ascontiguousarray(yn, np.float64).reshape(-1)
+        depth, surface = np.empty(len(xn)), np.empty(len(xn), np.int64)
+        a = self.arrays
+        _depth_kernel(R[0], c[0], xn, yn, a["frame"], a["bounds"], a["group_sphere"],
+                      a["group_range"], depth, surface)
+        return depth, surface
 
     def speed_bound_px_s(self, t_s: float) -> float:
         """Largest motion-field speed (px/s) over a 9x7 grid of the image at ``t_s``."""
-        from pcaflow.datasets.sim.motion import motion_field_px_s, plane_depth_along_rays
+        from pcaflow.datasets.sim.motion import motion_field_px_s
 
-        R, c, v, w = self.motion.state(np.array([t_s]))
+        _, _, v, w = self.motion.state(np.array([t_s]))
         xn, yn = self._grid_n
-        z = plane_depth_along_rays(R[0], c[0], xn, yn)
+        z, _ = self.depth_along_rays(t_s, xn, yn)
         if self._grid_jac is None:
             u = motion_field_px_s(xn, yn, z, v[0], w[0], self.fx, self.fy)
         else:
@@ -333,32 +473,48 @@ class PlaneRenderer:
     def groundtruth(self, x: np.ndarray, y: np.ndarray, t_s: np.ndarray):
         """Per-event ground truth at integer pixels ``x``, ``y`` and times ``t_s`` (s), a dict:
         ``flow_px_s``, ``grad_px`` (N, 2) in distorted pixels; ``flow_normalized_s``,
-        ``grad_normalized`` (N, 2) in normalized coordinates; ``depth_m`` (N,).
+        ``grad_normalized`` (N, 2) in normalized coordinates; ``depth_m`` (N,); ``surface``
+        (N,) int16, the id of the surface the pixel sees (its motion field and gradient).
 
-        Returns None if some ray misses the plane (cannot happen for renderable poses).
+        Returns None if some ray meets no surface (cannot happen for renderable poses).
         """
         n = len(x)
         out = {k: np.empty((n, 2)) for k in ("flow_px_s", "grad_px", "flow_normalized_s",
                                              "grad_normalized")}
         out["depth_m"] = np.empty(n)
+        surface = np.empty(n, np.int64)
         xi = np.asarray(x, np.intp)
         yi = np.asarray(y, np.intp)
+        a = self.arrays
         for i in range(0, n, _GT_CHUNK):
             sl = slice(i, min(n, i + _GT_CHUNK))
             R, c, v, w = self.motion.state(t_s[sl])
-            status = _plane_groundtruth_kernel(
+            status = _groundtruth_kernel(
                 xi[sl], yi[sl], self.rays, self.jac, self.jac_inv, self.pinhole, R, c, v, w,
-                self.fx, self.fy, self.tex, self.inv_texel, out["flow_px_s"][sl],
-                out["grad_px"][sl], out["flow_normalized_s"][sl], out["grad_normalized"][sl],
-                out["depth_m"][sl])
+                self.fx, self.fy, a["frame"], a["bounds"], a["group_sphere"], a["group_range"],
+                a["texture_index"],
+                a["texture_offset"], a["textures"], a["texture_shape"], a["inv_texel"],
+                out["flow_px_s"][sl], out["grad_px"][sl], out["flow_normalized_s"][sl],
+                out["grad_normalized"][sl], out["depth_m"][sl], surface[sl])
             if status != 0:
                 return None
+        out["surface"] = surface.astype(np.int16)
         return out
 
     def flow_and_gradient(self, x: np.ndarray, y: np.ndarray, t_s: np.ndarray):
         """Motion field (N, 2) px/s and log-intensity gradient (N, 2) 1/px at events."""
         gt = self.groundtruth(x, y, t_s)
         return None if gt is None else (gt["flow_px_s"], gt["grad_px"])
+
+
+class PlaneRenderer(SceneRenderer):
+    """A :class:`SceneRenderer` of one textured plane
+    (:func:`~pcaflow.datasets.sim.surfaces.plane_scene` of a
+    :class:`~pcaflow.datasets.sim.scene.PlaneTexture`)."""
+
+    def __init__(self, motion, texture, camera):
+        super().__init__(motion, plane_scene(texture), camera)
+        self.texture = texture
 
 
 class StripesRenderer:
@@ -402,8 +558,9 @@ class StripesRenderer:
         return flow, grad
 
     def groundtruth(self, x: np.ndarray, y: np.ndarray, t_s: np.ndarray):
-        """As :meth:`PlaneRenderer.groundtruth`; the depth is NaN (a 2-D scene)."""
+        """As :meth:`SceneRenderer.groundtruth`; the depth is NaN (a 2-D scene), the surface 0."""
         flow, grad = self.flow_and_gradient(x, y, t_s)
         f = np.array([self.fx, self.fy])
         return {"flow_px_s": flow, "grad_px": grad, "flow_normalized_s": flow / f,
-                "grad_normalized": grad * f, "depth_m": np.full(len(flow), np.nan)}
+                "grad_normalized": grad * f, "depth_m": np.full(len(flow), np.nan),
+                "surface": np.zeros(len(flow), np.int16)}

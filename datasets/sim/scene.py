@@ -14,6 +14,8 @@ Scenes:
     as in the paper's set-up.
   ``shapes``: random anti-aliased circles, rectangles and triangles of random grey levels.
   ``natural``: smoothed multi-scale noise with a 1/f amplitude spectrum (like natural images).
+  ``boxes``: not one plane but the checkerboard plane with textured boxes standing on it
+    (:mod:`pcaflow.datasets.sim.surfaces`, which uses these textures).
   ``stripes``: not a plane texture but a 2-D image-plane scene (:class:`StripesScene`).
 """
 
@@ -27,7 +29,9 @@ import numpy as np
 from pcaflow.errors import ConfigError
 
 PLANE_SCENES = ("checkerboard", "shapes", "natural")
-SCENES = PLANE_SCENES + ("stripes",)
+#: Every scene: the plane textures, boxes on the checkerboard plane
+#: (:func:`pcaflow.datasets.sim.surfaces.boxes_scene`) and the 2-D stripes.
+SCENES = PLANE_SCENES + ("boxes", "stripes")
 
 #: Darkest and brightest intensity of every texture (relative units): the log-intensity range
 #: ln(0.25 / 0.75) keeps ~5 events per edge at C = 0.2 and realistic event rates.

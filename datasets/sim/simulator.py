@@ -44,6 +44,7 @@ from pcaflow.datasets.sim import events as sim_events
 from pcaflow.datasets.sim import motion as sim_motion
 from pcaflow.datasets.sim import render as sim_render
 from pcaflow.datasets.sim import scene as sim_scene
+from pcaflow.datasets.sim import surfaces as sim_surfaces
 from pcaflow.datasets.trajectory import Trajectory
 from pcaflow.errors import ConfigError, EventFileError
 
@@ -54,9 +55,10 @@ _INITIAL_EVENT_CAPACITY = 1 << 20
 GROUNDTRUTH_FLOW_ARRAYS = ("t_us", "x", "y", "p", "flow_px_s", "normal_flow_px_s", "lifetime_s",
                            "is_noise")
 #: Further arrays of ``groundtruth_flow.npz`` (read when present): flow and normal flow in
-#: normalized coordinates (N, 2) 1/s, depth (N,) m, source (N,) int8 (:data:`EVENT_SOURCES`).
+#: normalized coordinates (N, 2) 1/s, depth (N,) m, source (N,) int8 (:data:`EVENT_SOURCES`),
+#: surface (N,) int16 (the id of the surface the event's pixel sees, 0 = background plane).
 GROUNDTRUTH_FLOW_EXTRA_ARRAYS = ("flow_normalized_s", "normal_flow_normalized_s", "depth_m",
-                                 "source")
+                                 "source", "surface")
 #: ``source`` values: the index of the process an event came from.
 EVENT_SOURCES = ("signal", "background", "hot_pixel")
 
@@ -85,8 +87,14 @@ class SimulatorOptions:
     """Every option of the simulator (saved as ``simulation.toml``). Units in the names.
 
     Scene and motion:
-      ``scene``: ``checkerboard``, ``shapes``, ``natural`` (textured plane) or ``stripes``
-        (two bands of stripes moving at 166.7 and 83.3 px/s, static camera).
+      ``scene``: ``checkerboard``, ``shapes``, ``natural`` (textured plane), ``boxes`` (the
+        checkerboard plane with textured boxes standing on it: depth and occlusion,
+        :mod:`~pcaflow.datasets.sim.surfaces`) or ``stripes`` (two bands of stripes moving at
+        166.7 and 83.3 px/s, static camera).
+      ``box_count``: boxes of the ``boxes`` scene, 5 (0..12); ``box_height_fraction``: height
+        of the tallest possible box as a fraction of ``plane_depth_m``, 0.35 (heights are drawn
+        in [0.5, 1] times it; the camera must stay 0.25 ``plane_depth_m`` in front of every
+        box top along the whole motion, else ConfigError).
       ``motion``: ``translation``, ``rotation`` (pure rotation but for 2 cm of translation),
         ``6dof`` or ``forward`` (along the optical axis: expansion); ignored by ``stripes``.
       ``motion_speed_scale``: multiplies the preset's frequencies (image speeds scale with it:
@@ -160,6 +168,8 @@ class SimulatorOptions:
     timestamp_jitter_us: float = 0.0
     timestamp_tick_us: int = 1
     preset: str = ""
+    box_count: int = 5
+    box_height_fraction: float = 0.35
 
     def __post_init__(self):
         def bad(name, why):
@@ -169,7 +179,8 @@ class SimulatorOptions:
             bad("scene", f"expected one of {', '.join(sim_scene.SCENES)}")
         if self.motion not in sim_motion.MOTIONS:
             bad("motion", f"expected one of {', '.join(sim_motion.MOTIONS)}")
-        for name in ("seed", "t0_us", "width", "height", "refractory_us", "timestamp_tick_us"):
+        for name in ("seed", "t0_us", "width", "height", "refractory_us", "timestamp_tick_us",
+                     "box_count"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
                 bad(name, "expected an integer")
@@ -180,6 +191,8 @@ class SimulatorOptions:
             bad("seed", "expected a non-negative integer")
         if self.t0_us < 0 or self.refractory_us < 0:
             bad("t0_us" if self.t0_us < 0 else "refractory_us", "expected >= 0")
+        if not 0 <= self.box_count <= sim_surfaces.MAX_BOXES:
+            bad("box_count", f"expected 0..{sim_surfaces.MAX_BOXES}")
         if self.timestamp_tick_us < 1:
             bad("timestamp_tick_us", "expected >= 1 us")
         if self.preset not in ("",) + tuple(SENSOR_PRESETS):
@@ -194,7 +207,7 @@ class SimulatorOptions:
                   "max_px_per_sample", "max_sample_interval_s", "groundtruth_rate_hz",
                   "imu_rate_hz", "gyro_noise_density", "accel_noise_density",
                   "noise_on_fraction", "hot_pixel_fraction", "hot_pixel_rate_hz", "leak_rate_hz",
-                  "timestamp_jitter_us")
+                  "timestamp_jitter_us", "box_height_fraction")
         for name in floats:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) \
@@ -213,6 +226,8 @@ class SimulatorOptions:
         for name in ("noise_on_fraction", "hot_pixel_fraction"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 bad(name, "expected a fraction in [0, 1]")
+        if not 0.0 < self.box_height_fraction < 1.0:
+            bad("box_height_fraction", "expected a fraction of plane_depth_m in (0, 1)")
         if self.max_px_per_sample > 1.0:
             bad("max_px_per_sample", "expected at most 1 px (events would skip pixels)")
         for name in ("gyro_bias_rad_s", "accel_bias_m_s2"):
@@ -270,15 +285,18 @@ class SimulationResult:
     normalized camera coordinates, 1/s (the normal there is the gradient with respect to the
     normalized coordinates, ``J^T`` times the pixel gradient with ``J = dpx/dn``: it maps like
     a covector, not like the pixel normal flow); ``depth_m`` (N,) the camera-frame depth of the
-    point seen (NaN for the 2-D stripes scene). Ground truth is taken at the reported (jittered,
-    quantized) timestamp.
+    point seen (NaN for the 2-D stripes scene); ``surface`` (N,) int16 the id of the surface
+    the event's pixel sees (0: the background plane; box faces from 1, see
+    :mod:`~pcaflow.datasets.sim.surfaces`), whose motion field and gradient the ground truth
+    is. Ground truth is taken at the reported (jittered, quantized) timestamp.
     ``contrast_pos``, ``contrast_neg`` (H, W): the per-pixel thresholds; ``hot_pixels`` (K,)
     row-major indices of the hot pixels; ``sensor_info``: the sensor's noise description
     (written as the ``[sensor]`` table of ``simulation.toml``).
     ``camera``; ``groundtruth``: ``T_w_c`` poses; ``imu``: gyro / accelerometer in the camera
     frame. Diagnostics: ``motion`` (the analytic trajectory, times in s since ``t0_us``),
     ``sample_times_s`` (render times, s since ``t0_us``), ``sample_max_displacement_px`` (per
-    interval), ``scene_info`` (texture / stripes facts).
+    interval), ``scene_info`` (the scene description, written as the ``[scene]`` table of
+    ``simulation.toml``: texture, stripes or boxes facts).
     """
 
     events: EventArray
@@ -293,6 +311,7 @@ class SimulationResult:
     flow_normalized_s: np.ndarray
     normal_flow_normalized_s: np.ndarray
     depth_m: np.ndarray
+    surface: np.ndarray
     contrast_pos: np.ndarray
     contrast_neg: np.ndarray
     hot_pixels: np.ndarray
@@ -330,7 +349,8 @@ class SimulationResult:
 # -- simulation ------------------------------------------------------------------------------
 def _rngs(seed: int) -> dict[str, np.random.Generator]:
     # appended streams leave the earlier ones unchanged (spawned children depend on their index)
-    names = ("texture", "motion", "thresholds", "noise", "imu", "hot_pixels", "leak", "timing")
+    names = ("texture", "motion", "thresholds", "noise", "imu", "hot_pixels", "leak", "timing",
+             "boxes")
     seeds = np.random.SeedSequence(seed).spawn(len(names))
     return {n: np.random.default_rng(s) for n, s in zip(names, seeds)}
 
@@ -344,19 +364,32 @@ def _scene(opt: SimulatorOptions, rngs):
                                lifetime_s=b.lifetime_s) for b in scene.bands]}
         return (sim_render.StripesRenderer(scene, opt.width, opt.height, opt.fx, opt.fy),
                 sim_motion.static_motion(opt.plane_depth_m), info)
-    texture = sim_scene.make_texture(opt.scene, rngs["texture"])
     motion = sim_motion.preset_motion(opt.motion, rngs["motion"], opt.plane_depth_m,
                                       opt.motion_speed_scale)
-    info = {"kind": "plane", "texture": texture.name, "texel_m": texture.texel_m,
-            "period_m": texture.period_m, "plane_depth_m": opt.plane_depth_m,
-            "R_w_P": sim_motion.R_W_P.tolist(), "p_w_P": motion.p_w_P.tolist()}
+    frames = {"plane_depth_m": opt.plane_depth_m, "R_w_P": sim_motion.R_W_P.tolist(),
+              "p_w_P": motion.p_w_P.tolist()}
+    if opt.scene == "boxes":
+        scene = sim_surfaces.boxes_scene(rngs["boxes"], rngs["texture"], opt.plane_depth_m,
+                                         opt.box_count, opt.box_height_fraction)
+        try:
+            sim_surfaces.check_clearance(scene, motion)
+        except ConfigError as exc:
+            raise ConfigError(f"scene 'boxes', motion {opt.motion!r}, plane_depth_m "
+                              f"{opt.plane_depth_m}, box_height_fraction "
+                              f"{opt.box_height_fraction}: {exc}") from None
+        info = {**scene.info(), **frames}
+    else:
+        texture = sim_scene.make_texture(opt.scene, rngs["texture"])
+        scene = sim_surfaces.plane_scene(texture)
+        info = {"kind": "plane", "texture": texture.name, "texel_m": texture.texel_m,
+                "period_m": texture.period_m, **frames}
     camera = opt.camera()
     lut = camera.undistortion_lut()
     if not np.all(np.isfinite(lut)):
         y, x = np.argwhere(~np.all(np.isfinite(lut), axis=2))[0]
         raise ConfigError(f"the {camera.distortion} lens {camera.dist_coeffs} cannot be inverted "
                           f"at pixel ({x}, {y}) (beyond the fold of the distortion polynomial)")
-    return sim_render.PlaneRenderer(motion, texture, camera), motion, info
+    return sim_render.SceneRenderer(motion, scene, camera), motion, info
 
 
 class _EventBuffer:
@@ -481,7 +514,8 @@ def simulate(options: SimulatorOptions | None = None,
         events=events, camera=opt.camera(), groundtruth=_groundtruth(opt, motion),
         imu=_imu(opt, motion, rngs["imu"]), flow_px_s=flow, normal_flow_px_s=normal,
         lifetime_s=lifetime, is_noise=source != 0, source=source, flow_normalized_s=flow_n,
-        normal_flow_normalized_s=normal_n, depth_m=gt["depth_m"], contrast_pos=c_pos,
+        normal_flow_normalized_s=normal_n, depth_m=gt["depth_m"], surface=gt["surface"],
+        contrast_pos=c_pos,
         contrast_neg=c_neg, hot_pixels=hot,
         sensor_info=_sensor_info(opt, c_pos, c_neg, hot, source), options=opt, motion=motion,
         sample_times_s=times, sample_max_displacement_px=disps,
@@ -563,14 +597,36 @@ def _imu(opt: SimulatorOptions, motion: sim_motion.CameraMotion, rng) -> ImuSamp
 
 
 # -- options as TOML -------------------------------------------------------------------------
-def options_to_toml(options: SimulatorOptions, sensor_info: dict[str, Any] | None = None) -> str:
+def options_to_toml(options: SimulatorOptions, sensor_info: dict[str, Any] | None = None,
+                    scene_info: dict[str, Any] | None = None) -> str:
     """The options as a ``[simulator]`` TOML table (every field, defaults resolved), followed
-    by the ``[sensor]`` description (:attr:`SimulationResult.sensor_info`) if given."""
+    by the ``[sensor]`` description (:attr:`SimulationResult.sensor_info`) and the ``[scene]``
+    description (:attr:`SimulationResult.scene_info`, see :func:`scene_table`) if given."""
     tables: dict[str, Any] = {"simulator": options}
     if sensor_info is not None:
         tables["sensor"] = sensor_info
+    if scene_info is not None:
+        tables["scene"] = scene_table(scene_info)
     return to_toml(tables, header="pcaflow simulator options (see "
-                   "pcaflow.datasets.sim.simulator.SimulatorOptions); [sensor]: what they produced")
+                   "pcaflow.datasets.sim.simulator.SimulatorOptions); [sensor], [scene]: what "
+                   "they produced")
+
+
+def scene_table(scene_info: dict[str, Any]) -> dict[str, Any]:
+    """``scene_info`` as a flat TOML table: the stripes' list of bands becomes one list per
+    field (``band_name``, ``band_rows``, ...); the other scenes are flat already."""
+    info = dict(scene_info)
+    bands = info.pop("bands", None)
+    if bands is not None:
+        for key in bands[0] if bands else ():
+            info[f"band_{key}"] = [list(b[key]) if isinstance(b[key], tuple) else b[key]
+                                   for b in bands]
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in info.items()}
+
+
+def load_scene_info(path: str | os.PathLike) -> dict[str, Any]:
+    """The ``[scene]`` table of a ``simulation.toml`` (empty if it has none)."""
+    return dict(load_toml(path).get("scene", {}))
 
 
 def load_options(path: str | os.PathLike) -> SimulatorOptions:
@@ -598,7 +654,8 @@ def write_simulation(outdir: str | os.PathLike, result: SimulationResult,
     ``groundtruth_flow.npz`` (:data:`GROUNDTRUTH_FLOW_ARRAYS` and
     :data:`GROUNDTRUTH_FLOW_EXTRA_ARRAYS`, one row per event in ``events.txt`` order, see
     :func:`read_groundtruth_flow`); ``simulation.toml`` (the options, and the ``[sensor]``
-    description: noise rates, hot pixels, threshold spread, event counts). The directory is
+    description: noise rates, hot pixels, threshold spread, event counts; the ``[scene]``
+    description: textures, and the boxes and their faces' corners). The directory is
     written under a temporary name beside ``outdir`` and renamed when complete, so ``outdir``
     appears whole or not at all; an existing ``outdir`` must be empty or an earlier simulation
     (it has ``simulation.toml``), which is replaced whole.
@@ -625,9 +682,9 @@ def write_simulation(outdir: str | os.PathLike, result: SimulationResult,
                      normal_flow_px_s=result.normal_flow_px_s, lifetime_s=result.lifetime_s,
                      is_noise=result.is_noise, flow_normalized_s=result.flow_normalized_s,
                      normal_flow_normalized_s=result.normal_flow_normalized_s,
-                     depth_m=result.depth_m, source=result.source)
+                     depth_m=result.depth_m, source=result.source, surface=result.surface)
         with atomic_open(tmp / "simulation.toml", "w", encoding="utf-8", newline="\n") as f:
-            f.write(options_to_toml(result.options, result.sensor_info))
+            f.write(options_to_toml(result.options, result.sensor_info, result.scene_info))
     if progress is not None:
         progress(1.0)
     return out
