@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pcaflow.apps.common import Progress
+from pcaflow.apps.common import Progress, add_verbosity_options, quiet
 
 
 def add_parser(sub) -> None:
@@ -19,14 +19,19 @@ def add_parser(sub) -> None:
     p.add_argument("outdir", nargs="?", default="demo_out", help="output directory (default: %(default)s)")
     p.add_argument("--duration", type=float, default=2.0, help="seconds to simulate (default: %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="simulator seed (default: %(default)s)")
+    add_verbosity_options(p)
     p.set_defaults(run=run)
 
 
 def run(args) -> int:
     from pcaflow.apps.demo import run_demo
     out = Path(args.outdir)
+    q = quiet(args)
+    kw = {"log": lambda msg: None} if q else {}
     report = run_demo(out, duration_s=args.duration, seed=args.seed,
-                      progress_factory=lambda label, total=None: Progress(label, fraction=total == 1.0))
-    print(f"demo outputs in {out.resolve()}")
-    print(f"report: {report.resolve()}")
+                      progress_factory=lambda label, total=None: Progress(
+                          label, fraction=total == 1.0, quiet=q), **kw)
+    if not q:
+        print(f"demo outputs in {out.resolve()}")
+        print(f"report: {report.resolve()}")
     return 0

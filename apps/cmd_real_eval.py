@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from pcaflow.apps.common import Steps, add_verbosity_options, quiet
+
 DEFAULT_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
 
@@ -20,6 +22,7 @@ def add_parser(sub) -> None:
                    help="folder of the real recordings (default: %(default)s)")
     p.add_argument("--out", default="out/results/real.md", help="report path (default: "
                    "%(default)s, git-ignored; `make docs` writes the tracked docs/results/real.md)")
+    add_verbosity_options(p)
     p.set_defaults(run=run)
 
 
@@ -30,5 +33,8 @@ def run(args) -> int:
     for rel in (ECD_MOCAP, AEDAT2_IMU):
         if not (data / rel).exists():
             raise ConfigError(f"--data {data}: {rel} is missing (see ../shared/data/README.md)")
-    run_real_eval(Path(args.out), data)
+    steps = Steps("real-eval", quiet=quiet(args))
+    run_real_eval(Path(args.out), data, log=(lambda msg: None) if quiet(args) else steps.log,
+                  progress=steps)
+    steps.close()
     return 0
