@@ -5,7 +5,8 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from pcaflow.apps.common import (Progress, event_total, add_reader_options, add_verbosity_options, note, quiet,
+from pcaflow.apps.common import (Progress, event_total, add_calibration_option, add_reader_options,
+                                 add_verbosity_options, note, quiet, with_calibration,
                                  reader_options, report_repairs)
 from pcaflow.apps.options_cli import add_options_arguments, flag, overrides_from_args
 from pcaflow.config import apply_overrides, load_toml, to_toml
@@ -51,6 +52,7 @@ def add_parser(sub) -> None:
     p.add_argument("--no-calibration", action="store_true",
                    help="do not add normalized-coordinate flow even if the sequence has a calibration")
     add_reader_options(p)
+    add_calibration_option(p)
     add_verbosity_options(p, config=True)
     comps = _components_by_method()
     union: dict[str, object] = {}
@@ -102,7 +104,7 @@ def run(args) -> int:
     if out.suffix.lower() not in SUFFIXES:
         raise ConfigError(f"--out must end in .npz or .h5 (compressed, float32 flow), got {out}")
     method, options = resolve_options(args.method, args.config, overrides_from_args(args))
-    seq = open_sequence(args.sequence, **reader_options(args))
+    seq = with_calibration(open_sequence(args.sequence, **reader_options(args)), args)
     camera = None if args.no_calibration else seq.camera
     src = seq.events
     header = f"pcaflow flow --method {method} {args.sequence}"

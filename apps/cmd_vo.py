@@ -7,8 +7,9 @@ import csv
 import sys
 from pathlib import Path
 
-from pcaflow.apps.common import (Progress, add_reader_options, add_verbosity_options, event_total,
-                                 note, quiet, reader_options, report_repairs)
+from pcaflow.apps.common import (Progress, add_calibration_option, add_reader_options,
+                                 add_verbosity_options, event_total, note, quiet, reader_options,
+                                 report_repairs, with_calibration)
 from pcaflow.apps.options_cli import add_options_arguments, overrides_from_args
 from pcaflow.config import apply_overrides, load_toml, to_toml
 from pcaflow.errors import ConfigError
@@ -27,13 +28,15 @@ def add_parser(sub) -> None:
         "beside it (OUT.toml), per-window velocities (OUT.windows.csv) and, with an IMU, the "
         "visual-only trajectory (OUT.visual.txt). Monocular without IMU: off from the truth by "
         "one global scale.")
-    p.add_argument("sequence", help="ECD directory or any readable sequence with a calibration")
+    p.add_argument("sequence", help="ECD directory or any readable sequence with a calibration "
+                   "(its own, or --calib)")
     p.add_argument("--out", required=True, help="output trajectory, TUM text")
     p.add_argument("--config", metavar="FILE.toml", help="options from TOML (tables [vo], "
                    "[egomotion], [pca], [refractory], [activity]); command-line options override it")
     p.add_argument("--rerun", metavar="FILE.rrd", help="also write a rerun recording: trajectory "
                    "and camera frustum over time, ground truth, lifetime-sharpened event images, flow")
     add_reader_options(p)
+    add_calibration_option(p)
     add_verbosity_options(p, config=True)
     add_options_arguments(p, default_vo_options())
     p.set_defaults(run=run)
@@ -58,7 +61,7 @@ def run(args) -> int:
         raise ConfigError(f"vo.flow_method: {exc}") from None
     cfg = apply_overrides(cfg, toml, source=args.config or "")
     cfg = apply_overrides(cfg, cli, source="command line")
-    seq = open_sequence(args.sequence, **reader_options(args))
+    seq = with_calibration(open_sequence(args.sequence, **reader_options(args)), args)
     header = f"pcaflow vo {args.sequence}"
     if args.verbose:
         print(to_toml(cfg, header=header), file=sys.stderr)

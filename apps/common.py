@@ -37,6 +37,28 @@ def reader_options(args) -> dict:
     return dict(width=width, height=height, sort=args.sort, drop_off_sensor=args.drop_off_sensor)
 
 
+def add_calibration_option(p: argparse.ArgumentParser) -> None:
+    """``--calib FILE``: the camera calibration for a recording that has none beside it (an
+    AEDAT 4 or Prophesee file) or to replace the sequence's own."""
+    p.add_argument("--calib", metavar="FILE", default=None,
+                   help="camera calibration: ECD calib.txt, Kalibr camchain YAML, ROS "
+                        "camera_info YAML or OpenCV FileStorage (docs/formats.md); replaces the "
+                        "sequence's own (default: the sequence's, e.g. calib.txt beside it)")
+
+
+def with_calibration(seq, args):
+    """``seq`` with the camera of ``--calib`` (checked against the sensor size) if given."""
+    path = getattr(args, "calib", None)
+    if not path:
+        return seq
+    import dataclasses
+
+    from pcaflow.calib.loaders import load_calibration
+    camera = load_calibration(path, width=seq.events.width, height=seq.events.height)
+    note(args, f"calibration from {path} ({camera.width}x{camera.height}, {camera.distortion})")
+    return dataclasses.replace(seq, camera=camera)
+
+
 def add_verbosity_options(p: argparse.ArgumentParser, config: bool = False) -> None:
     """``--quiet`` (no progress, no notes: only errors) and, for commands with a configuration,
     ``--verbose`` (also print the configuration used)."""

@@ -94,3 +94,25 @@ def test_saved_configuration_is_reusable_as_is(shared_data, tmp_path):
     res = pcaflow("flow", seq, "--out", b, "--config", str(a) + ".toml", "--method", "lk", "-q",
                   check=False)
     assert res.returncode == 2 and res.stderr.count("\n") == 1 and "unknown component [plane]" in res.stderr
+
+
+def test_calibration_from_the_command_line(shared_data, tmp_path):
+    """--calib gives a recording without one (AEDAT 4, DAVIS346) its camera: the flow file gets
+    normalized-coordinate flow; a calibration of another sensor size is refused in one line."""
+    calib = tmp_path / "calib.txt"
+    calib.write_text("280 280 173 130 -0.3 0.1 0 0 0\n")
+    rec = shared_data / "aedat4" / "davis346.aedat4"
+    res = pcaflow("flow", rec, "--calib", calib, "--out", tmp_path / "f.npz")
+    assert "calibration from" in res.stderr and "346x260, radtan" in res.stderr
+    cols = read_flow_npz(tmp_path / "f.npz")
+    ok = cols["valid"]
+    assert ok.any() and np.all(np.isfinite(cols["vx_n"][ok]))
+    res = pcaflow("flow", rec, "--out", tmp_path / "g.npz")
+    assert "vx_n" not in read_flow_npz(tmp_path / "g.npz")
+    cam = tmp_path / "camchain.yaml"
+    cam.write_text("cam0:\n  camera_model: pinhole\n  intrinsics: [200, 200, 120, 90]\n"
+                   "  distortion_model: radtan\n  distortion_coeffs: [0, 0, 0, 0]\n"
+                   "  resolution: [240, 180]\n")
+    res = pcaflow("vo", rec, "--calib", cam, "--out", tmp_path / "t.txt", check=False)
+    assert res.returncode != 0 and "camchain.yaml" in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1
