@@ -2,13 +2,16 @@
 #   make demo   create .venv if missing, install pcaflow, run the main job on the built-in
 #               simulated sequence and print where its outputs are
 #   make test   create or update .venv with the test extras and run the whole test suite
-#   make fuzz   the large mutation-fuzzing campaign over every reader (FUZZ_MUTANTS per input kind)
+#   make fuzz   the measured reliability campaign: FUZZ_MUTANTS mutants per input kind, each read in
+#               its own forked process (kills, hangs, peak RSS counted), then FUZZ_KILLS SIGKILLs
+#               of each writing command (one to two hours on 2 cores)
 #   make docs   regenerate docs/results/{flow,vo,real}.md and their figures (minutes)
 PYTHON ?= python3
 VENV   ?= .venv
 BIN    := $(VENV)/bin
 DEMO_OUT ?= demo_out
 FUZZ_MUTANTS ?= 1000
+FUZZ_KILLS ?= 20
 FUZZ_SEED ?= 1
 
 .PHONY: demo test fuzz docs venv venv-test clean
@@ -37,7 +40,8 @@ test: venv-test
 	$(BIN)/python -m pytest
 
 fuzz: venv-test
-	$(BIN)/python tests/test_fuzz.py --mutants $(FUZZ_MUTANTS) --seed $(FUZZ_SEED)
+	$(BIN)/python tests/test_fuzz.py --isolate --mutants $(FUZZ_MUTANTS) --seed $(FUZZ_SEED)
+	$(BIN)/python tests/fuzz_kill.py --trials $(FUZZ_KILLS) --seed $(FUZZ_SEED)
 
 # Regenerate the tracked results pages (minutes each); the commands alone write under out/.
 docs: venv

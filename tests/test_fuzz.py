@@ -8,16 +8,33 @@ replaced by extreme ones). Every mutant must end in one of:
 
 * a clean error: a :class:`~pcaflow.errors.PcaflowError` whose message is one line (and no
   Python warning on the way, which would be a second line on stderr);
+* a counted repair (accepted, with the reader's ``repairs`` saying what it changed), or
 * accepted, with every invariant true: event ``t`` int64 non-decreasing, ``x < width``,
   ``y < height``, ``p`` +1/-1; IMU samples and poses finite and in time order; camera values
   finite.
 
 Anything else (another exception, a broken invariant, a mutant taking longer than
-:data:`HANG_S`) fails. ``make test`` runs :data:`SMALL_BUDGET` mutants per input kind with fixed
-seeds (a few seconds per reader); ``make fuzz`` runs this file as a script with a large budget
-and prints a table (mutants, outcomes, errors that name a position)::
+:data:`HANG_S`) fails. Of the clean errors the campaign also measures the share that is one line
+naming the file and a position (the target is 95 %).
 
-    .venv/bin/python tests/test_fuzz.py --mutants 1000 [--kinds ecd_txt,hdf5] [--seed 1]
+Two ways to run the mutants:
+
+* in-process (``make test``, the default): :data:`SMALL_BUDGET` mutants per input kind with
+  fixed seeds, a few seconds per reader; a hang is caught by ``SIGALRM``.
+* ``--isolate`` (``make fuzz``): every mutant is read in a forked child of a warmed-up parent
+  (:func:`run_isolated`), so a reader that kills the interpreter (segfault, abort in h5py, numba
+  or a Rust decoder) is counted as a signal kill instead of ending the campaign, a hang in C code
+  is SIGKILLed after :data:`HANG_S` + 5 s, the child's address space is limited with
+  ``RLIMIT_AS``, its peak RSS comes from ``wait4`` and what it prints on file descriptors 1 and
+  2 is recorded. It prints one Markdown table (per input kind: cases, clean errors, repairs,
+  accepted, escaped, broken invariants, hangs, kills, warnings, max RSS, max seconds, share of
+  errors with one line, file and position)::
+
+    .venv/bin/python tests/test_fuzz.py --isolate --mutants 500 [--kinds ecd_txt,hdf5] [--seed 1]
+
+:func:`mutants` rebuilds any case of a campaign from its kind, seed and index, so a regression
+test needs no copied file. The SIGKILL campaign over the writing commands is the sibling
+``tests/fuzz_kill.py``; the measured results of both are in ``docs/formats.md``.
 """
 
 from __future__ import annotations
@@ -206,7 +223,12 @@ def build_seeds(folder: Path) -> dict[str, Path]:
 
 # -- what reading a file means, per kind --------------------------------------------------------
 
-def _check_events(src) -> None:
+def _repairs(obj) -> int:
+    """How many counted repairs a reader made (``repairs`` of a source, IMU or trajectory)."""
+    return int(sum((getattr(obj, "repairs", None) or {}).values())) if obj is not None else 0
+
+
+def _check_events(src) -> int:
     last = None
     for chunk in src.chunks(4096):
         t = chunk.t
@@ -217,77 +239,78 @@ def _check_events(src) -> None:
             last = int(t[-1])
         assert np.all(chunk.x < chunk.width) and np.all(chunk.y < chunk.height), "off the sensor"
         assert np.all(np.abs(chunk.p) == 1), "polarity not +-1"
+    return _repairs(src)
 
 
-def _check_imu(imu) -> None:
+def _check_imu(imu) -> int:
     if imu is None:
-        return
+        return 0
     assert not np.any(imu.t_us[1:] < imu.t_us[:-1]), "IMU time decreases"
     assert np.isfinite(imu.gyro_rad_s).all() and np.isfinite(imu.accel_m_s2).all(), "IMU not finite"
+    return _repairs(imu)
 
 
-def _check_traj(traj) -> None:
+def _check_traj(traj) -> int:
     if traj is None:
-        return
+        return 0
     assert np.all(traj.t_us[1:] > traj.t_us[:-1]), "pose times do not increase"
     assert np.isfinite(traj.p_w_b).all() and np.isfinite(traj.quat_xyzw).all(), "pose not finite"
     assert np.allclose(np.linalg.norm(traj.quat_xyzw, axis=1), 1.0, atol=1e-6), "not unit quaternions"
+    return _repairs(traj)
 
 
-def _check_camera(cam) -> None:
+def _check_camera(cam) -> int:
     if cam is None:
-        return
+        return 0
     assert all(np.isfinite([cam.fx, cam.fy, cam.cx, cam.cy, *cam.dist_coeffs])), "camera not finite"
+    return 0
 
 
-def _read_sequence(path: Path, **options) -> None:
+def _read_sequence(path: Path, **options) -> int:
     from pcaflow.datasets import open_sequence
     seq = open_sequence(path, **options)
-    _check_events(seq.events)
-    _check_imu(seq.imu)
-    _check_traj(seq.groundtruth)
-    _check_camera(seq.camera)
+    return (_check_events(seq.events) + _check_imu(seq.imu) + _check_traj(seq.groundtruth)
+            + _check_camera(seq.camera))
 
 
 def _read_sized(width: int, height: int):
-    def read(path: Path) -> None:
-        _read_sequence(path, width=width, height=height)
+    def read(path: Path) -> int:
+        return _read_sequence(path, width=width, height=height)
     return read
 
 
 def _read_module(module: str):
-    def read(path: Path) -> None:
+    def read(path: Path) -> int:
         import importlib
         seq = importlib.import_module(f"pcaflow.datasets.formats.{module}").open_sequence(path)
-        _check_events(seq.events)
-        _check_imu(seq.imu)
-        _check_traj(seq.groundtruth)
+        return _check_events(seq.events) + _check_imu(seq.imu) + _check_traj(seq.groundtruth)
     return read
 
 
-def _read_calib(path: Path) -> None:
+def _read_calib(path: Path) -> int:
     from pcaflow.calib import load_calibration
-    _check_camera(load_calibration(path))
+    return _check_camera(load_calibration(path))
 
 
 def _read_traj(fmt: str):
-    def read(path: Path) -> None:
+    def read(path: Path) -> int:
         from pcaflow.datasets.registry import read_trajectory
-        _check_traj(read_trajectory(path, fmt=fmt, t0_us=1_000_000))
+        return _check_traj(read_trajectory(path, fmt=fmt, t0_us=1_000_000))
     return read
 
 
 def _read_imu(reader: str):
-    def read(path: Path) -> None:
+    def read(path: Path) -> int:
         from pcaflow.datasets.formats import imu_io
-        _check_imu(getattr(imu_io, reader)(path))
+        return _check_imu(getattr(imu_io, reader)(path))
     return read
 
 
-def _read_toml(path: Path) -> None:
+def _read_toml(path: Path) -> int:
     from pcaflow.config import apply_overrides, load_toml
     from pcaflow.flow.run import default_options
     apply_overrides(default_options("pca"), load_toml(path), source=str(path))
+    return 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -378,14 +401,30 @@ def mutate(data: bytes, rng: np.random.Generator, text: bool) -> bytes:
 
 # -- running mutants ----------------------------------------------------------------------------
 
+#: what a mutant can end in; the first three are fine, the rest are failures
+RESULTS = ("error", "repaired", "accepted", "escaped", "invariant", "hang", "killed", "warning")
+
+
 @dataclasses.dataclass
 class Outcome:
     kind: str
     index: int
-    result: str            # "accepted", "error", "escaped", "invariant", "hang", "warning"
+    result: str            # one of RESULTS
     message: str = ""
     one_line: bool = True
     positioned: bool = True
+    names_file: bool = True
+    seconds: float = 0.0
+    #: isolated runs only: peak RSS of the process that read this mutant (MiB), and what the
+    #: reader wrote to file descriptors 1 and 2 besides the outcome (a second line on a terminal)
+    max_rss_mib: float = 0.0
+    stray_output: str = ""
+
+    @property
+    def well_formed(self) -> bool:
+        """A clean error of one line that names the file and a position."""
+        return (self.result == "error" and self.one_line and self.positioned and self.names_file
+                and not self.stray_output)
 
 
 class _Hang(BaseException):
@@ -402,32 +441,40 @@ def has_position(exc: PcaflowError) -> bool:
     return bool(_POSITION.search(str(exc)))
 
 
-def run_one(kind: str, seed_path: Path, data: bytes, index: int, work: Path) -> Outcome:
-    """Write mutant ``data`` of ``kind`` under ``work`` and read it."""
+def _write_case(kind: str, seed_path: Path, data: bytes, case: Path) -> tuple[Path, tuple[str, ...]]:
+    """Write mutant ``data`` under ``case``; the path to read and the names an error should name."""
     import shutil
-    spec = KINDS[kind]
-    case = work / f"{kind}-{index}"
     case.mkdir(parents=True)
-    if spec.in_dir:
+    if KINDS[kind].in_dir:
         shutil.copytree(seed_path.parent, case / "bag")
         (case / "bag" / seed_path.name).write_bytes(data)
-        target = case / "bag"
-    else:
-        sub = case / seed_path.parent.name if seed_path.name == "events.txt" else case
-        sub.mkdir(exist_ok=True)
-        target = sub / seed_path.name
-        target.write_bytes(data)
+        return case / "bag", ("bag", seed_path.name)
+    sub = case / seed_path.parent.name if seed_path.name == "events.txt" else case
+    sub.mkdir(exist_ok=True)
+    target = sub / seed_path.name
+    target.write_bytes(data)
+    return target, (seed_path.name,)
+
+
+def run_one(kind: str, seed_path: Path, data: bytes, index: int, work: Path) -> Outcome:
+    """Write mutant ``data`` of ``kind`` under ``work`` and read it in this process."""
+    import shutil
+    case = work / f"{kind}-{index}"
+    t0 = time.monotonic()
     old = signal.signal(signal.SIGALRM, _alarm)
     signal.alarm(HANG_S)
     caught = warnings.catch_warnings(record=True)
     seen = caught.__enter__()
     warnings.simplefilter("always")
     try:
-        spec.read(target)
-        out = Outcome(kind, index, "accepted")
+        target, names = _write_case(kind, seed_path, data, case)
+        repairs = KINDS[kind].read(target)
+        out = Outcome(kind, index, "repaired" if repairs else "accepted",
+                      f"{repairs} repairs" if repairs else "")
     except PcaflowError as exc:
         msg = str(exc)
-        out = Outcome(kind, index, "error", msg, "\n" not in msg, has_position(exc))
+        out = Outcome(kind, index, "error", msg, "\n" not in msg, has_position(exc),
+                      any(n in msg for n in names))
     except AssertionError as exc:
         out = Outcome(kind, index, "invariant", str(exc))
     except _Hang:
@@ -442,23 +489,124 @@ def run_one(kind: str, seed_path: Path, data: bytes, index: int, work: Path) -> 
         signal.signal(signal.SIGALRM, old)
         caught.__exit__(None, None, None)
         shutil.rmtree(case, ignore_errors=True)
-    if seen and out.result in ("accepted", "error"):
+    if seen and out.result in ("accepted", "repaired", "error"):
         w = seen[0]
         out = Outcome(kind, index, "warning", f"{w.category.__name__}: {w.message} "
                       f"({os.path.basename(w.filename)}:{w.lineno}); then {out.result} "
                       f"{out.message[:120]}")
+    out.seconds = time.monotonic() - t0
     return out
 
 
-def campaign(kind: str, seed_path: Path, n: int, seed: int, work: Path) -> list[Outcome]:
+def _vm_size() -> int:
+    """This process's virtual memory size (bytes), from /proc."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmSize:"):
+            return int(line.split()[1]) * 1024
+    return 0
+
+
+def run_isolated(kind: str, seed_path: Path, data: bytes, index: int, work: Path,
+                 mem_limit_bytes: int) -> Outcome:
+    """Read mutant ``data`` in a forked child of this (warmed-up) process.
+
+    The child's file descriptors 1 and 2 go to a file (anything there is ``stray_output``), its
+    address space is limited to this process's size plus ``mem_limit_bytes`` (``RLIMIT_AS``; an
+    allocation beyond it raises ``MemoryError``, an escape), and it is SIGKILLed when it has not
+    ended :data:`HANG_S` + 5 s after the fork (a hang in C code the alarm of :func:`run_one`
+    cannot interrupt). A child that dies of a signal (segfault, abort in h5py, numba or the Rust
+    decoder) is ``killed``. ``max_rss_mib`` is the child's ``ru_maxrss`` from ``wait4``: the peak
+    resident memory of the process that read the file, including the pages it shares with this
+    parent (so an upper bound of what the reader itself needs)."""
+    import json
+    import select
+    import shutil
+    case = work / f"{kind}-{index}"
+    log = work / f"{kind}-{index}.out"
+    sys.stdout.flush()
+    sys.stderr.flush()
+    r, w = os.pipe()
+    t0 = time.monotonic()
+    pid = os.fork()
+    if pid == 0:  # the child: read, send the outcome, exit without the parent's cleanup
+        code = 0
+        try:
+            os.close(r)
+            fd = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+            os.dup2(fd, 1)
+            os.dup2(fd, 2)
+            import faulthandler
+            if faulthandler.is_enabled():  # pytest's points at its own stderr; the log instead
+                faulthandler.enable(file=2)
+            if mem_limit_bytes:
+                import resource
+                limit = _vm_size() + mem_limit_bytes
+                resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
+            out = run_one(kind, seed_path, data, index, work)
+            out.message = out.message[:2000]
+            os.write(w, json.dumps(dataclasses.asdict(out)).encode())
+        except BaseException:  # noqa: BLE001 - the parent reports a child without an outcome
+            code = 70
+        finally:
+            os._exit(code)
+    os.close(w)
+    payload, hung = b"", False
+    deadline = t0 + HANG_S + 5
+    while True:
+        left = deadline - time.monotonic()
+        if left <= 0:
+            hung = True
+            os.kill(pid, signal.SIGKILL)
+            break
+        if select.select([r], [], [], left)[0]:
+            chunk = os.read(r, 1 << 16)
+            if not chunk:
+                break
+            payload += chunk
+    os.close(r)
+    _, status, usage = os.wait4(pid, 0)
+    seconds = time.monotonic() - t0
+    stray = log.read_bytes().decode("utf-8", "replace") if log.exists() else ""
+    shutil.rmtree(case, ignore_errors=True)
+    log.unlink(missing_ok=True)
+    if hung:
+        out = Outcome(kind, index, "hang", f"no outcome after {HANG_S + 5} s; SIGKILLed")
+    elif os.WIFSIGNALED(status):
+        out = Outcome(kind, index, "killed",
+                      f"{signal.Signals(os.WTERMSIG(status)).name}: {' '.join(stray.split())[:200]}")
+        stray = ""
+    elif not payload:
+        out = Outcome(kind, index, "escaped", f"child exited {os.WEXITSTATUS(status)} without an "
+                      f"outcome: {' '.join(stray.split())[:200]}")
+        stray = ""
+    else:
+        out = Outcome(**json.loads(payload))
+    out.seconds = seconds
+    out.max_rss_mib = usage.ru_maxrss / 1024  # Linux: KiB
+    out.stray_output = " ".join(stray.split())[:200]
+    return out
+
+
+def mutants(kind: str, seed_path: Path, n: int, seed: int):
+    """The first ``n`` mutants of ``kind`` for campaign ``seed`` (the same bytes every time, so a
+    test can rebuild any case of a campaign from its kind, seed and index)."""
     rng = np.random.default_rng([seed, sum(kind.encode())])
     data = seed_path.read_bytes()
-    return [run_one(kind, seed_path, mutate(data, rng, KINDS[kind].text), i, work)
-            for i in range(n)]
+    for _ in range(n):
+        yield mutate(data, rng, KINDS[kind].text)
+
+
+def campaign(kind: str, seed_path: Path, n: int, seed: int, work: Path, *,
+             isolate: bool = False, mem_limit_bytes: int = 2 << 30) -> list[Outcome]:
+    if isolate:
+        return [run_isolated(kind, seed_path, m, i, work, mem_limit_bytes)
+                for i, m in enumerate(mutants(kind, seed_path, n, seed))]
+    return [run_one(kind, seed_path, m, i, work)
+            for i, m in enumerate(mutants(kind, seed_path, n, seed))]
 
 
 def _failures(outcomes: list[Outcome]) -> list[Outcome]:
-    return [o for o in outcomes if o.result in ("escaped", "invariant", "hang", "warning")
+    return [o for o in outcomes if o.result not in ("error", "repaired", "accepted")
             or not o.one_line]
 
 
@@ -493,48 +641,139 @@ def test_mutator_is_deterministic():
     assert a == b and len(set(a)) > 15
 
 
+def _segfault(path: Path) -> int:
+    os.kill(os.getpid(), signal.SIGSEGV)
+    return 0
+
+
+def _allocate_300_mib(path: Path) -> int:
+    block = np.ones(300 << 20, np.uint8)
+    return int(block[-1]) - 1
+
+
+def _hang_in_c(path: Path) -> int:
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGALRM})  # as C code that never returns
+    time.sleep(60)
+    return 0
+
+
+def _chatty_error(path: Path) -> int:
+    os.write(2, b"a second line from the library\n")
+    raise FileFormatError(path, "bad", position="byte 3")
+
+
+def test_isolated_mode_counts_kills_hangs_memory_and_stray_output(tmp_path, monkeypatch):
+    """--isolate: what an in-process run cannot see is counted, and the campaign goes on."""
+    seed = tmp_path / "seed.bin"
+    seed.write_bytes(b"x" * 64)
+    for name, read in (("segv", _segfault), ("big", _allocate_300_mib), ("hang", _hang_in_c),
+                       ("chatty", _chatty_error)):
+        monkeypatch.setitem(KINDS, name, Kind(read))
+    work = tmp_path / "work"
+    work.mkdir()
+    segv = run_isolated("segv", seed, b"x", 0, work, 2 << 30)
+    assert segv.result == "killed" and segv.message.startswith("SIGSEGV")
+    big = run_isolated("big", seed, b"x", 0, work, 2 << 30)
+    assert big.result == "accepted" and big.max_rss_mib > 300
+    assert run_isolated("big", seed, b"x", 1, work, 100 << 20).result == "escaped"  # RLIMIT_AS
+    monkeypatch.setattr(sys.modules[__name__], "HANG_S", 1)
+    hang = run_isolated("hang", seed, b"x", 0, work, 2 << 30)
+    assert hang.result == "hang" and hang.seconds < 30
+    chatty = run_isolated("chatty", seed, b"x", 0, work, 2 << 30)
+    assert chatty.result == "error" and chatty.positioned and chatty.names_file
+    assert "second line" in chatty.stray_output and not chatty.well_formed
+    assert os.listdir(work) == []
+
+
+def test_mutants_rebuild_a_campaign_case(seeds):
+    kind = "calib_ecd"
+    all_ = list(mutants(kind, seeds[kind], 30, seed=3))
+    assert list(mutants(kind, seeds[kind], 30, seed=3))[29] == all_[29] != all_[28]
+
+
 # -- the large campaign (make fuzz) -------------------------------------------------------------
 
+def _table(rows: list[tuple[str, list[Outcome]]], isolate: bool) -> list[str]:
+    """The summary table (Markdown) of a campaign: one row per input kind and a total."""
+    head = ("| kind | cases | clean errors | repairs | accepted | escaped | broken invariants | "
+            "hangs | kills | warnings | max RSS MiB | max s | errors one line, file + position |")
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    for kind, outs in rows:
+        c = Counter(o.result for o in outs)
+        good = sum(o.well_formed for o in outs)
+        rss = f"{max(o.max_rss_mib for o in outs):.0f}" if isolate and outs else "-"
+        kills = str(c["killed"]) if isolate else "-"
+        share = f"{100 * good / c['error']:.1f} %" if c["error"] else "-"
+        lines.append(f"| {kind} | {len(outs)} | {c['error']} | {c['repaired']} | {c['accepted']} | "
+                     f"{c['escaped']} | {c['invariant']} | {c['hang']} | {kills} | {c['warning']} | "
+                     f"{rss} | {max((o.seconds for o in outs), default=0):.1f} | {share} |")
+    return lines
+
+
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description="pcaflow mutation fuzzing campaign")
+    ap = argparse.ArgumentParser(description="pcaflow mutation fuzzing campaign (make fuzz)")
     ap.add_argument("--mutants", type=int, default=1000, help="mutants per input kind")
     ap.add_argument("--seed", type=int, default=1, help="campaign seed (default: %(default)s)")
     ap.add_argument("--kinds", default=None, help="comma-separated kinds (default: all)")
+    ap.add_argument("--isolate", action="store_true",
+                    help="read every mutant in a forked child of a warmed-up process: counts "
+                         "signal kills, hangs in C code and per-file peak RSS (see run_isolated)")
+    ap.add_argument("--mem-limit-gib", type=float, default=2.0,
+                    help="--isolate: address space a child may add to the parent's "
+                         "(RLIMIT_AS; default: %(default)s GiB)")
+    ap.add_argument("--json", type=Path, default=None, help="write every outcome here")
     ap.add_argument("--show", type=int, default=5, help="failures shown per kind")
     args = ap.parse_args(argv)
     if not SHARED.is_dir():
         print(f"fuzz: the real recordings folder {SHARED} is absent", file=sys.stderr)
         return 2
+    started = time.monotonic()
     with tempfile.TemporaryDirectory(prefix="pcaflow-fuzz-") as tmp:
         seeds = build_seeds(Path(tmp) / "seeds")
         kinds = args.kinds.split(",") if args.kinds else sorted(seeds)
-        total = Counter()
-        failed = 0
-        print(f"{'kind':<14}{'mutants':>8}{'accepted':>9}{'errors':>8}{'w/ pos':>8}"
-              f"{'escaped':>8}{'invar.':>7}{'hangs':>6}{'warn.':>6}{'s':>7}")
+        for kind in kinds:  # warm up: imports and numba compilation happen once, in the parent
+            KINDS[kind].read(seeds[kind] if not KINDS[kind].in_dir else seeds[kind].parent)
+        work = Path(tmp) / "work"
+        work.mkdir()
+        rows: list[tuple[str, list[Outcome]]] = []
+        mode = "isolated (one forked child per mutant)" if args.isolate else "in-process"
+        print(f"fuzz: {len(kinds)} input kinds x {args.mutants} mutants, seed {args.seed}, {mode}",
+              flush=True)
         for kind in kinds:
             t0 = time.monotonic()
-            outs = campaign(kind, seeds[kind], args.mutants, args.seed, Path(tmp) / "work")
+            outs = campaign(kind, seeds[kind], args.mutants, args.seed, work,
+                            isolate=args.isolate, mem_limit_bytes=int(args.mem_limit_gib * 2**30))
+            rows.append((kind, outs))
             c = Counter(o.result for o in outs)
-            pos = sum(o.positioned for o in outs if o.result == "error")
-            total.update(c)
-            total["positioned"] += pos
-            print(f"{kind:<14}{len(outs):>8}{c['accepted']:>9}{c['error']:>8}{pos:>8}"
-                  f"{c['escaped']:>8}{c['invariant']:>7}{c['hang']:>6}{c['warning']:>6}"
-                  f"{time.monotonic() - t0:>7.1f}", flush=True)
-            bad = _failures(outs)
-            failed += len(bad)
-            for o in bad[:args.show]:
-                print(f"    #{o.index} {o.result}: {o.message}")
-            for o in [o for o in outs if o.result == "error" and not o.positioned][:args.show]:
-                print(f"    #{o.index} no position: {o.message[:160]}")
-        n = sum(total[k] for k in ("accepted", "error", "escaped", "invariant", "hang", "warning"))
-        share = 100 * total["positioned"] / max(total["error"], 1)
-        print(f"total: {n} mutants, {total['accepted']} accepted, {total['error']} clean errors "
-              f"({share:.1f} % with a position), {total['escaped']} escaped, "
-              f"{total['invariant']} broken invariants, {total['hang']} hangs, "
-              f"{total['warning']} with a warning")
-    return 1 if failed else 0
+            print(f"{kind:<14}{len(outs):>6} cases  " + "  ".join(
+                f"{r} {c[r]}" for r in RESULTS if c[r]) + f"  ({time.monotonic() - t0:.0f} s)",
+                flush=True)
+            for o in _failures(outs)[:args.show]:
+                print(f"    #{o.index} {o.result}: {o.message[:300]}")
+            for o in [o for o in outs if o.result == "error" and not o.well_formed][:args.show]:
+                why = [w for w, ok in (("no position", o.positioned), ("no file name", o.names_file),
+                                       ("several lines", o.one_line),
+                                       (f"stray output {o.stray_output!r}", not o.stray_output))
+                       if not ok]
+                print(f"    #{o.index} {', '.join(why)}: {o.message[:200]}")
+        if args.json:
+            args.json.write_text(__import__("json").dumps(
+                [dataclasses.asdict(o) for _, outs in rows for o in outs]))
+    allouts = [o for _, outs in rows for o in outs]
+    print()
+    for line in _table(rows + [("**total**", allouts)], args.isolate):
+        print(line)
+    c = Counter(o.result for o in allouts)
+    good = sum(o.well_formed for o in allouts)
+    share = 100 * good / max(c["error"], 1)
+    print(f"\ntotal: {len(allouts)} mutants of {len(rows)} input kinds in "
+          f"{(time.monotonic() - started) / 60:.1f} min: {c['error']} clean errors "
+          f"({share:.1f} % one line naming the file and a position), {c['repaired']} repaired, "
+          f"{c['accepted']} accepted, {c['escaped']} escaped, {c['invariant']} broken invariants, "
+          f"{c['hang']} hangs, {c['killed']} signal kills, {c['warning']} with a warning" +
+          (f"; peak RSS {max(o.max_rss_mib for o in allouts):.0f} MiB" if args.isolate else ""))
+    failed = len(_failures(allouts))
+    return 1 if failed or share < 95 else 0
 
 
 if __name__ == "__main__":
