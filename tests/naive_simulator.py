@@ -203,3 +203,58 @@ def lens_max_displacement(motion, camera, t0: float, t1: float, rays) -> float:
             worst = max(worst, float(np.hypot(*(lens_project(R1, c1, p, camera) - (x, y)))))
     return worst
 
+
+
+# -- surface scenes (boxes) ----------------------------------------------------------------------
+def scene_hit(scene, R, c, ray):
+    """``(surface id, s, point_P)`` seen along the normalized ray ``(ray, 1)`` from pose
+    ``(R, c)``: every rectangle of ``scene`` intersected in turn, the nearest hit in front of
+    the camera from the side its normal faces kept. ``(-1, nan, None)`` if none."""
+    d = R @ np.array([ray[0], ray[1], 1.0])
+    best = (-1, math.nan, None)
+    for k, rect in enumerate(scene.rectangles):
+        if np.dot(rect.normal, c - rect.origin_m) <= 0 or np.dot(rect.normal, d) >= 0:
+            continue  # the camera is behind the face, or the ray runs away from it
+        s = np.dot(rect.normal, rect.origin_m - c) / np.dot(rect.normal, d)
+        p = c + s * d
+        a, b = np.dot(rect.axis_a, p - rect.origin_m), np.dot(rect.axis_b, p - rect.origin_m)
+        a0, a1, b0, b1 = rect.bounds_m
+        if a0 <= a <= a1 and b0 <= b <= b1 and s > 0 and (best[0] < 0 or s < best[1]):
+            best = (k, s, p)
+    return best
+
+
+def scene_value(scene, k, point_P) -> float:
+    """Log intensity of surface ``k`` at its point ``point_P``."""
+    rect = scene.rectangles[k]
+    tex = scene.textures[rect.texture]
+    a = np.dot(rect.axis_a, point_P - rect.origin_m) + rect.texture_offset_m[0]
+    b = np.dot(rect.axis_b, point_P - rect.origin_m) + rect.texture_offset_m[1]
+    return bilinear_periodic(tex.log_intensity, a / tex.texel_m, b / tex.texel_m)
+
+
+def render_scene(motion, scene, t: float, rays) -> tuple[np.ndarray, np.ndarray]:
+    """``(log intensity (H, W), surface id (H, W))`` at ``t`` along per-pixel rays (H, W, 2)."""
+    R, c = pose_P(motion, t)
+    H, W = rays.shape[:2]
+    L, ids = np.empty((H, W)), np.empty((H, W), np.int64)
+    for y in range(H):
+        for x in range(W):
+            k, _, p = scene_hit(scene, R, c, rays[y, x])
+            ids[y, x] = k
+            L[y, x] = scene_value(scene, k, p) if k >= 0 else math.nan
+    return L, ids
+
+
+def scene_max_displacement(motion, scene, camera, t0: float, t1: float, rays) -> float:
+    """Largest image motion (px, through the lens) from t0 to t1 of the 3-D point each pixel
+    centre sees at t0."""
+    R0, c0 = pose_P(motion, t0)
+    R1, c1 = pose_P(motion, t1)
+    H, W = rays.shape[:2]
+    worst = 0.0
+    for y in range(H):
+        for x in range(W):
+            _, _, p = scene_hit(scene, R0, c0, rays[y, x])
+            worst = max(worst, float(np.hypot(*(lens_project(R1, c1, p, camera) - (x, y)))))
+    return worst

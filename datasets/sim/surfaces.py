@@ -192,7 +192,7 @@ def boxes_scene(rng: np.random.Generator, texture_rng: np.random.Generator,
                 height_fraction: float = 0.35) -> SurfaceScene:
     """The ``boxes`` scene: the checkerboard plane and ``count`` boxes on it.
 
-    Footprints 0.24-0.6 m per side, yaw uniform, heights uniform in ``[0.5, 1] x
+    Footprints 0.24-0.6 m per side (times ``sqrt(5 / count)`` for more than 5), yaw uniform, heights uniform in ``[0.5, 1] x
     height_fraction x plane_depth_m`` (all lengths for a plane at 2 m, scaled by
     ``plane_depth_m / 2`` like the motion presets, so the image does not depend on it);
     centres uniform in a 1.8 x 1.3 m region about the nominal view centre, footprints apart by
@@ -201,13 +201,14 @@ def boxes_scene(rng: np.random.Generator, texture_rng: np.random.Generator,
     if not 0 <= count <= MAX_BOXES:
         raise ConfigError(f"box count {count}: expected 0..{MAX_BOXES}")
     scale = plane_depth_m / 2.0
+    shrink = min(1.0, math.sqrt(5.0 / max(count, 1)))  # more than 5 boxes: smaller ones
     textures = (sim_scene.checkerboard_texture(), sim_scene.shapes_texture(texture_rng),
                 sim_scene.checkerboard_texture(square_m=0.1, edge_m=0.01))
     boxes: list[Box] = []
     for _ in range(1000 * max(count, 1)):
         if len(boxes) == count:
             break
-        half = tuple(float(v) for v in rng.uniform(0.12, 0.3, 2) * scale)
+        half = tuple(float(v) for v in rng.uniform(0.12, 0.3, 2) * (scale * shrink))
         centre = tuple(float(v) for v in rng.uniform((-0.9, -0.65), (0.9, 0.65)) * scale)
         box = Box(centre, half, float(rng.uniform(0.0, math.pi / 2)),
                   float(rng.uniform(0.5, 1.0) * height_fraction * plane_depth_m))
