@@ -1,4 +1,5 @@
-"""``pcaflow bench {io,flow}``: speed and memory benchmarks (medians in one process)."""
+"""``pcaflow bench {io,flow,vo,batch}``: speed and memory benchmarks (medians of several
+runs)."""
 
 from __future__ import annotations
 
@@ -18,6 +19,9 @@ BENCHES = {
              "RSS of `pcaflow flow` on a 50 M-event file"),
     "vo": ("pcaflow.apps.bench_vo", "bench_vo",
            "the whole VO pipeline (read, filter, flow, ego-motion, fusion) against real time"),
+    "batch": ("pcaflow.apps.bench_batch", "bench_batch",
+              "pcaflow batch with 2 workers against 1 on 6 sequences x 2 configurations "
+              "(speed-up, jobs/s, events/s), and its overhead per job against a plain loop"),
 }
 
 
@@ -66,4 +70,5 @@ def run(args) -> int:
 
 QUICK = {"io": {"size_mb": 20, "repeats": 3, "rss_size_mb": 0, "aedat2_events": 1_000_000},
          "flow": {"duration_s": 0.2, "repeats": 2, "memory_events": 0},
-         "vo": {"duration_s": 0.4, "repeats": 1}}
+         "vo": {"duration_s": 0.4, "repeats": 1},
+         "batch": {"n_sequences": 2, "duration_s": 0.3, "repeats": 1}}

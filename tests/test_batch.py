@@ -7,6 +7,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -170,6 +171,17 @@ def test_example_spec_runs_from_the_project_root(tmp_path):
     res = _cli("batch", changed, "--out", out, check=False)
     assert res.returncode == 2 and res.stderr.count("\n") == 1, res.stderr
     assert "holds another simulation" in res.stderr and "seed = 0 there, 5 in the spec" in res.stderr
+
+
+def test_bench_batch_quick_records_speedup_and_overhead(tmp_path):
+    rec = tmp_path / "bench.md"
+    res = _cli("bench", "batch", "--quick", "--record", rec)
+    text = rec.read_text()
+    assert "pcaflow bench batch" in text and "commit " in text and "cores" in text
+    assert "loop, no Ray: median" in text and "batch, 2 workers: median" in text
+    speedup = float(re.search(r"speed-up 2 workers / 1 worker: ([0-9.]+)x", res.stdout).group(1))
+    per_job = float(re.search(r"overhead per job .*?: (-?[0-9.]+) s", res.stdout).group(1))
+    assert 0.3 < speedup < 2.5 and -5 < per_job < 60, res.stdout
 
 
 # -- on the fixture's cluster --------------------------------------------------------------------
