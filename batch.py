@@ -422,10 +422,11 @@ def _connect(address: str | None, num_cpus: int | None, out: Path) -> bool:
 
 
 def _check_reachable(address: str, timeout_s: float = 5.0) -> None:
-    """ConfigError unless something accepts a TCP connection at ``HOST:PORT`` or
-    ``ray://HOST:PORT`` (``auto`` and other forms are left to Ray): ``ray.init`` on an address
-    where nothing listens waits for minutes instead of failing."""
-    m = re.fullmatch(r"(?:ray://)?(\[[^\]]+\]|[^:/\[\]]+):(\d+)", address)
+    """ConfigError unless something accepts a TCP connection at a GCS address ``HOST:PORT``:
+    ``ray.init`` on one where nothing listens waits for minutes instead of failing. ``auto``
+    and ``ray://`` are left to Ray (the client fails by itself within about 30 s, and a bare
+    TCP probe of its proxy makes the client's next connection fail)."""
+    m = re.fullmatch(r"(\[[^\]]+\]|[^:/\[\]]+):(\d+)", address)
     if m is None:
         return
     host, port = m.group(1).strip("[]"), int(m.group(2))

@@ -169,7 +169,7 @@ def test_batch_on_a_two_node_cluster(tmp_path, two_nodes):
     assert json.loads(redo.read_text())["metrics"]["node"] in nodes
 
 
-@pytest.mark.parametrize("form", ["127.0.0.1:{port}", "ray://127.0.0.1:{port}"])
+@pytest.mark.parametrize("form", ["127.0.0.1:{port}"])
 def test_unreachable_address_is_one_line(tmp_path, form):
     """Nothing listens at the address: one line naming it, at once (ray.init would wait for
     minutes), before any simulation or job runs."""
