@@ -78,6 +78,20 @@ def test_auto_solver_takes_the_planar_model_on_a_plane(vi_run, demo_sequence):
     np.testing.assert_array_equal(planar.visual.T_w_c, res.visual.T_w_c)
 
 
+def test_auto_solver_takes_the_general_model_for_boxes(tmp_path):
+    """The simulator's boxes scene (seed 0; 0.5 s, its probe is the first 0.2 s either way):
+    planar / general residual ratio 2.87 (2 s: 2.86), so the general model; the run is the
+    general solver's. The plane of the same motion gives 1.15 (planar)."""
+    run_simulation(tmp_path / "boxes", scene="boxes", motion="6dof", duration_s=0.5, seed=0)
+    cfg = default_vo_options()
+    cfg["vo"] = dataclasses.replace(cfg["vo"], use_imu=False)
+    res = run_vo(open_sequence(tmp_path / "boxes"), cfg)
+    chosen, ratio, n = res.scene_model
+    assert chosen == "general" and res.solver == "general" and n >= 2
+    assert ratio > 2.0
+    assert {w.model for w in res.windows if w.valid} <= {"general", "rotation"}
+
+
 def test_result_does_not_depend_on_flow_chunk_size(demo_sequence):
     cfg = default_vo_options()
     cfg["vo"] = dataclasses.replace(cfg["vo"], use_imu=False)

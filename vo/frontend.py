@@ -50,8 +50,13 @@ class VoOptions:
     part of the flow's (spatially correlated) errors, so the ratio exceeds 1 on planes too:
     medians 1.16-1.27 on the simulated 6-DoF and translation planes, 1.23-1.44 on the real ECD
     poster and shapes windows, 1.58 / 1.70 on the real ECD boxes windows (the two models on the
-    same events: those in the general model's dense cells); fewer than two probe windows with
-    enough events keep ``planar``. Rotation-only or
+    same events: those in the general model's dense cells), 1.29-2.87 on the simulator's boxes
+    scene (seeds 2, 1, 0); fewer than two probe windows with enough events keep ``planar``.
+    The choice is right about the scene but not yet about the result: on the boxes scene with
+    the simulator's exact normal flow the general model gives ATE 1.0 % / rotation 0.53 deg
+    (seed 0; planar 2.3 % / 3.5 deg), with the PCA flow 6.6 % / 4.0 deg (planar 5.0 % / 3.9
+    deg; seed 1: general 2.8 % / 3.4 deg, planar 9.0 % / 5.3 deg): the PCA flow near the box
+    edges, a third of the events, is off by 23 deg (AAE). Rotation-only or
     translating is decided per window either way (``EgoMotionOptions``:
     ``translation_f_quantile``, ``min_translation_share``). ``baselines``: measured keyframe gaps (1 = k -> k+1;
     2 adds k -> k+2 from windows of twice the length, ...); ``max_events_per_window``: valid-flow
