@@ -19,7 +19,7 @@ ROOT = Path(__file__).resolve().parents[1]
 #: their --help is run.
 LONG = {"flow-eval": "writes out/results/flow.md (minutes; make docs regenerates the docs')",
         "vo-eval": "writes out/results/vo.md (minutes; make docs regenerates the docs')",
-        "real-eval": "regenerates docs/results/real.md (minutes)",
+        "real-eval": "writes out/results/real.md (seconds; make docs regenerates the docs')",
         "bench": "benchmarks take 20-60 s each",
         "batch": "needs a spec file and starts Ray"}
 
