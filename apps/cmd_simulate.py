@@ -3,9 +3,8 @@
 from __future__ import annotations
 
 import argparse
-import sys
 
-from pcaflow.apps.common import Progress
+from pcaflow.apps.common import Progress, add_verbosity_options, note, quiet
 
 #: CLI flag -> SimulatorOptions field, for the options passed only when given.
 _OPTION_FLAGS = {
@@ -91,6 +90,7 @@ def add_parser(sub) -> None:
     g.add_argument("--leak-rate", type=float, help="leak ON events per pixel per second (0)")
     g.add_argument("--jitter-us", type=float, help="timestamp jitter, std in us (0)")
     g.add_argument("--tick-us", type=int, help="readout clock, us (1)")
+    add_verbosity_options(p)
     p.set_defaults(run=run)
 
 
@@ -99,13 +99,13 @@ def run(args) -> int:
 
     extra = {field: getattr(args, flag) for flag, field in _OPTION_FLAGS.items()
              if getattr(args, flag) is not None}
-    bar = Progress("simulating", fraction=True)
+    bar = Progress("simulating", fraction=True, quiet=quiet(args))
     result = run_simulation(args.outdir, scene=args.scene, motion=args.motion,
                             duration_s=args.duration, seed=args.seed, progress=bar,
                             preset=args.preset, **extra)
     bar.close()
     info = result.sensor_info
-    print(f"wrote {len(result.events):,} events to {args.outdir} ({info['events_background']:,} "
-          f"background, {info['events_hot_pixel']:,} from {info['hot_pixel_count']} hot pixels; "
-          f"lens {info['distortion']})", file=sys.stderr)
+    note(args, f"wrote {len(result.events):,} events to {args.outdir} "
+               f"({info['events_background']:,} background, {info['events_hot_pixel']:,} from "
+               f"{info['hot_pixel_count']} hot pixels; lens {info['distortion']})")
     return 0
