@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import h5py
 import numpy as np
 import pytest
@@ -177,6 +179,20 @@ def test_wrong_shape_and_values(tmp_path):
     neg = savemat(tmp_path / "neg.mat", [[-1, 2, 1, 10]])
     with pytest.raises(EventFileError, match="x = -1 is not a 0-based pixel coordinate"):
         matlab.open_events(neg).read()
+
+
+def test_signalling_nan_is_one_error_without_a_warning(tmp_path):
+    """A flipped bit can make a double a signalling NaN, on which numpy's rint warns: the file is
+    refused with its one error line and no RuntimeWarning before it (found by the fuzzer:
+    tests/test_fuzz.py, mat_v73, seed 1, case 90)."""
+    rows = np.array([[1, 2, 1, 10], [3, 4, -1, 11], [5, 6, 1, 12]], np.float64)
+    rows.view(np.uint64)[1, 3] = 0x7FF0000000000001  # sNaN: exponent all ones, quiet bit clear
+    for path in (write_v73(tmp_path / "snan73.mat", rows), savemat(tmp_path / "snan5.mat", rows)):
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            with pytest.raises(EventFileError, match="t = nan is not an integer") as info:
+                matlab.open_events(path).read()
+        assert info.value.position == "events(2,4)" and str(path) in str(info.value)
 
 
 def test_timestamps_backwards(tmp_path):

@@ -167,7 +167,10 @@ class MatSource(EventSource):
         cols = [rows[:, j] for j in range(4)]
         for j, c in enumerate(cols):
             if c.dtype.kind == "f":
-                bad = ~np.isfinite(c) | (c != np.round(c)) | (np.abs(c) > 2.0**62)
+                # a signalling NaN (a flipped bit of a double) makes rint warn: it is refused
+                # here anyway, and a warning would be a second line before the error's one
+                with np.errstate(invalid="ignore"):
+                    bad = ~np.isfinite(c) | (c != np.round(c)) | (np.abs(c) > 2.0**62)
                 if bad.any():
                     i = int(np.argmax(bad))
                     raise EventFileError(self.path,
