@@ -47,6 +47,17 @@ def _cv_error(path, exc: Exception) -> CalibrationError:
     return CalibrationError(path, f"OpenCV FileStorage: {(m.group(1) if m else msg).strip()}")
 
 
+def _body_start(path: Path) -> str:
+    """The line where the document's content starts, after the ``%YAML`` directive, ``---``,
+    blank and comment lines (``end of document`` when there is none)."""
+    with open(path, "rb") as f:
+        for n, line in enumerate(f, 1):
+            text = line.strip()
+            if text and not text.startswith((b"%", b"#")) and text != b"---":
+                return f"line {n}"
+    return "end of document"
+
+
 def _find(fs, keys) -> tuple[str | None, object]:
     for key in keys:
         node = fs.getNode(key)
@@ -124,6 +135,12 @@ def load_opencv_calib(
 def _read_storage(p: Path, fs, width: int | None, height: int | None) -> CameraModel:
     if not fs.isOpened():
         raise CalibrationError(p, "OpenCV FileStorage cannot open this file")
+    root = fs.root()
+    if not root.isMap():  # getNode() on anything else fails an assertion that names no place
+        what = "a sequence" if root.isSeq() else "empty" if root.isNone() else "a single value"
+        raise CalibrationError(p, f"the top level is {what}, expected a map of keys "
+                               f"({CAMERA_MATRIX_KEYS[0]}: ..., {DISTORTION_KEYS[0]}: ...)",
+                               position=_body_start(p))
     kkey, knode = _find(fs, CAMERA_MATRIX_KEYS)
     if kkey is None:
         raise CalibrationError(p, f"missing key '{CAMERA_MATRIX_KEYS[0]}' (or {', '.join(CAMERA_MATRIX_KEYS[1:])})")

@@ -358,6 +358,10 @@ def test_opencv_malformed(tmp_path, entries, kw, message):
     ('<?xml version="1.0"?>\n<opencv_storage>\n<K type_id="opencv-matrix"><rows>3</rows>\n', "OpenCV FileStorage", "line 3"),
     ("%YAML:1.0\n---\ncamera_matrix: !!opencv-matrix\n  rows: 3\n  cols: 3\n  dt: d\n  data: [1, 2, 3]\n"
      "distortion_coefficients: [0, 0, 0, 0]\n", "opencv-matrix is inconsistent", "key 'camera_matrix'"),
+    # a top level that is not a map failed OpenCV's isMap() assertion, which names no place
+    # (found by the fuzzer: tests/test_fuzz.py, calib_opencv, seed 2, cases 97, 231, 233)
+    ("%YAML:1.0\n--\n", "the top level is a sequence, expected a map of keys", "line 2"),
+    ("%YAML:1.0\n---\n# intrinsics\n- 1\n- 2\n", "the top level is a sequence", "line 4"),
 ])
 def test_opencv_syntax_errors(tmp_path, text, message, position):
     p = write(tmp_path, "calib.xml" if text.startswith("<") else "calib.yaml", text)
