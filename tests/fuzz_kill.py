@@ -3,8 +3,10 @@ random moments, then check what a kill leaves and what the next run cleans up.
 
 For every command a reference run (twice: which outputs are byte-for-byte reproducible) fixes
 the names and contents of a complete output. Each trial runs the command in a fresh folder and
-SIGKILLs it after a random delay (half of the trials uniform over 0 .. 95 % of the reference
-run's wall time, half over 40 .. 95 %, where the writing happens). Then:
+SIGKILLs it after a random delay (half of the trials uniform over 0 .. 95 % of the median wall
+time of the last complete runs, half over 40 .. 95 %, where the writing happens); a run that ends
+before its kill is counted but does not count as a kill, and trials go on until ``--trials``
+kills per command. Then:
 
 * every name the reference run wrote is absent or complete: a directory output holds all its
   files; a file is byte-identical to the reference where the reference is reproducible, and
@@ -179,13 +181,15 @@ def trial(argv: list[str], ref: Reference, folder: Path, delay_s: float) -> dict
         finished = False
     broken, temporaries = ref.check(folder)
     time.sleep(LEFTOVER_AGE_S + 0.1)
+    t0 = time.monotonic()
     rerun = subprocess.run(argv, cwd=folder, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                            text=True, timeout=RUN_TIMEOUT_S)
+    rerun_seconds = time.monotonic() - t0
     broken_after, left_after = ref.check(folder)
     missing_after = sorted(set(ref.top) - set(os.listdir(folder)))
     return {"delay_s": delay_s, "finished_before_kill": finished, "returncode": proc.returncode,
             "broken": broken, "temporaries": temporaries, "rerun_returncode": rerun.returncode,
-            "rerun_stderr": rerun.stderr.strip()[-300:],
+            "rerun_stderr": rerun.stderr.strip()[-300:], "rerun_seconds": rerun_seconds,
             "cleanup_notes": rerun.stderr.count("left behind by an interrupted run"),
             "broken_after_rerun": broken_after + [f"{n}: missing" for n in missing_after],
             "temporaries_after_rerun": left_after}
@@ -198,7 +202,9 @@ def _failed(r: dict) -> bool:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description="SIGKILL campaign over pcaflow's writing commands")
-    ap.add_argument("--trials", type=int, default=20, help="kills per command")
+    ap.add_argument("--trials", type=int, default=20,
+                    help="kills per command (runs that end before their kill are extra trials, "
+                         "up to 3 x this many)")
     ap.add_argument("--seed", type=int, default=1, help="seed of the kill moments")
     ap.add_argument("--commands", default=None,
                     help="comma-separated subset of flow,vo,convert,simulate,eval")
@@ -219,15 +225,21 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{name}: reference run {ref.seconds:.1f} s, outputs {', '.join(ref.top)} "
                   f"({len(ref.exact)} of {len(ref.files)} files reproducible byte for byte)",
                   flush=True)
-            out = []
-            for k in range(args.trials):
-                lo = 0.0 if k % 2 == 0 else 0.4 * ref.seconds
-                delay = float(rng.uniform(lo, 0.95 * ref.seconds))
+            out, durations, k = [], [ref.seconds] * 2, 0
+            # a run that ends before its kill is no kill trial: go on until --trials kills
+            while sum(not r["finished_before_kill"] for r in out) < args.trials \
+                    and k < 3 * args.trials:
+                # kill moments scaled to the recent complete runs (the load of the machine varies)
+                seconds = float(np.median(durations[-5:]))
+                lo = 0.0 if k % 2 == 0 else 0.4 * seconds
+                delay = float(rng.uniform(lo, 0.95 * seconds))
                 r = trial(cmds[name], ref, tmp / name / f"trial{k}", delay)
                 out.append(r)
+                durations.append(r["rerun_seconds"])
                 if _failed(r):
                     print(f"    trial {k} (kill at {delay:.2f} s): {json.dumps(r)[:600]}")
                 shutil.rmtree(tmp / name / f"trial{k}", ignore_errors=True)
+                k += 1
             results[name] = out
             print(f"    {_row(name, out)}", flush=True)
     print()
