@@ -631,7 +631,11 @@ def test_mutants_end_cleanly(seeds, kind, tmp_path):
     bad = _failures(outcomes)
     assert not bad, "\n".join(f"{o.kind} #{o.index}: {o.result} {o.message}" for o in bad)
     # the mutator must reach the parser: most mutants of a seed are refused, not all accepted
-    assert Counter(o.result for o in outcomes)["error"] > 0
+    errors = [o for o in outcomes if o.result == "error"]
+    assert errors
+    vague = [o for o in errors if not o.well_formed]
+    assert len(vague) <= 0.05 * len(errors), "errors naming no file or position:\n" + "\n".join(
+        f"{o.kind} #{o.index}: {o.message}" for o in vague)
 
 
 def test_mutator_is_deterministic():
