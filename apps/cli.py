@@ -32,8 +32,8 @@ COMMANDS = {
     "info": ("cmd_info", "sensor size, event count, duration, rates and what else a sequence "
              "carries"),
     "convert": ("cmd_convert", "convert an event file to ECD text (.txt) or HDF5 (.h5)"),
-    "simulate": ("cmd_simulate", "simulate an event camera over a textured plane (writes an ECD "
-                 "directory with ground truth)"),
+    "simulate": ("cmd_simulate", "simulate an event camera over a textured plane or boxes on "
+                 "it (writes an ECD directory with ground truth)"),
     "flow": ("cmd_flow", "per-event optical flow and lifetime (flow-only mode for debugging)"),
     "flow-eval": ("cmd_flow_eval", "reproduce the paper's flow experiments and write "
                   "a report (out/results/flow.md; make docs: docs/results/flow.md)"),
@@ -42,7 +42,8 @@ COMMANDS = {
                 "ECD windows; writes a report (out/results/vo.md; make docs: "
                 "docs/results/vo.md)"),
     "real-eval": ("cmd_real_eval", "VO and flow on the real recordings against their motion "
-                  "capture and gyro; writes docs/results/real.md"),
+                  "capture and gyro; writes a report (out/results/real.md; make docs: "
+                  "docs/results/real.md)"),
     "eval": ("cmd_eval", "trajectory errors (ATE, RPE, drift) of an estimate against ground "
              "truth, with an HTML/Markdown report"),
     "demo": ("cmd_demo", "simulate the built-in sequence, run flow and visual odometry on it, "

@@ -192,8 +192,9 @@ def _translation_share(d, rho, v):
 @pytest.mark.parametrize("solver", ["planar", "general"])
 def test_model_selection_takes_rotation_where_the_translation_is_too_small_to_tell(solver):
     """Nearly noise-free, a translation whose flow is 5 % of the rotational one passes the
-    F-test but not the size test (min_translation_share 0.15): the window is a rotation; at
-    40 % it is the translating model; with the size test off (0) the F-test alone decides."""
+    F-test but not a size test of min_translation_share 0.15: the window is a rotation; at
+    40 % it is the translating model; with the size test off (0, the default) the F-test
+    alone decides."""
     rng = np.random.default_rng(16)
     x, y, rho = _plane_points(rng, 3000) if solver == "planar" else _random_depth_points(rng, 3000)
     noise = dict(magnitude_noise=0.002, direction_noise_rad=0.002)
@@ -202,14 +203,15 @@ def test_model_selection_takes_rotation_where_the_translation_is_too_small_to_te
         v = V * share / _translation_share(probe, rho, V)
         d = mf.synthetic_normal_flow(rng, x, y, rho, v, OMEGA, **noise)
         assert abs(_translation_share(d, rho, v) - share) < 0.02
-        est = _run(d, _opts(solver))
+        est = _run(d, _opts(solver, min_translation_share=0.15))
         assert est.omega_valid
         if rotation:
             assert not est.valid and est.reason == EgoReason.TRANSLATION_UNOBSERVABLE
             assert "translational flow" in est.detail and est.translation_F > 30
             # the rotation-only model absorbs the small translation into omega
             assert np.linalg.norm(est.omega_rad_s - OMEGA) < 0.1 * np.linalg.norm(OMEGA)
-            off = _run(d, _opts(solver, min_translation_share=0.0))
+            off = _run(d, _opts(solver))
+            assert EgoMotionOptions().min_translation_share == 0.0
             assert off.valid and off.reason == EgoReason.OK
         else:
             assert est.valid and est.reason == EgoReason.OK
