@@ -116,3 +116,18 @@ def test_calibration_from_the_command_line(shared_data, tmp_path):
     res = pcaflow("vo", rec, "--calib", cam, "--out", tmp_path / "t.txt", check=False)
     assert res.returncode != 0 and "camchain.yaml" in res.stderr
     assert len(res.stderr.strip().splitlines()) == 1
+
+
+def test_a_killed_runs_rerun_temporary_is_removed_by_the_next_run(shared_data, tmp_path):
+    """The rerun recording goes through pcaflow.atomic's temporary: a leftover of a killed run
+    (no lock, older than a second) is removed by the next run writing there, and said so."""
+    import os
+    import time
+    left = tmp_path / ".flow.rrd.abcd1234.part"
+    left.write_bytes(b"partial")
+    old = time.time() - 10
+    os.utime(left, (old, old))
+    res = pcaflow("flow", shared_data / SEQ, "--out", tmp_path / "f.npz", "--rerun",
+                  tmp_path / "flow.rrd")
+    assert not left.exists() and (tmp_path / "flow.rrd").stat().st_size > 0
+    assert "left behind by an interrupted run" in res.stderr
