@@ -97,7 +97,8 @@ def run(args) -> int:
         note(args, f"pcaflow: warning: {w}")
     from pcaflow.apps.eval_report import error_summary, write_report
     summary = error_summary(e) if not args.report else write_report(
-        e, Path(args.report), title="pcaflow trajectory evaluation", est_path=est_path, gt_path=ref_path)
+        e, Path(args.report), title="pcaflow trajectory evaluation", est_path=est_path, gt_path=ref_path,
+        gt=gt)
     for k, v in summary.items():
         if k == "rpe_segments":
             for s in v:

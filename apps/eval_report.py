@@ -230,14 +230,91 @@ def _figures(e: TrajectoryErrors, est_full=None, gt_full=None):
     return figs
 
 
-def write_report(e: TrajectoryErrors, report_dir: Path, *, title: str, est_path: str, gt_path: str) -> dict:
+def read_windows_csv(path: Path) -> dict | None:
+    """The per-window file ``pcaflow vo`` writes beside its trajectory (``OUT.windows.csv``) as
+    columns, or None when there is none."""
+    import csv
+    if not path.is_file():
+        return None
+    with open(path, newline="", encoding="utf-8") as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        return None
+    num = ("k", "t_start_us", "t_end_us", "flow_events", "valid", "wx_rad_s", "wy_rad_s",
+           "wz_rad_s", "inliers")
+    out = {k: np.array([float(r[k]) for r in rows]) for k in num}
+    out["model"] = [r["model"] for r in rows]
+    out["reason"] = [r["reason"] for r in rows]
+    return out
+
+
+def windows_section(win: dict, gt) -> tuple[list[tuple[str, str, str]], object, str]:
+    """The VO run's per-window view: rows (quantity, value, unit) and a figure of the estimated
+    angular velocity per window against the ground truth's (body frame) where it covers them."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = len(win["k"])
+    valid = win["valid"] > 0
+    models: dict = {}
+    for m in win["model"]:
+        models[m] = models.get(m, 0) + 1
+    reasons: dict = {}
+    for r, ok in zip(win["reason"], valid):
+        if r != "OK":
+            reasons[r] = reasons.get(r, 0) + 1
+    t_mid = ((win["t_start_us"] + win["t_end_us"]) // 2).astype(np.int64)
+    om = np.stack([win["wx_rad_s"], win["wy_rad_s"], win["wz_rad_s"]], axis=1)
+    rows = [("windows", f"{n}", ""), ("windows measured", f"{int(valid.sum())}", ""),
+            ("window length", f"{(win['t_end_us'][0] - win['t_start_us'][0]) / 1e3:g}", "ms"),
+            ("model per window", ", ".join(f"{k} {v}" for k, v in sorted(models.items())), ""),
+            ("solver's full model not OK (reason)",
+             ", ".join(f"{k} {v}" for k, v in sorted(reasons.items())) or "none", ""),
+            ("flow events per window (median)", f"{np.median(win['flow_events']):.0f}", ""),
+            ("inliers per measured window (median)",
+             f"{np.median(win['inliers'][valid]):.0f}" if valid.any() else "–", "")]
+    inside = (t_mid >= gt.t_us[0]) & (t_mid <= gt.t_us[-1])
+    ref = None
+    if inside.any():
+        ref = np.full_like(om, np.nan)
+        ref[inside] = gt.velocities(t_mid[inside])[0]
+        ok = valid & inside
+        if ok.any():
+            err = np.linalg.norm(om[ok] - ref[ok], axis=1)
+            rel = err / np.maximum(np.linalg.norm(ref[ok], axis=1), 1e-12)
+            rows += [("angular-velocity error per measured window (median)",
+                      f"{np.median(err):.4g}", "rad/s"),
+                     ("the same relative to the ground truth's (median)",
+                      f"{100 * np.median(rel):.3g}", "%")]
+    t = (t_mid - t_mid[0]) * 1e-6
+    fig, axes = plt.subplots(3, 1, figsize=(8, 6), sharex=True)
+    for i, ax in enumerate(axes):
+        if ref is not None:
+            ax.plot(t, ref[:, i], "-", color=_GT, lw=1.2, label="ground truth")
+        ax.plot(t[valid], om[valid, i], ".", color=_EST, ms=4, label="estimate, measured window")
+        ax.plot(t[~valid], om[~valid, i], "x", color=_ROT, ms=4, label="estimate, stand-in")
+        ax.set_ylabel(f"ω{'xyz'[i]} (rad/s)")
+    axes[0].legend(fontsize=8, loc="upper right")
+    axes[-1].set_xlabel(f"window middle, time since {t_mid[0] * 1e-6:.6f} s (s)")
+    fig.tight_layout()
+    caption = ("Angular velocity of every VO window (camera frame) against the ground truth's "
+               "(its body frame); crosses: windows whose rotation was not measured (bridge or "
+               "constant velocity).")
+    return rows, fig, caption
+
+
+def write_report(e: TrajectoryErrors, report_dir: Path, *, title: str, est_path: str, gt_path: str,
+                 gt=None) -> dict:
     """Write ``report.md``, ``report.html``, ``errors.json`` and figures into ``report_dir``.
 
-    The directory appears complete or not at all (:func:`pcaflow.atomic.atomic_dir`); an
-    existing one must be empty or an earlier report (it has ``errors.json``).
+    With ``gt`` (the ground-truth trajectory) and the VO's ``EST.windows.csv`` beside the
+    estimate, the report also has the run's per-window view. The directory appears complete or
+    not at all (:func:`pcaflow.atomic.atomic_dir`); an existing one must be empty or an earlier
+    report (it has ``errors.json``).
     """
     with atomic_dir(report_dir, marker="errors.json") as tmp:
-        return _write_report(e, tmp, title=title, est_path=est_path, gt_path=gt_path)
+        return _write_report(e, tmp, title=title, est_path=est_path, gt_path=gt_path, gt=gt)
 
 
 def _md_table(header, rows) -> list[str]:
@@ -252,7 +329,7 @@ def _html_table(header, rows) -> str:
 
 
 def _write_report(e: TrajectoryErrors, report_dir: Path, *, title: str, est_path: str,
-                  gt_path: str) -> dict:
+                  gt_path: str, gt=None) -> dict:
     import matplotlib.pyplot as plt
 
     summary = error_summary(e)
@@ -269,8 +346,16 @@ def _write_report(e: TrajectoryErrors, report_dir: Path, *, title: str, est_path
     if segs:
         md += ["Relative errors over sub-trajectories (rpg_trajectory_evaluation):", ""]
         md += _md_table(SEGMENT_HEADER, segs) + [""]
+    figures = _figures(e)
+    win = read_windows_csv(Path(est_path + ".windows.csv")) if gt is not None else None
+    win_rows = []
+    if win is not None:
+        win_rows, fig, caption = windows_section(win, gt)
+        figures.append(("windows_omega.png", fig, caption))
+        md += [f"VO windows (`{est_path}.windows.csv`):", ""]
+        md += _md_table(header, win_rows) + [""]
     imgs = []
-    for name, fig, caption in _figures(e):
+    for name, fig, caption in figures:
         with atomic_path(report_dir / name) as tmp:
             fig.savefig(tmp, dpi=110, format="png")
         buf = io.BytesIO()
@@ -285,6 +370,9 @@ def _write_report(e: TrajectoryErrors, report_dir: Path, *, title: str, est_path
     warn = (f"<p class='warn'><b>Warning:</b> {html.escape(warning)}.</p>" if warning else "")
     seg_html = (f"<p>Relative errors over sub-trajectories (rpg_trajectory_evaluation):</p>"
                 f"{_html_table(SEGMENT_HEADER, segs)}" if segs else "")
+    if win_rows:
+        seg_html += (f"<p>VO windows (<code>{html.escape(est_path)}.windows.csv</code>):</p>"
+                     f"{_html_table(header, win_rows)}")
     page = (f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
             "<style>body{font-family:sans-serif;max-width:60em;margin:2em auto}td,th{padding:2px 10px;"
             "text-align:left}table{border-collapse:collapse;margin:1em 0}tr:nth-child(even){background:#f3f3f3}"

@@ -114,3 +114,38 @@ def test_report_tables_have_headers_units_and_typed_numbers(tmp_path):
     assert md.index("**Summary.** ATE") < md.index("| quantity |")
     html = (tmp_path / "rep" / "report.html").read_text()
     assert "<th>quantity</th><th>value</th><th>unit</th>" in html
+
+
+def test_report_has_the_vo_windows_view_when_the_windows_file_is_beside_the_estimate(tmp_path):
+    """A VO run writes OUT.windows.csv beside OUT; the report then shows its windows: models,
+    measured count, and the angular velocity per window against the ground truth's."""
+    import csv
+    gt = _helix()
+    write_ecd_groundtruth(tmp_path / "groundtruth.txt", gt)
+    write_tum(tmp_path / "est.txt", gt)
+    starts = np.arange(gt.t_us[0], gt.t_us[-1] - 20_000, 20_000)
+    omega = gt.velocities((starts + 10_000).astype(np.int64))[0] * 1.1   # 10 % too fast
+    with open(tmp_path / "est.txt.windows.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["k", "t_start_us", "t_end_us", "flow_events", "valid", "reason", "model",
+                    "wx_rad_s", "wy_rad_s", "wz_rad_s", "vx_units_s", "vy_units_s", "vz_units_s",
+                    "inliers"])
+        for k, (t0, om) in enumerate(zip(starts, omega)):
+            bad = k % 10 == 0
+            w.writerow([k, t0, t0 + 20_000, 500, int(not bad), "PARALLEL_DIRECTIONS" if bad else "OK",
+                        "constant-velocity" if bad else "planar", *om, 0, 0, 0, 0 if bad else 400])
+    res = _cli(tmp_path, tmp_path / "est.txt", "--report", tmp_path / "rep")
+    assert res.returncode == 0, res.stderr
+    md = (tmp_path / "rep" / "report.md").read_text()
+    n = len(starts)
+    assert "VO windows" in md and f"| windows | {n} |" in md
+    assert f"| windows measured | {n - (n + 9) // 10} |" in md
+    assert "PARALLEL_DIRECTIONS" in md and "planar" in md
+    rel = next(line for line in md.splitlines() if "relative to the ground truth" in line)
+    assert abs(float(rel.split("|")[2]) - 10.0) < 0.5
+    assert (tmp_path / "rep" / "windows_omega.png").stat().st_size > 500
+    assert "VO windows" in (tmp_path / "rep" / "report.html").read_text()
+    # without the windows file the section is not there
+    (tmp_path / "est.txt.windows.csv").unlink()
+    res = _cli(tmp_path, tmp_path / "est.txt", "--report", tmp_path / "rep3")
+    assert res.returncode == 0 and "VO windows" not in (tmp_path / "rep3" / "report.md").read_text()
