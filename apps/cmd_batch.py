@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import sys
+
+from pcaflow.apps.common import add_verbosity_options, quiet
 from pcaflow.errors import ConfigError
 
 
@@ -23,6 +26,7 @@ def add_parser(sub) -> None:
                    "a local Ray instance)")
     p.add_argument("--num-cpus", type=int, default=None, help="CPUs of the local instance "
                    "(default: the machine's cores; ignored with --address)")
+    add_verbosity_options(p)
     p.set_defaults(run=run)
 
 
@@ -35,5 +39,9 @@ def run(args) -> int:
         import ray  # noqa: F401
     except ImportError:
         raise ConfigError("pcaflow batch needs Ray: pip install 'pcaflow[cluster]'") from None
-    result = run_batch(spec, args.out, address=args.address, num_cpus=args.num_cpus)
+    kw = {"progress": False, "log": lambda msg: None} if quiet(args) else {}
+    result = run_batch(spec, args.out, address=args.address, num_cpus=args.num_cpus, **kw)
+    if result["failed"] and quiet(args):   # the one thing --quiet still says: what failed
+        print(f"pcaflow: error: batch: {result['failed']} job(s) failed; their errors are in "
+              f"{result['report']}", file=sys.stderr)
     return 1 if result["failed"] else 0

@@ -127,6 +127,10 @@ def test_cli_embedded_instance(tmp_path, seqs):
     res = _cli("batch", spec, "--out", tmp_path / "o", "--num-cpus", "1")
     assert "1 done, 0 failed" in res.stderr
     assert (tmp_path / "o" / "b").is_dir() and (tmp_path / "o" / "report.html").is_file()
+    # --quiet: nothing on the terminal (the re-run skips the done job), the report rewritten
+    res = _cli("batch", spec, "--out", tmp_path / "o", "--num-cpus", "1", "--quiet")
+    assert res.stdout == "" and "batch:" not in res.stderr
+    assert (tmp_path / "o" / "report.html").is_file()
 
 
 EXAMPLE = "pcaflow batch examples/batch.toml --out out/batch"
