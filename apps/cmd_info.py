@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 
-from pcaflow.apps.common import Progress, add_reader_options, reader_options
+from pcaflow.apps.common import Progress, add_reader_options, add_verbosity_options, quiet, reader_options
 from pcaflow.datasets.info import sequence_info
 from pcaflow.datasets.registry import SUPPORTED, open_sequence
 
@@ -14,19 +14,21 @@ def add_parser(sub) -> None:
                        "sequence carries",
                        description="Print sensor size and where it came from (option, header "
                        "field, chip or plugin table, default), event count, duration, mean and "
-                       "peak event rate (the busiest of ~10 ms bins tiling the recording), polarity balance, largest coordinates, "
+                       "peak event rate (the busiest of ~10 ms bins tiling the recording), "
+                       "polarity balance, largest coordinates, "
                        "whether the sequence has calibration, IMU, frames, triggers and "
                        "ground-truth poses, and the counted repairs and skipped records. "
                        f"Readable: {SUPPORTED}.")
     p.add_argument("path", help="event file or sequence directory")
     p.add_argument("--json", action="store_true", help="print the numbers as one JSON object")
     add_reader_options(p)
+    add_verbosity_options(p)
     p.set_defaults(run=run)
 
 
 def run(args) -> int:
     seq = open_sequence(args.path, **reader_options(args))
-    bar = Progress("reading")
+    bar = Progress("reading", quiet=quiet(args))   # --quiet: the numbers only
     info = sequence_info(seq, progress=bar, size_from_option=args.sensor is not None)
     bar.close()
     if args.json:
