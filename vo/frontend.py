@@ -45,8 +45,9 @@ class VoOptions:
     first ``window_probe_us`` (the probe that also sets the window length), per recording
     because the tracked scale lives in one model: every probe window is fitted with the planar
     and the general model, and the scene is taken as not one plane (``general``) where the
-    median ratio of their robust residual scales, planar over general, is at least
-    ``scene_model_ratio``, else ``planar``. The per-cell depths of the general model absorb
+    median ratio of their robust residual scales, planar over general, is at least the
+    threshold ``scene_model_ratio``, else ``planar``. ``scene_model_ratio``: the planar /
+    general residual ratio from which ``auto`` takes the general model. The per-cell depths of the general model absorb
     part of the flow's (spatially correlated) errors, so the ratio exceeds 1 on planes too:
     medians 1.16-1.27 on the simulated 6-DoF and translation planes, 1.23-1.44 on the real ECD
     poster and shapes windows, 1.58 / 1.70 on the real ECD boxes windows (the two models on the
