@@ -36,6 +36,7 @@ next run); a failing job gets ``error.txt`` (its traceback) and the others go on
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import glob
 import hashlib
@@ -411,14 +412,31 @@ def _connect(address: str | None, num_cpus: int | None, out: Path) -> bool:
                  log_to_driver=False, configure_logging=False, **kw)
         return True
     _check_reachable(address)
-    try:
-        with warnings.catch_warnings():     # the client's timeout warning repeats the error
-            warnings.simplefilter("ignore")
-            ray.init(address=address, log_to_driver=False, configure_logging=False)
-    except Exception as exc:  # noqa: BLE001 -- Ray raises ConnectionError, RuntimeError, ...
-        raise ConfigError(f"--address {address}: cannot join the Ray cluster "
-                          f"({type(exc).__name__}: {' '.join(str(exc).split())[:200]})") from None
+    # the Ray client's proxy starts a server per connection, and on a loaded machine that
+    # server sometimes fails to come up ("Initialization failure from server", seen once in
+    # ten CI runs of the two-node test): a ray:// join is tried up to three times
+    attempts = _CLIENT_ATTEMPTS if address.startswith("ray://") else 1
+    for attempt in range(1, attempts + 1):
+        try:
+            with warnings.catch_warnings():     # the client's timeout warning repeats the error
+                warnings.simplefilter("ignore")
+                ray.init(address=address, log_to_driver=False, configure_logging=False)
+            return True
+        except Exception as exc:  # noqa: BLE001 -- Ray raises ConnectionError, RuntimeError, ...
+            if isinstance(exc, ConnectionAbortedError) and attempt < attempts:
+                with contextlib.suppress(Exception):
+                    ray.shutdown()
+                time.sleep(2.0)
+                continue
+            tries = f", {attempt} tries" if attempt > 1 else ""
+            raise ConfigError(f"--address {address}: cannot join the Ray cluster "
+                              f"({type(exc).__name__}: {' '.join(str(exc).split())[:200]}"
+                              f"{tries})") from None
     return True
+
+
+#: Tries of a ``ray://`` join (:func:`_connect`).
+_CLIENT_ATTEMPTS = 3
 
 
 def _check_reachable(address: str, timeout_s: float = 5.0) -> None:
