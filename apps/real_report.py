@@ -153,21 +153,14 @@ def _normal_fields(xn, yn, nx, ny, omega, v):
     return u * nx + w * ny, (-v[0] + xn * v[2]) * nx + (-v[1] + yn * v[2]) * ny
 
 
-def _robust_lstsq(M: np.ndarray, b: np.ndarray, iterations: int = 30) -> np.ndarray:
-    """Cauchy IRLS (k = 2.385 robust scales) of ``M p = b``."""
-    w = np.ones(len(b))
-    for _ in range(iterations):
-        p = np.linalg.lstsq(M * w[:, None], b * w, rcond=None)[0]
-        r = b - M @ p
-        s = 1.4826 * float(np.median(np.abs(r))) + 1e-12
-        w = np.sqrt(1.0 / (1.0 + (r / (2.385 * s)) ** 2))
-    return p
-
-
 def _scale_and_inverse_depth(speed, rot, trans) -> tuple[float, float]:
     """Fit ``speed = k (rot + rho trans)``: the estimates' speed scale ``k`` and the scene's
     inverse depth ``rho`` (1/m), robustly."""
-    k, c = _robust_lstsq(np.stack([rot, trans], 1), speed)
+    from pcaflow.vo.egomotion import EgoMotionOptions
+    from pcaflow.vo.egomotion_solvers import robust_linear
+    # the ego-motion's Cauchy IRLS, started from least squares
+    k, c = robust_linear(np.stack([rot, trans], 1), speed,
+                         EgoMotionOptions(robust_init="none")).theta
     return float(k), float(c / k)
 
 
