@@ -297,8 +297,10 @@ def run_real_eval(out_md: Path, data: Path, log=print, progress=None) -> None:
                  f"{c[0]:.2f} / {c[1]:.2f} / {c[2]:.2f} | {failed} | "
                  + ", ".join(f"{k} {v}" for k, v in sorted(r["models"].items())) + " |")
     L += ["", "Reading the table: the recording is a translation past boxes whose edges are "
-          "nearly all vertical, so the normal flow points along x almost everywhere "
-          "(`PARALLEL_DIRECTIONS`: the rotation about x is not observed), and the flow of the "
+          "nearly all vertical, so the normal flow points along x almost everywhere (the "
+          "rotation about x is seen only through the small x·y term of the motion field, and "
+          "the covariances say so; windows whose few planar estimates the solver cannot fit "
+          "alone are merged with their neighbours, model `bridge`), and the flow of the "
           "translation (about 57 px/s) is several times that of the rotation (|ω_gyro| about "
           "0.1 rad/s, 24 px/s): a rotation-only model explains the translation by a rotation "
           "about y, and the planar model, on these sparse edges, does not separate the two "

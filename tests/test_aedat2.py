@@ -226,7 +226,7 @@ def test_imu_axes_agree_with_gravity_and_the_visual_rotation(real, tmp_path):
     assert a[1] < -9.5 and abs(a[0]) < 0.5 and abs(a[2]) < 0.5
     out = tmp_path / "traj.txt"
     # 20 ms windows without the planarity gate: 93 of 100 windows measure a rotation (the
-    # default 60 ms windows of this sparse recording are mostly PARALLEL_DIRECTIONS)
+    # default 60 ms windows of this sparse recording are mostly rotation or bridged ones)
     pcaflow("vo", real, "--vo-solver", "rotation", "--vo-max-eigen-ratio", "1",
             "--vo-min-window-flow-events", "0", "--no-vo-use-imu",
             "--out", out)

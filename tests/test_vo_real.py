@@ -99,6 +99,20 @@ def test_default_vo_moves_the_planarity_test_to_the_windows():
     assert cfg["pca"].refit_inliers and cfg["pca"].surface_refresh_us == 40_000
 
 
+@pytest.mark.slow
+@pytest.mark.realdata
+def test_default_vo_measures_the_windows_of_the_real_aedat2_recording(shared_data):
+    """IMU_translBoxes (DAVIS240C past boxes whose edges are nearly all vertical): with the
+    defaults every window's motion is measured, from its own events or merged with its
+    neighbours (measured: 29 of 33 by their own events, 4 bridged; the normals' spread of
+    0.02-0.05 failed 18 windows at the former gate of 0.05). Its angular velocities against
+    the gyro are in docs/results/real.md."""
+    res = run_vo(open_sequence(shared_data / "aedat2" / "IMU_translBoxes.aedat"))
+    valid = [w for w in res.windows if w.valid]
+    assert len(valid) >= 0.9 * len(res.windows), [(w.k, w.reason, w.model) for w in res.windows]
+    assert sum(w.model != "bridge" for w in valid) >= 0.8 * len(res.windows)
+
+
 @pytest.mark.realdata
 def test_default_vo_on_the_real_ecd_rotation_window_against_mocap(shared_data):
     """Default options on 20,000 real events (DAVIS240C through its k1 = -0.37 lens) against

@@ -64,7 +64,16 @@ class EgoMotionOptions:
     full direction search. ``inlier_sigma``: an event is an inlier if ``|r| <= inlier_sigma * s``.
     ``min_inlier_fraction``: fewer inliers give ``TOO_FEW_INLIERS``.
     ``min_direction_spread``: smallest / largest eigenvalue of ``sum n n^T`` below this gives
-    ``PARALLEL_DIRECTIONS`` (0.05 ~ directions within +-22 deg). ``max_condition``: condition of
+    ``PARALLEL_DIRECTIONS`` (0.02 ~ directions spread evenly within +-14 deg; 0.05 ~ +-22).
+    The gate only guards the aperture problem's limit, where the fit's covariance no longer
+    describes it; nearer-parallel windows are still well posed as the motion field varies over
+    the image, and their covariance says how weakly each axis is seen. Measured with 0.05 /
+    0.02 / 0 the real IMU_translBoxes (vertical box edges, 60 ms windows) had 11 / 29 / 29 of
+    its 33 windows estimated from their own events (the others merged with their neighbours),
+    and over the 16 simulated
+    sequences (6-DoF ideal and DAVIS240C preset, translation, rotation) the mean visual ATE and
+    rotation changed within their seed-to-seed spread (6-DoF ideal 0.58 -> 0.56 %, 0.64 ->
+    0.65 deg; DAVIS240C preset 0.92 -> 0.90 %, 0.96 -> 0.96 deg). ``max_condition``: condition of
     the column-equilibrated normal matrix above this gives ``ILL_CONDITIONED``.
     ``translation_f_quantile``: the translation must pass an F-test against the rotation-only
     model at this quantile, otherwise ``TRANSLATION_UNOBSERVABLE``. The default is strict
@@ -111,7 +120,7 @@ class EgoMotionOptions:
     general_irls_rounds: int = 8
     inlier_sigma: float = 3.0
     min_inlier_fraction: float = 0.5
-    min_direction_spread: float = 0.05
+    min_direction_spread: float = 0.02
     max_condition: float = 1e10
     translation_f_quantile: float = 0.999999
     min_translation_share: float = 0.0

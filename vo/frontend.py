@@ -205,7 +205,8 @@ class WindowRecord:
     and the rotation-only model measured omega; ``bridge`` where the window was estimated
     together with the windows before it;
     ``constant-velocity`` where nothing measured it. ``valid``: the window's motion was
-    measured from its own events by the model the selection chose (the solver's, or rotation)."""
+    measured (every model but ``constant-velocity``): from its own events, or, where they
+    could not be fitted alone, merged with its neighbours (``bridge``)."""
 
     k: int
     t_start_us: int
@@ -553,7 +554,7 @@ class VoFrontend:
             R, tr = se3_exp(omega, v, dt)
         self.measurements.append(RelativePoseMeasurement(j, j + 1, R, tr, _graph_cov(cov)))
         self.records.append(WindowRecord(j, int(wins.t0 + j * wins.w), int(wins.t0 + (j + 1) * wins.w),
-                                         n_flow, bool(est.valid or rotation_chosen), est.reason.name,
+                                         n_flow, model != "constant-velocity", est.reason.name,
                                          tuple(float(a) for a in omega), tuple(float(a) for a in v),
                                          int(est.n_inliers), model))
         # longer baselines: one window over the last b windows, scaled like the tracker
