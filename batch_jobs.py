@@ -11,7 +11,7 @@ estimator and keeps the rows of its own range. The flow of an event is a determi
 function of the estimator state before it and the event, so shard ``k``'s rows equal the
 single run's exactly when its state at ``a_k`` does. That is checked, not assumed: each shard
 returns a digest of its state at ``a_k`` (after the warm-up) and at ``b_k`` (after its range),
-both reduced by :func:`state_digest` to what can still influence a later event; the merge
+both reduced by :func:`pcaflow.flow.state.state_digest` to what can still influence a later event; the merge
 compares shard ``k``'s start digest with shard ``k-1``'s end digest, and recomputes a shard
 whose seam does not match with twice the warm-up (at most back to the start of the recording,
 where the state is the single run's by construction). Shard 0 is exact by construction.
@@ -20,7 +20,6 @@ where the state is the single run's by construction). Shard 0 is exact by constr
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import importlib
 import os
 import time
@@ -32,9 +31,8 @@ import numpy as np
 from pcaflow.atomic import atomic_open, atomic_path
 from pcaflow.config import to_toml
 from pcaflow.errors import ConfigError, one_line
+from pcaflow.flow.state import SHARDABLE_METHODS, state_digest
 
-#: Flow methods whose streaming state :func:`state_digest` knows (others are never sharded).
-SHARDABLE_METHODS = ("pca", "pca-weighted", "pca-levels")
 #: Warm-up factor on the longest memory horizon of the options (see :func:`default_warmup_us`).
 HORIZON_FACTOR = 4
 #: Warm-up in time constants of the activity filter's event-rate smoothing: after 40 tau the
@@ -100,48 +98,6 @@ def default_warmup_us(method: str, options: dict) -> int:
     if act is not None and act.enabled:
         w = max(w, RATE_TAU_FACTOR * act.rate_tau_us)
     return int(w)
-
-
-def state_digest(est, t_us: int) -> str:
-    """SHA-256 of the part of a PCA estimator's state that can change the flow of an event at
-    or after ``t_us``. Every kernel reads a stored time only through ``t - stored <= horizon``
-    (or ``<``), so a time older than the longest horizon that reads it is replaced by "never"
-    first: the filter's ``last_t`` (refractory periods, the longest activity support), the
-    surface (the oldest age a fit may read, ``pca.surface_refresh_us``), the accepted-event
-    times ``fire``
-    (``surface_refresh_us``), the weighted flow buffer (``weighted.max_age_us``; its flows
-    and reference times count only where its time does). The event-rate estimate and its
-    clock are hashed bit for bit when the activity filter is on. Any other state array is
-    hashed whole: an unknown array can only make a seam look different (a recomputation),
-    never equal when it is not."""
-    from pcaflow.flow.filters import NEVER
-    f = est.filter
-    ref, act, pca = f.refractory, f.activity, est.pca
-    h_filter = max((ref.same_polarity_us, ref.opposite_polarity_us) if ref.enabled else (0,))
-    if act.enabled:
-        h_filter = max(h_filter, act.longest_support_us())
-    horizons = {"filter.last_t": h_filter,
-                "surface": max(pca.longest_age_us(), pca.surface_refresh_us),
-                "fire": pca.surface_refresh_us}
-    weighted = {"flow_t", "flow_tref", "flow_vx", "flow_vy"}
-    skip = {"filter.rate", "filter.clock"}
-    sha = hashlib.sha256()
-    arrays = [(f"{prefix}{name}", v) for obj, prefix in ((est, ""), (f, "filter."))
-              for name, v in sorted(vars(obj).items()) if isinstance(v, np.ndarray)]
-    for name, a in arrays:
-        if name in skip or (name in weighted and hasattr(est, "weighted")):
-            continue
-        if name in horizons:
-            a = np.where(t_us - a > horizons[name] + 1, NEVER, a)
-        sha.update(name.encode() + np.ascontiguousarray(a).tobytes())
-    if act.enabled:
-        sha.update(f.rate.tobytes() + f.clock.tobytes())
-    if hasattr(est, "weighted") and hasattr(est, "flow_t"):
-        live = ~(t_us - est.flow_t > est.weighted.max_age_us + 1)
-        for name in sorted(weighted):
-            sha.update(name.encode() + np.ascontiguousarray(np.where(live, getattr(est, name),
-                                                                     0)).tobytes())
-    return sha.hexdigest()
 
 
 def _flow_pass(seq, method, options, camera, t_from, t_begin, t_end, progress=None):
@@ -443,7 +399,8 @@ def vo_join(seq_path: str, job_dir: str, vo_config: dict, eval_options: dict | N
     out = _vo_outputs(seq, seq_path, Path(job_dir), result, time.monotonic() - t0, eval_options)
     out["vo_wall_s"] += sum(s["wall_s"] for s in shards)
     return {**out, "vo_shards": join.shards, "vo_scales": list(join.scales),
-            "vo_scale_pairs": list(join.pairs), "vo_window_us": plan.window_us,
+            "vo_scale_pairs": list(join.pairs), "vo_flow_exact": list(join.flow_exact),
+            "vo_window_us": plan.window_us,
             "vo_warmup_us": plan.warmup_us, "vo_shard_wall_s": sum(s["wall_s"] for s in shards),
             "vo_join_wall_s": time.monotonic() - t0}
 

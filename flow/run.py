@@ -5,7 +5,9 @@ registry's, re-exported here for the callers of :func:`run_flow`."""
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
+
+import numpy as np
 
 from pcaflow.datasets.events import DEFAULT_CHUNK_EVENTS, EventArray, EventSource
 from pcaflow.errors import ConfigError
@@ -19,7 +21,9 @@ from pcaflow.flow.result import FlowResult
 def run_flow(source: EventSource | EventArray, method: str = "pca", *,
              options: dict | None = None, camera=None,
              chunk_events: int = DEFAULT_CHUNK_EVENTS,
-             progress: Callable[[int], None] | None = None) -> Iterator[FlowChunk]:
+             progress: Callable[[int], None] | None = None,
+             state_at: Sequence[int] = (),
+             on_state: Callable[[int, object], None] | None = None) -> Iterator[FlowChunk]:
     """Flow of a stream, one :class:`FlowChunk` per chunk of ``chunk_events`` events, in stream
     order: the one entry point behind ``pcaflow flow``, :func:`estimate_flow` and the VO.
 
@@ -28,6 +32,10 @@ def run_flow(source: EventSource | EventArray, method: str = "pca", *,
     also holds ``vx_n``, ``vy_n``, the normal flow in normalized coordinates (1/s). One
     estimator carries its state across chunks, so the output does not depend on
     ``chunk_events``. ``progress(events_done)`` is called after each chunk.
+    ``state_at`` (µs) with ``on_state(t, estimator)``: called once per time ``t``, in order,
+    when the events before ``t`` are processed and none at or after it (a chunk that spans
+    ``t`` is processed and yielded in two parts; times beyond the stream get the final state),
+    e.g. for :func:`pcaflow.flow.state.state_digest`.
     """
     if chunk_events <= 0:
         raise ConfigError(f"chunk size must be positive, got {chunk_events}")
@@ -41,15 +49,32 @@ def run_flow(source: EventSource | EventArray, method: str = "pca", *,
         raise ConfigError(f"calibration is for a {camera.width}x{camera.height} sensor, the "
                           f"events are from a {source.width}x{source.height} sensor")
     est = make_estimator(method, source.width, source.height, **(options or {}))
+    marks = sorted(int(t) for t in state_at) if on_state is not None else []
     done = 0
     for chunk in chunks:
-        flow = est.process(chunk)
-        if camera is not None:
-            flow = with_normalized_flow(flow, chunk, camera)
-        yield FlowChunk(chunk, flow, method)
-        done += len(chunk)
+        n = len(chunk)
+        while marks and len(chunk):
+            cut = int(np.searchsorted(chunk.t, marks[0], "left"))
+            if cut == len(chunk):
+                break
+            if cut:
+                yield _flow_chunk(est, chunk[:cut], camera, method)
+                chunk = chunk[cut:]
+            on_state(marks.pop(0), est)
+        if len(chunk) or not n:
+            yield _flow_chunk(est, chunk, camera, method)
+        done += n
         if progress is not None:
             progress(done)
+    for t in marks:
+        on_state(t, est)
+
+
+def _flow_chunk(est, chunk: EventArray, camera, method: str) -> FlowChunk:
+    flow = est.process(chunk)
+    if camera is not None:
+        flow = with_normalized_flow(flow, chunk, camera)
+    return FlowChunk(chunk, flow, method)
 
 
 def estimate_flow(source: EventSource | EventArray, method: str = "pca",

@@ -343,6 +343,7 @@ def test_sharded_vo_joins_into_one_trajectory(tmp_path, seqs, cluster):
     d = j.dir(tmp_path / "out")
     m = json.loads((d / "status.json").read_text())["metrics"]
     assert m["vo_shards"] == 2 and m["vo_scales"] == [1.0, 1.0], m
+    assert m["vo_flow_exact"] == [True], m      # the seam's flow state digests agree
     from pcaflow.datasets import open_sequence
     from pcaflow.vo.pipeline import run_vo
     single = run_vo(open_sequence(j.path), dict(j.vo_config))

@@ -12,7 +12,8 @@ from naive_flow import merge, moving_edges, naive_pca, rotating_bar, uniform_noi
 from pcaflow.datasets.events import ArraySource, EventArray
 from pcaflow.errors import ConfigError, EventFileError
 from pcaflow.flow.estimator import METHODS, FlowEstimator, make_estimator
-from pcaflow.flow.run import estimate_flow
+from pcaflow.flow.run import estimate_flow, run_flow
+from pcaflow.flow.state import state_digest
 from pcaflow.flow.options import ActivityOptions, PcaFlowOptions, RefractoryOptions
 from pcaflow.flow.pca import _smallest_eigvec
 from pcaflow.flow.result import FlowResult, Reason
@@ -187,6 +188,28 @@ def test_chunking_does_not_change_the_result():
         got = estimate_flow(both, chunk_events=chunk, pca=o)
         np.testing.assert_array_equal(got.vx, whole.vx)
         np.testing.assert_array_equal(got.reason, whole.reason)
+
+
+def test_run_flow_reports_the_state_at_given_times_without_changing_the_flow():
+    """``state_at``: each time's callback sees exactly the events before it processed (its
+    digest equals a fresh estimator's after those events), in order, and the flow, cut
+    there, is still the whole stream's."""
+    ev = _streams()["edges+noise"]
+    whole = make_estimator("pca", ev.width, ev.height).process(ev)
+    marks = [int(ev.t[0]) - 5, int(ev.t[len(ev) // 3]), int(ev.t[len(ev) // 3]) + 1,
+             int(ev.t[-1]) + 10]
+    seen = []
+    chunks = list(run_flow(ev, "pca", chunk_events=977, state_at=marks[::-1],
+                           on_state=lambda t, est: seen.append((t, state_digest(est, t)))))
+    assert [t for t, _ in seen] == marks
+    for t, digest in seen:
+        ref = make_estimator("pca", ev.width, ev.height)
+        ref.process(ev[ev.t < t])
+        assert digest == state_digest(ref, t), t
+    got = FlowResult.concatenate([c.flow for c in chunks])
+    for f in ("vx", "vy", "lifetime_s", "reason", "t_ref_us"):
+        np.testing.assert_array_equal(getattr(got, f), getattr(whole, f))
+    np.testing.assert_array_equal(np.concatenate([c.events.t for c in chunks]), ev.t)
 
 
 # ------------------------------------------------------------------------------- accuracy

@@ -35,8 +35,10 @@ def sim(tmp_path_factory):
 def runs(sim):
     single = run_vo(open_sequence(sim))
     _, last, _ = bj.time_range(str(sim))
-    joined, join, plan = run_vo_sharded(lambda: open_sequence(sim), None, SHARD_US,
-                                        warmup_us=WARMUP_US, last_us=last)
+    with pytest.warns(UserWarning, match=r"VO shard 2: its flow state after the 400000 us "
+                                         r"warm-up differs from shard 1's"):
+        joined, join, plan = run_vo_sharded(lambda: open_sequence(sim), None, SHARD_US,
+                                            warmup_us=WARMUP_US, last_us=last)
     return single, joined, join, plan
 
 
@@ -52,7 +54,7 @@ def test_grid_and_windows_are_the_single_runs(runs):
     assert [r.k for r in joined.windows] == list(range(len(single.windows)))
     for r, s in zip(joined.windows, single.windows):
         assert (r.t_start_us, r.t_end_us) == (s.t_start_us, s.t_end_us)
-        # the warm-up makes each shard's flow the single run's: the same valid-flow events
+        # the warm-up gives each shard the single run's valid-flow events
         assert r.n_flow_events == s.n_flow_events, r.k
     # one k -> k+1 measurement per keyframe pair, none twice
     steps = [(m.i, m.j) for m in joined.measurements if m.j == m.i + 1]
@@ -60,6 +62,11 @@ def test_grid_and_windows_are_the_single_runs(runs):
     assert len(set((m.i, m.j) for m in joined.measurements)) == len(joined.measurements)
     # both seams found their scale on most of the 15 windows around them
     assert all(n >= 8 for n in join.pairs), join.pairs
+    # the flow state at each seam: shard 1's overlap reaches the recording's start (exact by
+    # construction); shard 2's 400 ms of flow warm-up is shorter than the flow's memory (1 s
+    # at slow edges, so 4 s by default), and its digest says so, although every window has
+    # the single run's count of valid-flow events
+    assert join.flow_exact == (True, False)
 
 
 #: Position (RMSE after Sim(3), % of the path) and rotation (RMSE after Sim(3), deg) of the

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
+from typing import NamedTuple
 
 import numpy as np
 
@@ -125,32 +126,49 @@ def run_vo(seq: Sequence, config: dict | None = None,
         raise ConfigError(f"{seq.path}: no window of {front.window_us or vo.window_us} µs with "
                           f"valid flow: the sequence is too short or has too few events for "
                           f"visual odometry")
-    # the trajectory starts at the first window the solver's full model estimated: before it
-    # the flow is still filling its surfaces (6-DoF seed 3: 30-84 flow events in each of the
-    # first four windows) and its keyframes would carry stand-ins only, or rotations measured
-    # on a few events (starting at the first rotation-only window instead: DAVIS240C-preset
-    # 6-DoF seed 3 rotation 1.02 -> 1.16 deg); a recording the full model never estimates
-    # (a pure rotation) starts at its first window
+    fused = fuse_keyframes(seq, vo, records, measurements, front.t0_us, front.window_us)
+    config_used = {"vo": vo, "egomotion": ego, **flow_options}
+    return VoResult(fused.trajectory, fused.visual, fused.imu, records, front.degenerate,
+                    fused.measurements, fused.times, front.n_events, config_used,
+                    fused.imu_note or "fused", front.bridged, front.vo.solver, front.scene_model,
+                    fused.chi2_ratio)
+
+
+class Fused(NamedTuple):
+    """:func:`fuse_keyframes`' result: the visual pose graph's, the visual-inertial one's (None
+    when not fused, ``imu_note`` saying why), the trajectory (the fused one, else the visual),
+    the visual graph's :func:`~pcaflow.vo.fusion.chi2_ratio`, and the ``measurements`` and
+    keyframe ``times`` from the trajectory's first keyframe on."""
+
+    visual: object
+    imu: object
+    trajectory: object
+    imu_note: str | None
+    chi2_ratio: float
+    measurements: list
+    times: np.ndarray
+
+
+def fuse_keyframes(seq: Sequence, vo: VoOptions, records: list,
+                   measurements: list[RelativePoseMeasurement], t0_us: int, window_us: int,
+                   source: str = "pose graph") -> Fused:
+    """The keyframes' poses from the windows' ``records`` and relative poses (window ``k``
+    spans ``t0_us + k window_us`` to the next keyframe): the visual pose graph, its
+    :func:`~pcaflow.vo.fusion.chi2_ratio`, and with an IMU that covers the keyframes (and
+    ``vo.use_imu``, and a ratio within ``vo.max_chi2_ratio``) the visual-inertial fusion.
+    ``source`` names the trajectory's origin in its info.
+
+    The trajectory starts at the first window the solver's full model estimated: before it
+    the flow is still filling its surfaces (6-DoF seed 3: 30-84 flow events in each of the
+    first four windows) and its keyframes would carry stand-ins only, or rotations measured
+    on a few events (starting at the first rotation-only window instead: DAVIS240C-preset
+    6-DoF seed 3 rotation 1.02 -> 1.16 deg); a recording the full model never estimates (a
+    pure rotation) starts at its first window."""
     k0 = next((r.k for r in records if r.reason == "OK"), 0)
     if k0 > 0:
         measurements = [dataclasses.replace(m, i=m.i - k0, j=m.j - k0) for m in measurements
                         if m.i >= k0]
-    times = front.t0_us + front.window_us * np.arange(k0, len(records) + 1, dtype=np.int64)
-    visual, imu_result, trajectory, imu_note, ratio = fuse_keyframes(seq, vo, times,
-                                                                     measurements)
-    config_used = {"vo": vo, "egomotion": ego, **flow_options}
-    return VoResult(trajectory, visual, imu_result, records, front.degenerate, measurements, times,
-                    front.n_events, config_used, imu_note or "fused", front.bridged,
-                    front.vo.solver, front.scene_model, ratio)
-
-
-def fuse_keyframes(seq: Sequence, vo: VoOptions, times: np.ndarray,
-                   measurements: list[RelativePoseMeasurement], source: str = "pose graph"):
-    """The keyframes' poses from the windows' relative poses: the visual pose graph, its
-    :func:`~pcaflow.vo.fusion.chi2_ratio`, and with an IMU that covers the keyframes (and
-    ``vo.use_imu``, and a ratio within ``vo.max_chi2_ratio``) the visual-inertial fusion.
-    Returns ``(visual, imu_result or None, trajectory, imu_note or None, chi2 ratio)``;
-    ``source`` names the trajectory's origin in its info."""
+    times = t0_us + window_us * np.arange(k0, len(records) + 1, dtype=np.int64)
     prior = _anchor(seq, vo, int(times[0]))
     robust = None if vo.robust == "none" else vo.robust
     visual = fuse_relative_poses(times, measurements, prior_pose=prior, robust=robust, method=vo.fusion)
@@ -184,7 +202,7 @@ def fuse_keyframes(seq: Sequence, vo: VoOptions, times: np.ndarray,
         trajectory = Trajectory(times.copy(), T[:, :3, 3].copy(),
                                 Rotation.from_matrix(T[:, :3, :3]).as_quat(),
                                 info={"source": f"visual-inertial {source}"})
-    return visual, imu_result, trajectory, imu_note, ratio
+    return Fused(visual, imu_result, trajectory, imu_note, ratio, measurements, times)
 
 
 def _anchor(seq: Sequence, vo: VoOptions, t0_us: int) -> np.ndarray:

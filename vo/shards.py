@@ -38,8 +38,13 @@ and kernel over the same keyframes, one measurement set per window, each window 
 one global optimisation, not a chain of per-shard solutions); the IMU preintegration
 between keyframes. The events of each window are the single run's, and so is their flow when
 the warm-up reaches back far enough that the flow state at the shard's start equals the
-single run's (shard 0's flow is the single run's; the VO shards do not check the flow state
-by digest, as the flow shards do: the tests compare each window's valid-flow events).
+single run's. That is checked, as the flow shards do: each shard hashes its flow state
+(:func:`pcaflow.flow.state.state_digest`) at its first window after the warm-up and at the
+next shard's first window, and the join compares the two at every seam
+(``ShardJoin.flow_exact``: True where they agree, so that shard's flow is the single run's
+event for event; False where the warm-up was shorter than the flow's memory, the join then
+warning; None for flow methods without a digest). Shard 0's flow, and that of a shard whose
+overlap reaches back to the recording's start, is the single run's by construction.
 
 **What is approximate.** Each shard's front-end state (tracked plane and its normal, depth
 map, constant-velocity stand-in, history of the long baselines) starts fresh at the shard's
@@ -55,6 +60,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 from collections.abc import Callable, Iterator
 
 import numpy as np
@@ -65,6 +71,7 @@ from pcaflow.errors import CalibrationError, ConfigError, TrajectoryError
 from pcaflow.flow.chunk import FlowChunk
 from pcaflow.flow.result import FlowResult
 from pcaflow.flow.run import run_flow
+from pcaflow.flow.state import SHARDABLE_METHODS, state_digest
 from pcaflow.vo.frontend import VoFrontend, VoOptions, WindowRecord
 from pcaflow.vo.fusion import RelativePoseMeasurement
 from pcaflow.vo.pipeline import VoResult, default_vo_options, fuse_keyframes
@@ -121,25 +128,32 @@ class VoShard:
     """One shard's front-end output in window indices of the whole run: ``records`` (one per
     window solved), ``measurements`` (as the front-end made them, in its own scale),
     ``n_events`` (events in the shard's own time range, so that the shards' sum is the
-    recording's), ``events_read`` (including the warm-up)."""
+    recording's), ``events_read`` (including the warm-up), ``digest_start`` / ``digest_end``:
+    the flow state's digest at its first window and at the next shard's (None: shard 0's
+    start, the last shard's end, or a flow method without a digest)."""
 
     k: int
     records: list
     measurements: list
     n_events: int
     events_read: int
+    digest_start: str | None = None
+    digest_end: str | None = None
 
 
 @dataclasses.dataclass(frozen=True)
 class ShardJoin:
     """How the shards were joined: per shard its ``scales`` (factor on its translations, shard
     0 = 1), and per seam the overlap windows the ratio used (``pairs``) and the spread of the
-    ratios (``ratio_iqr``: interquartile range / median; NaN without pairs)."""
+    ratios (``ratio_iqr``: interquartile range / median; NaN without pairs), and whether the
+    flow state at the seam equals the previous shard's (``flow_exact``: True, False, or None
+    where the flow method has no digest)."""
 
     shards: int
     scales: tuple
     pairs: tuple
     ratio_iqr: tuple
+    flow_exact: tuple = ()
 
 
 # -- the plan ----------------------------------------------------------------------------------
@@ -281,8 +295,20 @@ def run_vo_shard(seq: Sequence, config: dict | None, plan: VoShardPlan, k: int,
     n_own = 0
     if span.first > 0:
         front.add(_grid_anchor(t_grid, src.width, src.height, vo, vo.flow_method))
+    # the flow state where this shard starts and where the next one does (module docstring)
+    marks = {}
+    if span.first > 0:
+        marks[t_grid] = "start"
+    if k + 1 < len(plan.shards):
+        marks[t0 + plan.shards[k + 1].first * w] = "end"
+    digests = {}
+
+    def on_state(t, est):
+        digests[marks[t]] = state_digest(est, t)
+
     for chunk in run_flow(src, vo.flow_method, options=flow_options, camera=seq.camera,
-                          progress=progress):
+                          progress=progress, state_at=tuple(marks),
+                          on_state=on_state if vo.flow_method in SHARDABLE_METHODS else None):
         t = chunk.events.t
         a = 0 if own_a is None else int(np.searchsorted(t, own_a, "left"))
         b = len(t) if own_b is None else int(np.searchsorted(t, own_b, "left"))
@@ -300,7 +326,8 @@ def run_vo_shard(seq: Sequence, config: dict | None, plan: VoShardPlan, k: int,
     records = [dataclasses.replace(r, k=r.k + span.first) for r in front.records]
     meas = [dataclasses.replace(m, i=m.i + span.first, j=m.j + span.first)
             for m in front.measurements]
-    return VoShard(k, records, meas, n_own, src.events_read)
+    return VoShard(k, records, meas, n_own, src.events_read, digests.get("start"),
+                   digests.get("end"))
 
 
 # -- the join ----------------------------------------------------------------------------------
@@ -354,12 +381,21 @@ def join_vo_shards(seq: Sequence, config: dict | None, plan: VoShardPlan,
     if sorted(by_k) != list(range(len(plan.shards))):
         raise TrajectoryError(seq.path, f"join: expected shards 0..{len(plan.shards) - 1}, got "
                               f"{sorted(by_k)}")
-    scales, pairs, iqr = [1.0], [], []
+    scales, pairs, iqr, exact = [1.0], [], [], []
     for k in range(1, len(plan.shards)):
         r, n, q = _scale_ratio(by_k[k - 1], by_k[k], plan.shards[k].own_start)
         scales.append(scales[-1] * r)
         pairs.append(n)
         iqr.append(q)
+        a, b = by_k[k - 1].digest_end, by_k[k].digest_start
+        # a shard that runs from the recording's start has the single run's flow by construction
+        exact.append(True if plan.shards[k].first == 0 else
+                     None if a is None or b is None else a == b)
+        if exact[-1] is False:
+            warnings.warn(f"{seq.path}: VO shard {k}: its flow state after the "
+                          f"{plan.warmup_us} us warm-up differs from shard {k - 1}'s at the same "
+                          f"time, so its flow is not the single run's (a longer warm-up fixes "
+                          f"it)", stacklevel=2)
     records, measurements = [], []
     for s in plan.shards:
         got = {r.k: r for r in by_k[s.k].records}
@@ -374,21 +410,15 @@ def join_vo_shards(seq: Sequence, config: dict | None, plan: VoShardPlan,
     if not measurements:
         raise ConfigError(f"{seq.path}: no window of {plan.window_us} µs with valid flow: the "
                           f"sequence is too short or has too few events for visual odometry")
-    # as run_vo: the trajectory starts at the first window the solver's full model estimated
-    k0 = next((r.k for r in records if r.reason == "OK"), 0)
-    if k0 > 0:
-        measurements = [dataclasses.replace(m, i=m.i - k0, j=m.j - k0) for m in measurements
-                        if m.i >= k0]
-    times = plan.t0_us + plan.window_us * np.arange(k0, len(records) + 1, dtype=np.int64)
-    visual, imu_result, trajectory, note, ratio = fuse_keyframes(
-        seq, vo, times, measurements, source="pose graph (joined shards)")
-    result = VoResult(trajectory, visual, imu_result, records,
-                      sum(r.model == "constant-velocity" for r in records), measurements, times,
-                      sum(s.n_events for s in shards), {"vo": vo, "egomotion": ego,
-                                                        **flow_options},
-                      note or "fused", sum(r.model == "bridge" for r in records), plan.solver,
-                      plan.scene_model, ratio)
-    return result, ShardJoin(len(shards), tuple(scales), tuple(pairs), tuple(iqr))
+    fused = fuse_keyframes(seq, vo, records, measurements, plan.t0_us, plan.window_us,
+                           source="pose graph (joined shards)")
+    result = VoResult(fused.trajectory, fused.visual, fused.imu, records,
+                      sum(r.model == "constant-velocity" for r in records), fused.measurements,
+                      fused.times, sum(s.n_events for s in shards),
+                      {"vo": vo, "egomotion": ego, **flow_options}, fused.imu_note or "fused",
+                      sum(r.model == "bridge" for r in records), plan.solver, plan.scene_model,
+                      fused.chi2_ratio)
+    return result, ShardJoin(len(shards), tuple(scales), tuple(pairs), tuple(iqr), tuple(exact))
 
 
 # -- all in one process ------------------------------------------------------------------------
