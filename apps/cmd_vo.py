@@ -145,6 +145,8 @@ def run(args) -> int:
         note(args, f"scene model: {chosen} (solver auto: planar / general residual ratio "
                    f"{ratio:.2f} over {n} probe windows, general from "
                    f"{cfg['vo'].scene_model_ratio:g})")
+    if result.scene_check:
+        note(args, f"scene model checked: {result.scene_check}")
     if result.imu is None:
         note(args, f"IMU not fused: {result.imu_status}")
     if result.chi2_ratio > cfg["vo"].max_chi2_ratio:

@@ -40,7 +40,8 @@ def _solver_name(solver: str, res) -> str:
     if solver != "auto" or res.scene_model is None:
         return solver
     chosen, ratio, n = res.scene_model
-    return f"auto → {chosen} (ratio {ratio:.2f}, {n} probe windows)"
+    moved = f", checked: {res.solver}" if res.solver != chosen else ""
+    return f"auto → {chosen} (ratio {ratio:.2f}, {n} probe windows{moved})"
 
 
 def _count(items) -> dict:

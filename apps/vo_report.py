@@ -108,6 +108,7 @@ def simulated_rows(cases=None, seeds=DEFAULT_SEEDS, duration_s=2.0, log=print,
                        "omega_err_pct": 100 * _omega_error(res, gt),
                        "degenerate": f"{res.degenerate}/{len(res.windows)}",
                        "solver": res.solver, "scene_model": res.scene_model,
+                       "scene_check": res.scene_check,
                        # the simulation's temporary folder would make every report differ
                        "imu": res.imu_status.replace(str(Path(d)) + os.sep, "")}
                 if res.imu is not None:
@@ -222,8 +223,11 @@ def _solver_cell(r) -> str:
     m = r["scene_model"]
     if not m:
         return r["solver"]
-    # no probe window gave both residuals: the ratio is NaN and auto kept the planar model
-    return f"{r['solver']} ({m[1]:.2f})" if np.isfinite(m[1]) else f"{r['solver']} (–)"
+    # no probe window gave both residuals: the ratio is NaN and auto kept the planar model;
+    # "→": the probe chose general and the check of its result moved the run (run_vo)
+    moved = "general → " if r.get("scene_check") and m[0] != r["solver"] else ""
+    return (f"{moved}{r['solver']} ({m[1]:.2f})" if np.isfinite(m[1])
+            else f"{r['solver']} (–)")
 
 
 def _sim_table(rows: list[dict]) -> list[str]:
@@ -283,7 +287,9 @@ def run_vo_eval(out_md: Path, data_dir: Path | None, seeds=DEFAULT_SEEDS, durati
           "`auto`, 20 ms windows, baselines k→k+1 and k→k+2, Huber pose graph, IMU fused when "
           "present). The solver column is the model `auto` chose, with the probe's median "
           "planar / general residual ratio (–: no probe window gave both, and `auto` keeps the "
-          "planar model). Visual-only results are in units of the first plane "
+          "planar model; `general → planar`: the probe chose general, but its windows disagreed "
+          "beyond their covariances and the planar model's did less, so the planar run was "
+          "kept). Visual-only results are in units of the first plane "
           "distance (one global scale off); the visual-inertial result is metric.", "",
           "Targets (issue): 6-DoF ATE ≤ 1 % of the path after Sim(3), rotation ≤ 1°; rotation-dominant "
           "angular-velocity error ≤ 5 %; with IMU, metric scale within 5 %.", ""]

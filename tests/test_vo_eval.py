@@ -82,9 +82,11 @@ def test_cli_reports_the_boxes_twins_with_the_chosen_solver(tmp_path):
         (row,) = [line for line in section.splitlines() if line.startswith("| 6dof | 0 |")]
         cells = [c.strip() for c in row.strip("|").split("|")]
         tables[preset] = cells
-        assert cells[7].startswith("general (")            # auto chose the general model
-        assert 2.0 < float(cells[7][len("general ("):-1]) # its planar / general ratio
-        assert 3.0 <= float(cells[3]) <= 14.0              # visual ATE %, measured 9.1 / 7.9
+        # the probe chose the general model (its planar / general ratio), whose windows then
+        # disagreed beyond their covariances: the planar run was kept (run_vo's check)
+        assert cells[7].startswith("general → planar (")
+        assert 2.0 < float(cells[7][len("general → planar ("):-1])
+        assert float(cells[3]) <= 3.0        # visual ATE %, measured 1.96 / 1.17 (general 9.1 / 7.9)
     assert tables["ideal"][3] != tables["davis240c"][3]
     summary = [line for line in text.splitlines() if line.startswith("| boxes | 6dof | davis240c |")]
     (line,) = summary

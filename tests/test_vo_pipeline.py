@@ -78,18 +78,30 @@ def test_auto_solver_takes_the_planar_model_on_a_plane(vi_run, demo_sequence):
     np.testing.assert_array_equal(planar.visual.T_w_c, res.visual.T_w_c)
 
 
-def test_auto_solver_takes_the_general_model_for_boxes(tmp_path):
+def test_auto_solver_takes_the_general_model_for_boxes_and_checks_it(tmp_path):
     """The simulator's boxes scene (seed 0; 0.5 s, its probe is the first 0.2 s either way):
-    planar / general residual ratio 2.87 (2 s: 2.86), so the general model; the run is the
-    general solver's. The plane of the same motion gives 1.15 (planar)."""
+    planar / general residual ratio 2.87 (2 s: 2.86), so the probe takes the general model
+    (the plane of the same motion gives 1.15: planar). Its windows then disagree far beyond
+    their covariances (chi-square ratio 38 on 2 s), the planar model's do not (0.9), so the
+    planar run is kept, bit for bit the run with the planar solver, and the check says why."""
     run_simulation(tmp_path / "boxes", scene="boxes", motion="6dof", duration_s=0.5, seed=0)
     cfg = default_vo_options()
     cfg["vo"] = dataclasses.replace(cfg["vo"], use_imu=False)
     res = run_vo(open_sequence(tmp_path / "boxes"), cfg)
     chosen, ratio, n = res.scene_model
-    assert chosen == "general" and res.solver == "general" and n >= 2
-    assert ratio > 2.0
-    assert {w.model for w in res.windows if w.valid} <= {"general", "rotation"}
+    assert chosen == "general" and n >= 3 and ratio > 2.0
+    assert res.solver == "planar" and res.options["vo"].solver == "auto"
+    assert "general model's windows disagree" in res.scene_check and "planar kept" in res.scene_check
+    assert res.chi2_ratio <= cfg["vo"].max_chi2_ratio
+    forced = dict(cfg)
+    forced["vo"] = dataclasses.replace(cfg["vo"], solver="planar")
+    planar = run_vo(open_sequence(tmp_path / "boxes"), forced)
+    np.testing.assert_array_equal(planar.visual.T_w_c, res.visual.T_w_c)
+    general = dict(cfg)
+    general["vo"] = dataclasses.replace(cfg["vo"], solver="general")
+    g = run_vo(open_sequence(tmp_path / "boxes"), general)
+    assert g.chi2_ratio > cfg["vo"].max_chi2_ratio and g.scene_check == ""
+    assert {w.model for w in g.windows if w.valid} <= {"general", "rotation", "bridge"}
 
 
 def test_result_does_not_depend_on_flow_chunk_size(demo_sequence):

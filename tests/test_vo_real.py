@@ -10,8 +10,16 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation, Slerp
 
+from pcaflow.calib.camera import CameraModel
 from pcaflow.datasets import open_sequence
-from pcaflow.vo.frontend import VoOptions, _planar_events, _window_length
+from pcaflow.errors import ConfigError
+from pcaflow.flow.chunk import FlowChunk
+from pcaflow.flow.result import FlowResult
+from pcaflow.datasets.events import EventArray
+from pcaflow.flow.estimator import with_normalized_flow as with_normalized
+from pcaflow.vo.egomotion import EgoMotionOptions
+from pcaflow.vo.frontend import (VoFrontend, VoOptions, _planar_events, _window_length,
+                                 lens_distortion_map)
 from pcaflow.vo.pipeline import default_vo_options, run_vo
 
 
@@ -48,6 +56,42 @@ def test_planar_events_do_not_relax_a_sparse_or_normal_window():
     # enough events and a normal share of planar ones (> 10 %): only the planar ones
     r = np.r_[np.full(100, 0.01), np.full(500, 0.5)]
     assert len(_planar_events(_window(r), 0.05, 150)[0]) == 100
+
+
+def test_lens_distortion_map_is_the_radial_displacement_share():
+    """A pinhole is 0 everywhere; through a radial lens ``p_d = p_u (1 + k1 r^2 + k2 r^4)``, so
+    the share at each pixel is ``|k1 r^2 + k2 r^4|`` with ``r`` its undistorted radius."""
+    pin = CameraModel(64, 48, 50.0, 51.0, 31.5, 23.5)
+    assert np.array_equal(lens_distortion_map(pin), np.zeros((48, 64)))
+    k1, k2 = -0.368, 0.151
+    cam = CameraModel(240, 180, 199.1, 198.8, 132.2, 110.7, "radtan", (k1, k2, 0.0, 0.0, 0.0))
+    r2 = np.sum(cam.undistortion_lut() ** 2, axis=2)
+    np.testing.assert_allclose(lens_distortion_map(cam), np.abs(k1 * r2 + k2 * r2 * r2),
+                               atol=1e-9)
+
+
+def test_the_front_end_leaves_out_the_events_where_the_lens_distorts_most():
+    """Events at pixels beyond ``max_lens_distortion`` never reach a window; ``inf`` keeps all;
+    a negative share is refused."""
+    cam = CameraModel(240, 180, 199.1, 198.8, 132.2, 110.7, "radtan", (-0.368, 0.151, 0, 0, 0))
+    ok = lens_distortion_map(cam) <= 0.15
+    assert 0.8 < ok.mean() < 0.9 and ok[110, 132] and not ok[0, 0]
+    rng = np.random.default_rng(0)
+    n = 5000
+    x, y = rng.integers(0, 240, n).astype(np.uint16), rng.integers(0, 180, n).astype(np.uint16)
+    t = np.arange(n, dtype=np.int64) * 20          # 100 ms: within the probe, still pending
+    ev = EventArray(t, x, y, np.ones(n, np.int8), 240, 180)
+    flow = FlowResult(np.full(n, 50.0), np.zeros(n), np.full(n, 0.02), np.ones(n, bool),
+                      np.zeros(n, np.uint8))
+    seen = {}
+    for share in (0.15, np.inf):
+        front = VoFrontend(cam, VoOptions(solver="rotation", max_lens_distortion=share),
+                           EgoMotionOptions(solver="rotation"))
+        front.add(FlowChunk(ev, with_normalized(flow, ev, cam), "pca"))
+        seen[share] = sum(len(q[0]) for q in front._pending)
+    assert seen[np.inf] == n and seen[0.15] == int(ok[y, x].sum())
+    with pytest.raises(ConfigError, match="max_lens_distortion"):
+        VoOptions(max_lens_distortion=-0.1).validate()
 
 
 def test_window_length_is_the_smallest_multiple_that_holds_the_flow_budget():

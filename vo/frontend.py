@@ -52,7 +52,7 @@ class VoOptions:
     medians 1.16-1.27 on the simulated 6-DoF and translation planes, 1.23-1.44 on the real ECD
     poster and shapes windows, 1.58 / 1.70 on the real ECD boxes windows (the two models on the
     same events: those in the general model's dense cells), 1.29-2.87 on the simulator's boxes
-    scene (seeds 2, 1, 0); fewer than two probe windows with enough events keep ``planar``.
+    scene (seeds 2, 1, 0); fewer than three probe windows with enough events keep ``planar``.
     The choice is right about the scene but not yet about the result: on the boxes scene with
     the simulator's exact normal flow the general model gives ATE 1.0 % / rotation 0.53 deg
     (seed 0; planar 2.3 % / 3.5 deg), with the PCA flow 6.6 % / 4.0 deg (planar 5.0 % / 3.9
@@ -71,6 +71,24 @@ class VoOptions:
     of the constant-velocity stand-in for a failed window; ``min_speed_px_s``: events with a
     slower normal flow (px/s) are not used by the ego-motion (slow edges have long lifetimes,
     few supporting events in the PCA neighbourhood and over-estimated speeds);
+    ``max_lens_distortion``: events at pixels where the lens moves the image point by more than
+    this share of its distance from the principal point (``|p_d - p_u| / |p_u|``, normalized
+    coordinates, :func:`lens_distortion_map`; a pinhole is 0 everywhere) are not used by the
+    ego-motion; off (inf) by default, because the simulator and the real recordings disagree.
+    Through the DAVIS240C lens (k1 = -0.37, k2 = 0.15) in the simulator the outer events
+    (0.15 ~ 36 deg off axis, 13 % of the pixels, 8-10 % of the flow events) doubled the
+    rotation drift of a lens-only 6-DoF run (visual ATE 1.04 % / rotation 1.59 deg; 0.46 % /
+    0.62 deg at 0.15, the pinhole's 0.50 % / 0.62 deg), although their flow is as accurate as
+    elsewhere (normal-speed error 3.3-3.7 % of the speed), the ego-motion bias their flow
+    errors imply is the same with and without them, weighting them by their Jacobian
+    recovered a tenth of it, a longer flow-delay cap nothing, and a pinhole with the same
+    field of view loses nothing from its outer events. DAVIS240C preset (0.5 Hz/px background
+    activity, 0.1 % hot pixels), ATE % / rotation deg, every event -> 0.15 / 0.18: seeds 0-5
+    0.90 / 0.97 -> 0.73 / 0.68 / 0.70 / 0.74; held-out seeds 6-8 0.49 / 0.58 -> 0.54 / 0.51
+    / 0.61 / 0.46. On the real ECD windows: shapes_rotation against the mocap 8.6 -> 6.4 %
+    (0.15), but the fast boxes_rotation, against its 2 ms rotation-only estimate, 0.1 ->
+    13.7 % (0.15; its first window's translation then passes the F-test) and poster_rotation
+    1.0 -> 3.7 % (0.18: 0.3 % and 1.3 %). The cause is not found.
     ``flow_delay_lifetimes``, ``max_flow_delay_us``: an event's flow describes the edge over the
     support behind it, so it is assigned to the window of its flow's time, not of ``t``: the
     PCA methods report that time (``t_ref_us``, the centroid of the fit's support; median 1.66
@@ -125,6 +143,7 @@ class VoOptions:
     initial_scale: float = 1.0
     degenerate_sigma: float = 1.0
     min_speed_px_s: float = 0.0
+    max_lens_distortion: float = math.inf
     flow_delay_lifetimes: float = 1.5
     max_flow_delay_us: int = 50_000
     bridge_windows: int = 3
@@ -153,6 +172,9 @@ class VoOptions:
                 and all(isinstance(b, int) and b >= 1 for b in self.baselines)
                 and list(self.baselines) == sorted(set(self.baselines))):
             bad("baselines", "increasing integers starting with 1")
+        if not (isinstance(self.max_lens_distortion, (int, float))
+                and 0 <= self.max_lens_distortion <= math.inf):
+            bad("max_lens_distortion", "a share >= 0 (inf: every event)")
         if not (isinstance(self.max_events_per_window, int) and self.max_events_per_window >= 100):
             bad("max_events_per_window", "an integer >= 100")
         if self.robust not in ("huber", "cauchy", "none"):
@@ -220,6 +242,21 @@ class WindowRecord:
     model: str = ""
 
 
+def lens_distortion_map(camera) -> np.ndarray:
+    """(height, width) float: how far the lens moves each pixel's image point, as a share of
+    its distance from the principal point, ``|p_d - p_u| / |p_u|`` with ``p_d`` the pixel's
+    distorted and ``p_u`` its undistorted normalized coordinates (0 at the principal point and
+    everywhere for a pinhole; NaN where the model cannot be inverted)."""
+    yy, xx = np.mgrid[0:camera.height, 0:camera.width]
+    x, y = xx.ravel(), yy.ravel()
+    pu = camera.undistortion_lut().reshape(-1, 2)
+    pd = np.stack([(x - camera.cx) / camera.fx, (y - camera.cy) / camera.fy], axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        share = np.hypot(*(pd - pu).T) / np.hypot(*pu.T)
+    share[np.hypot(*pu.T) == 0] = 0.0
+    return share.reshape(camera.height, camera.width)
+
+
 #: Share of planar estimates below which a window's planarity test is relaxed to its budget:
 #: 77-85 % pass on the simulator, 55-73 % on the real ECD windows, 0.01 % on IMU_translBoxes.
 _THICK_SHARE = 0.1
@@ -247,6 +284,8 @@ def _planar_events(data, max_ratio: float, budget: int):
 
 #: Windows of the probe that ``solver = auto`` fits with both scene models (evenly spread).
 _PROBE_WINDOWS = 5
+#: Probe windows that must give both models' residuals for ``auto`` to leave the planar model.
+_MIN_PROBE_RATIOS = 3
 
 
 class _Windows:
@@ -329,6 +368,8 @@ class VoFrontend:
         if vo.solver != "auto":
             self._use_solver(vo.solver)
         self.rotation_solver = dataclasses.replace(ego, solver="rotation")
+        self._lens_ok = None if camera is None or vo.max_lens_distortion == math.inf else (
+            lens_distortion_map(camera) <= vo.max_lens_distortion)
         self.history: deque = deque(maxlen=max(max(vo.baselines), vo.bridge_windows))
         self.measurements: list[RelativePoseMeasurement] = []
         self.records: list[WindowRecord] = []
@@ -395,10 +436,11 @@ class VoFrontend:
             if sp > 0 and sg > 0 and np.isfinite(sp) and np.isfinite(sg):
                 ratios.append(sp / sg)
         ratio = float(np.median(ratios)) if ratios else math.nan
-        # the simpler model unless at least two windows say otherwise (a short or sparse
-        # recording: one window of the real ECD boxes_rotation, a 6 rad/s rotation, gave 1.70)
-        chosen = ("general" if len(ratios) >= 2 and ratio >= self.vo.scene_model_ratio
-                  else "planar")
+        # the simpler model unless most probe windows say otherwise (a short or sparse
+        # recording: one window of the real ECD boxes_rotation, a 6 rad/s rotation, gave 1.70;
+        # two filling windows of a DAVIS240C-preset plane with its lens periphery left out, 1.64)
+        chosen = ("general" if len(ratios) >= _MIN_PROBE_RATIOS
+                  and ratio >= self.vo.scene_model_ratio else "planar")
         self.scene_model = (chosen, ratio, len(ratios))
         self._use_solver(chosen)
 
@@ -422,6 +464,8 @@ class VoFrontend:
         ok = f.valid
         if vo.min_speed_px_s > 0:
             ok = ok & (np.hypot(f.vx, f.vy) >= vo.min_speed_px_s)
+        if self._lens_ok is not None:
+            ok = ok & self._lens_ok[events.y, events.x]
         if not ok.any():
             return
         xy = self.camera.normalize_events(events.x[ok], events.y[ok])

@@ -43,7 +43,8 @@ class VoResult:
     ``solver = auto``, ``(chosen, median planar / general residual ratio, probe windows)``;
     ``chi2_ratio``: :func:`~pcaflow.vo.fusion.chi2_ratio` of the visual graph (about 1 when
     the windows' covariances describe how their relative poses disagree; above
-    ``VoOptions.max_chi2_ratio`` the IMU is not fused)."""
+    ``VoOptions.max_chi2_ratio`` the IMU is not fused); ``scene_check``: with ``auto``, what
+    the check of the probe's ``general`` choice found (:func:`run_vo`; "" when not made)."""
 
     trajectory: object
     visual: FusionResult
@@ -59,6 +60,7 @@ class VoResult:
     solver: str = ""
     scene_model: tuple | None = None
     chi2_ratio: float = float("nan")
+    scene_check: str = ""
 
 
 #: Ego-motion settings of the VO pipeline: fewer LMedS draws and IRLS iterations than the
@@ -105,6 +107,16 @@ def run_vo(seq: Sequence, config: dict | None = None,
     ``on_window(k, t_end_us, estimate)`` (each window, ``t_end_us`` its exclusive end) are
     called as the run goes (for visualization). ``chunk_events``: events per flow chunk
     (default: the flow module's); the result does not depend on it.
+
+    With ``solver = auto``, a ``general`` choice of the probe is checked against the result:
+    where the general solver's windows disagree with each other beyond their covariances
+    (:func:`~pcaflow.vo.fusion.chi2_ratio` above ``vo.max_chi2_ratio``), the recording is run
+    again with the planar model, and the result whose windows agree better is kept
+    (``VoResult.scene_check`` says which and why; the second pass calls no hooks: its flow is
+    the first's). The probe's residual ratio alone misjudges planes: on a DAVIS240C-preset
+    6-DoF plane (seed 9) it reached 1.69 over 3 probe windows, beyond the 1.6 from which it
+    takes the general model, and the general solver there gave 8.4 % ATE and 9.9 deg
+    (chi-square ratio 43; the planar run kept instead: 0.99 % / 1.40 deg, ratio 1.2).
     """
     cfg = dict(config or default_vo_options())
     vo: VoOptions = cfg.pop("vo").validate()
@@ -113,8 +125,25 @@ def run_vo(seq: Sequence, config: dict | None = None,
     if seq.camera is None:
         raise CalibrationError(seq.path, "visual odometry needs a camera calibration (calib.txt "
                                "or a calibration file); this sequence has none")
-    front = VoFrontend(seq.camera, vo, ego, on_window=on_window)
     chunking = {} if chunk_events is None else {"chunk_events": int(chunk_events)}
+    result = _vo_pass(seq, vo, ego, flow_options, progress, on_window, on_flow, chunking)
+    if vo.solver != "auto" or result.solver != "general" or not (
+            result.chi2_ratio > vo.max_chi2_ratio):
+        return result
+    planar = _vo_pass(seq, dataclasses.replace(vo, solver="planar"), ego, flow_options, None,
+                      None, None, chunking)
+    keep = planar if planar.chi2_ratio < result.chi2_ratio else result
+    check = (f"the general model's windows disagree {result.chi2_ratio:.1f}x beyond their "
+             f"covariances (vo.max_chi2_ratio {vo.max_chi2_ratio:g}), the planar model's "
+             f"{planar.chi2_ratio:.1f}x: {keep.solver} kept")
+    return dataclasses.replace(keep, options={**keep.options, "vo": vo},
+                               scene_model=result.scene_model, scene_check=check)
+
+
+def _vo_pass(seq: Sequence, vo: VoOptions, ego: EgoMotionOptions, flow_options: dict,
+             progress, on_window, on_flow, chunking: dict) -> VoResult:
+    """One pass of :func:`run_vo`: the flow through the front-end, then the fusion."""
+    front = VoFrontend(seq.camera, vo, ego, on_window=on_window)
     for chunk in run_flow(seq.events, vo.flow_method, options=flow_options, camera=seq.camera,
                           progress=progress, **chunking):
         if on_flow is not None:
