@@ -92,6 +92,25 @@ def test_joined_trajectory_is_close_to_the_single_run(runs, sim):
     assert p2 < p1 + TOL_PERCENT and d2 < d1 + TOL_DEG, (p1, d1, p2, d2)
 
 
+def test_the_join_checks_a_general_choice_as_the_single_run_does(sim):
+    """``scene_model_ratio`` 1 makes the probe take the general model on the plane; its
+    windows then disagree far beyond their covariances (chi-square ratio about 20), so the
+    join, like run_vo, keeps a planar pass over the recording: the planar solver's run, bit
+    for bit, and says so. One shard: the general pass runs once."""
+    cfg = default_vo_options()
+    cfg["vo"] = dataclasses.replace(cfg["vo"], scene_model_ratio=1.0, use_imu=False)
+    _, last, _ = bj.time_range(str(sim))
+    joined, _, plan = run_vo_sharded(lambda: open_sequence(sim), cfg, 10_000_000,
+                                     warmup_us=WARMUP_US, last_us=last)
+    assert plan.solver == "general" and joined.solver == "planar"
+    assert "general model's windows disagree" in joined.scene_check
+    assert joined.options["vo"].solver == "auto"
+    forced = dict(cfg)
+    forced["vo"] = dataclasses.replace(cfg["vo"], solver="planar")
+    planar = run_vo(open_sequence(sim), forced)
+    np.testing.assert_array_equal(joined.visual.T_w_c, planar.visual.T_w_c)
+
+
 def test_one_shard_is_the_single_run(sim):
     single = run_vo(open_sequence(sim))
     _, last, _ = bj.time_range(str(sim))

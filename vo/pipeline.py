@@ -26,7 +26,8 @@ from pcaflow.vo.frontend import VoFrontend, VoOptions, WindowRecord
 from pcaflow.vo.fusion import (FusionResult, RelativePoseMeasurement, fuse_relative_poses,
                                chi2_ratio)
 
-__all__ = ["VO_EGOMOTION", "VoOptions", "VoResult", "WindowRecord", "default_vo_options", "run_vo"]
+__all__ = ["VO_EGOMOTION", "VoOptions", "VoResult", "WindowRecord", "check_scene_model",
+           "default_vo_options", "run_vo"]
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -127,11 +128,25 @@ def run_vo(seq: Sequence, config: dict | None = None,
                                "or a calibration file); this sequence has none")
     chunking = {} if chunk_events is None else {"chunk_events": int(chunk_events)}
     result = _vo_pass(seq, vo, ego, flow_options, progress, on_window, on_flow, chunking)
+    return check_scene_model(seq, {"vo": vo, "egomotion": ego, **flow_options}, result,
+                             chunk_events)
+
+
+def check_scene_model(seq: Sequence, config: dict, result: VoResult,
+                      chunk_events: int | None = None) -> VoResult:
+    """:func:`run_vo`'s check of ``auto``'s ``general`` choice: ``result`` unchanged unless
+    ``config``'s solver is ``auto``, the run's is ``general`` and its chi-square ratio is above
+    ``vo.max_chi2_ratio``; then the better of it and a planar pass over ``seq`` (whose events
+    must not have been read yet), with ``scene_check`` saying which and why."""
+    cfg = dict(config)
+    vo: VoOptions = cfg.pop("vo")
+    ego: EgoMotionOptions = cfg.pop("egomotion")
     if vo.solver != "auto" or result.solver != "general" or not (
             result.chi2_ratio > vo.max_chi2_ratio):
         return result
-    planar = _vo_pass(seq, dataclasses.replace(vo, solver="planar"), ego, flow_options, None,
-                      None, None, chunking)
+    chunking = {} if chunk_events is None else {"chunk_events": int(chunk_events)}
+    planar = _vo_pass(seq, dataclasses.replace(vo, solver="planar"), ego, cfg, None, None, None,
+                      chunking)
     keep = planar if planar.chi2_ratio < result.chi2_ratio else result
     check = (f"the general model's windows disagree {result.chi2_ratio:.1f}x beyond their "
              f"covariances (vo.max_chi2_ratio {vo.max_chi2_ratio:g}), the planar model's "

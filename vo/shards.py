@@ -74,7 +74,7 @@ from pcaflow.flow.run import run_flow
 from pcaflow.flow.state import SHARDABLE_METHODS, state_digest
 from pcaflow.vo.frontend import VoFrontend, VoOptions, WindowRecord
 from pcaflow.vo.fusion import RelativePoseMeasurement
-from pcaflow.vo.pipeline import VoResult, default_vo_options, fuse_keyframes
+from pcaflow.vo.pipeline import VoResult, check_scene_model, default_vo_options, fuse_keyframes
 
 __all__ = ["OVERLAP_WINDOWS", "SCALE_WINDOWS", "TAIL_WINDOWS", "ShardJoin", "ShardSpan", "VoShard", "VoShardPlan",
            "join_vo_shards", "plan_vo_shards", "run_vo_shard", "run_vo_sharded", "shard_config"]
@@ -418,6 +418,9 @@ def join_vo_shards(seq: Sequence, config: dict | None, plan: VoShardPlan,
                       {"vo": vo, "egomotion": ego, **flow_options}, fused.imu_note or "fused",
                       sum(r.model == "bridge" for r in records), plan.solver, plan.scene_model,
                       fused.chi2_ratio)
+    # as run_vo: a general choice whose windows disagree beyond their covariances is checked
+    # against a planar pass, here over the whole recording in this process (the single run's)
+    result = check_scene_model(seq, cfg, result)
     return result, ShardJoin(len(shards), tuple(scales), tuple(pairs), tuple(iqr), tuple(exact))
 
 
