@@ -56,8 +56,9 @@ class VoOptions:
     The choice is right about the scene but not yet about the result: on the boxes scene with
     the simulator's exact normal flow the general model gives ATE 1.0 % / rotation 0.53 deg
     (seed 0; planar 2.3 % / 3.5 deg), with the PCA flow 6.6 % / 4.0 deg (planar 5.0 % / 3.9
-    deg; seed 1: general 2.8 % / 3.4 deg, planar 9.0 % / 5.3 deg): the PCA flow near the box
-    edges, a third of the events, is off by 23 deg (AAE). Rotation-only or translating is
+    deg; seed 1: general 2.8 % / 3.4 deg, planar 9.0 % / 5.3 deg), and the general windows
+    disagree 34-63x beyond their covariances, so :func:`pcaflow.vo.pipeline.run_vo` checks a
+    general choice on its result and keeps the planar run there. Rotation-only or translating is
     decided per window either way (``EgoMotionOptions``: ``translation_f_quantile``,
     ``min_translation_share``). ``baselines``: measured keyframe gaps (1 = k -> k+1; 2 adds
     k -> k+2 from windows of twice the length, ...); ``max_events_per_window``: valid-flow
