@@ -55,19 +55,6 @@ def datasets_module(name: str):
 
 
 # -- flow -----------------------------------------------------------------------------------------
-def flow_columns(events, result, camera) -> dict[str, np.ndarray]:
-    """The flow file's columns of a chunk (the same as ``pcaflow flow`` writes)."""
-    from pcaflow.flow.estimator import with_normalized_flow
-    if camera is not None:
-        result = with_normalized_flow(result, events, camera)
-    cols = {"vx": result.vx, "vy": result.vy, "lifetime_s": result.lifetime_s,
-            "valid": result.valid, "reason": result.reason}
-    for name in ("vx_n", "vy_n", "t_ref_us", "planarity"):
-        if getattr(result, name, None) is not None:
-            cols[name] = getattr(result, name)
-    return cols
-
-
 def flow_options(method: str, overrides: dict) -> dict:
     """Flow defaults of ``method`` with the tables of ``overrides`` that apply to it."""
     from pcaflow.config import apply_overrides
@@ -100,39 +87,31 @@ def default_warmup_us(method: str, options: dict) -> int:
     return int(w)
 
 
-def _flow_pass(seq, method, options, camera, t_from, t_begin, t_end, progress=None):
-    """Stream ``seq`` from ``t_from`` through a fresh estimator; returns (rows of
-    ``t_begin <= t < t_end`` as (events, columns) parts, digest at ``t_begin``, digest at
-    ``t_end``, events processed). ``None`` bounds are open."""
-    from pcaflow.flow.estimator import make_estimator
-    src = seq.events
-    est = make_estimator(method, src.width, src.height, **options)
-    digest = method in SHARDABLE_METHODS
-    parts, d_start, n = [], None, 0
-    for chunk in src.chunks(CHUNK_EVENTS):
-        if t_end is not None and len(chunk) and chunk.t[0] >= t_end:
-            break
-        if t_from is not None:
-            chunk = chunk[chunk.t >= t_from]
-        if t_end is not None:
-            chunk = chunk[chunk.t < t_end]
-        if not len(chunk):
-            continue
-        cut = 0 if t_begin is None else int(np.searchsorted(chunk.t, t_begin, side="left"))
-        if cut and len(chunk[:cut]):
-            est.process(chunk[:cut])
-        if d_start is None and cut < len(chunk) and digest and t_begin is not None:
-            d_start = state_digest(est, t_begin)
-        own = chunk[cut:]
-        if len(own):
-            parts.append((own, flow_columns(own, est.process(own), camera)))
+def _flow_pass(seq, method, options, t_from, t_begin, t_end, progress=None):
+    """Flow of ``seq``'s events with ``t_from <= t < t_end`` through one estimator
+    (:func:`pcaflow.flow.run.run_flow`); returns (the ``(events, flow file columns)`` of the
+    chunks with ``t >= t_begin``, the state digest at ``t_begin``, the digest at ``t_end``,
+    events processed). ``None`` bounds are open; a digest is None where its bound is, or where
+    the method's state has no digest (:data:`pcaflow.flow.state.SHARDABLE_METHODS`)."""
+    from pcaflow.datasets.events import TimeRange
+    from pcaflow.flow.run import run_flow
+    src = seq.events if t_from is None and t_end is None else TimeRange(seq.events, t_from, t_end)
+    marks = {k: t for k, t in (("start", t_begin), ("end", t_end)) if t is not None}
+    digests = {}
+
+    def on_state(t, est):
+        for k, mark in marks.items():
+            if mark == t and method in SHARDABLE_METHODS:
+                digests[k] = state_digest(est, t)
+    parts, n = [], 0
+    for chunk in run_flow(src, method, options=options, camera=seq.camera,
+                          chunk_events=CHUNK_EVENTS, progress=progress,
+                          state_at=sorted(set(marks.values())), on_state=on_state):
         n += len(chunk)
-        if progress is not None:
-            progress(n)
-    if digest and t_begin is not None and d_start is None:
-        d_start = state_digest(est, t_begin)
-    d_end = state_digest(est, t_end) if digest and t_end is not None else None
-    return parts, d_start, d_end, n
+        # run_flow cuts its chunks at t_begin: a chunk is all warm-up or all own rows
+        if len(chunk) and (t_begin is None or chunk.events.t[0] >= t_begin):
+            parts.append((chunk.events, chunk.columns()))
+    return parts, digests.get("start"), digests.get("end"), n
 
 
 def _write_flow(path: Path, width, height, method, parts_iter) -> tuple[int, int]:
@@ -160,7 +139,7 @@ def run_flow_task(seq_path: str, job_dir: str, method: str, overrides: dict,
     options = flow_options(method, overrides)
     seq = open_sequence(seq_path)
     t0 = time.monotonic()
-    parts, _, _, n_read = _flow_pass(seq, method, options, seq.camera, None, None, None, progress)
+    parts, _, _, n_read = _flow_pass(seq, method, options, None, None, None, progress)
     n, n_valid = _write_flow(job / "flow.npz", seq.events.width, seq.events.height, method, parts)
     _write_flow_config(job, method, seq_path, options)
     return {"events": n, "flow_valid": n_valid, "flow_coverage": n_valid / n if n else 0.0,
@@ -202,7 +181,7 @@ def flow_shard(seq_path: str, job_dir: str, method: str, overrides: dict, k: int
     seq = open_sequence(seq_path)
     t0 = time.monotonic()
     t_from = None if k == 0 else max(first_us, a - warmup_us)
-    parts, d_start, d_end, n_read = _flow_pass(seq, method, options, seq.camera, t_from,
+    parts, d_start, d_end, n_read = _flow_pass(seq, method, options, t_from,
                                                None if k == 0 else a, b, progress)
     if k == 0:
         d_start = "exact"

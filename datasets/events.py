@@ -312,6 +312,30 @@ class ArraySource(EventSource):
         yield from _split(self._events, self._chunk)
 
 
+class TimeRange(EventSource):
+    """The events of ``base`` with ``t_from <= t < t_end`` µs (None: open), read through
+    ``base``, which is checked as it is read; a source without seek decodes the events before
+    ``t_from`` too. ``events_read``: the events of the range yielded so far. The time shards of
+    ``pcaflow batch`` (flow and VO) read their warm-up and their own range through this."""
+
+    def __init__(self, base: EventSource, t_from: int | None, t_end: int | None):
+        super().__init__(base.path, base.width, base.height)
+        self._base, self._from, self._end = base, t_from, t_end
+        self.events_read = 0
+
+    def _raw_chunks(self) -> Iterator[EventArray]:
+        for chunk in self._base.chunks():
+            if not len(chunk):
+                continue
+            if self._end is not None and chunk.t[0] >= self._end:
+                break
+            a = 0 if self._from is None else int(np.searchsorted(chunk.t, self._from, "left"))
+            b = len(chunk) if self._end is None else int(np.searchsorted(chunk.t, self._end, "left"))
+            if b > a:
+                self.events_read += b - a
+                yield chunk[a:b]
+
+
 def _split(ev: EventArray, n: int) -> Iterator[EventArray]:
     for i in range(0, len(ev), n):
         yield ev[i:i + n]

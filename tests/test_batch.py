@@ -316,13 +316,12 @@ def test_short_warmup_without_repair_differs(seqs):
         seq = __import__("pcaflow.datasets", fromlist=["open_sequence"]).open_sequence(seqs / "a")
         opts = bj.flow_options("pca", {})
         t_from = None if k == 0 else b[0] - 20_000
-        parts, d0, d1, _ = bj._flow_pass(seq, "pca", opts, seq.camera, t_from,
+        parts, d0, d1, _ = bj._flow_pass(seq, "pca", opts, t_from,
                                          None if k == 0 else b[0], b[1])
         cols.append(np.concatenate([p[1]["reason"] for p in parts]))
         digests.append((d0, d1))
     seq = __import__("pcaflow.datasets", fromlist=["open_sequence"]).open_sequence(seqs / "a")
-    full, _, _, _ = bj._flow_pass(seq, "pca", bj.flow_options("pca", {}), seq.camera,
-                                  None, None, None)
+    full, _, _, _ = bj._flow_pass(seq, "pca", bj.flow_options("pca", {}), None, None, None)
     single = np.concatenate([p[1]["reason"] for p in full])
     assert not np.array_equal(np.concatenate(cols), single)
     assert any(digests[k][0] != digests[k - 1][1] for k in range(1, len(bounds)))

@@ -65,7 +65,7 @@ from collections.abc import Callable, Iterator
 
 import numpy as np
 
-from pcaflow.datasets.events import EventArray, EventSource
+from pcaflow.datasets.events import EventArray, TimeRange
 from pcaflow.datasets.sequence import Sequence
 from pcaflow.errors import CalibrationError, ConfigError, TrajectoryError
 from pcaflow.flow.chunk import FlowChunk
@@ -229,28 +229,6 @@ def shard_config(config: dict | None, plan: VoShardPlan) -> dict:
 
 
 # -- one shard ---------------------------------------------------------------------------------
-class _TimeRange(EventSource):
-    """The events of ``base`` with ``t_from <= t < t_end`` (None: open), read through ``base``
-    (which has no seek: it decodes the events before ``t_from`` too)."""
-
-    def __init__(self, base: EventSource, t_from: int | None, t_end: int | None):
-        super().__init__(base.path, base.width, base.height)
-        self._base, self._from, self._end = base, t_from, t_end
-        self.events_read = 0
-
-    def _raw_chunks(self) -> Iterator[EventArray]:
-        for chunk in self._base.chunks():
-            if not len(chunk):
-                continue
-            if self._end is not None and chunk.t[0] >= self._end:
-                break
-            a = 0 if self._from is None else int(np.searchsorted(chunk.t, self._from, "left"))
-            b = len(chunk) if self._end is None else int(np.searchsorted(chunk.t, self._end, "left"))
-            if b > a:
-                self.events_read += b - a
-                yield chunk[a:b]
-
-
 def _rows(chunk: FlowChunk, sel: slice) -> FlowChunk:
     f = chunk.flow
     return FlowChunk(chunk.events[sel], FlowResult(**{
@@ -288,7 +266,7 @@ def run_vo_shard(seq: Sequence, config: dict | None, plan: VoShardPlan, k: int,
     delay = vo.max_flow_delay_us if vo.flow_delay_lifetimes > 0 else 0
     t_end = None if span.last is None else t0 + span.last * w + delay
     t_read = None if span.first == 0 else t_grid - plan.warmup_us
-    src = _TimeRange(seq.events, t_read, t_end)
+    src = TimeRange(seq.events, t_read, t_end)
     own_a = None if span.own_start == 0 else t0 + span.own_start * w
     own_b = None if span.own_end is None else t0 + span.own_end * w
     front = VoFrontend(seq.camera, vo, ego)
