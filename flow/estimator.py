@@ -29,8 +29,8 @@ from pcaflow.errors import ConfigError
 from pcaflow.flow.filters import NEVER, EventFilter, check_events
 from pcaflow.flow.options import (ActivityOptions, LevelsOptions, PcaFlowOptions,
                                   RefractoryOptions, WeightedOptions)
-from pcaflow.flow.pca import PAD, _pca_flow_kernel, pca_params
-from pcaflow.flow.regularize import _levels_flow_kernel, _weighted_flow_kernel
+from pcaflow.flow.pca import PAD, pca_flow_kernel, pca_params
+from pcaflow.flow.regularize import levels_flow_kernel, weighted_flow_kernel
 from pcaflow.flow.result import FlowResult, Reason
 
 
@@ -136,7 +136,7 @@ class PcaFlow(_PcaBase):
     def _process(self, events: EventArray) -> FlowResult:
         vx, vy, life, reason, t_ref = self._outputs(len(events))
         planarity = np.empty(len(events), np.float64)
-        _pca_flow_kernel(*self._common_args(events), self.pca.neighbourhood // 2, self._prm,
+        pca_flow_kernel(*self._common_args(events), self.pca.neighbourhood // 2, self._prm,
                          vx, vy, life, reason, t_ref, planarity)
         self.filter.n_seen += len(events)
         return dataclasses.replace(self._result(vx, vy, life, reason, t_ref), planarity=planarity)
@@ -169,7 +169,7 @@ class PcaWeightedFlow(_PcaBase):
     def _process(self, events: EventArray) -> FlowResult:
         w = self.weighted
         vx, vy, life, reason, t_ref = self._outputs(len(events))
-        _weighted_flow_kernel(*self._common_args(events), self.pca.neighbourhood // 2, self._prm,
+        weighted_flow_kernel(*self._common_args(events), self.pca.neighbourhood // 2, self._prm,
                               self.flow_vx, self.flow_vy, self.flow_t, self.flow_tref,
                               w.neighbourhood // 2, np.int64(w.min_dt_us),
                               np.int64(w.max_age_us), bool(w.fill_invalid),
@@ -200,7 +200,7 @@ class PcaLevelsFlow(_PcaBase):
 
     def _process(self, events: EventArray) -> FlowResult:
         vx, vy, life, reason, t_ref = self._outputs(len(events))
-        _levels_flow_kernel(*self._common_args(events), self._sizes, len(self._sizes) // 2,
+        levels_flow_kernel(*self._common_args(events), self._sizes, len(self._sizes) // 2,
                             self.levels.required_levels(), self._prm, vx, vy, life, reason,
                             t_ref)
         self.filter.n_seen += len(events)

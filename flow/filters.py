@@ -66,7 +66,7 @@ class SupportTime(NamedTuple):
 def filter_params(refractory: RefractoryOptions, activity: ActivityOptions, width: int,
                   height: int) -> tuple:
     """The scalars the kernels take after the state arrays, in the order of
-    :func:`_filter_event`'s parameters (``support``: a :class:`SupportTime`; ``tau`` is in µs,
+    :func:`filter_event`'s parameters (``support``: a :class:`SupportTime`; ``tau`` is in µs,
     ``area`` = REFERENCE_PIXELS / pixels)."""
     refractory.validate()
     a = activity.validate()
@@ -97,7 +97,7 @@ def _support_time_us(rate_per_us, support, area):
 
 
 @njit
-def _filter_event(last_t, rate, clock, x, y, pi, t,
+def filter_event(last_t, rate, clock, x, y, pi, t,
                   ref_on, ref_same, ref_opp, act_on, min_nb, support, tau, area):
     """Filter one event and update the filter state; returns a Reason code.
 
@@ -136,7 +136,7 @@ def _filter_kernel(t, x, y, p, last_t, rate, clock, out,
     """Filter a chunk: ``out[i]`` = Reason of event i; state arrays updated in place."""
     for i in range(t.shape[0]):
         pi = 0 if p[i] > 0 else 1
-        out[i] = _filter_event(last_t, rate, clock, np.int64(x[i]), np.int64(y[i]), pi, t[i],
+        out[i] = filter_event(last_t, rate, clock, np.int64(x[i]), np.int64(y[i]), pi, t[i],
                                ref_on, ref_same, ref_opp, act_on, min_nb, support, tau, area)
 
 
@@ -209,7 +209,7 @@ class EventFilter:
             if not isinstance(value, cls):
                 raise ConfigError(f"option {name} must be a {cls.__name__}, "
                                   f"got {type(value).__name__}")
-        #: scalars for :func:`_filter_event` (validated options)
+        #: scalars for :func:`filter_event` (validated options)
         self.params = filter_params(self.refractory, self.activity, self.width, self.height)
         self.reset()
 

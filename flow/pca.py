@@ -24,13 +24,18 @@ For one event at ``(x, y, t)`` and a neighbourhood of ``n x n`` pixels (``r = n 
 6. reference time ``t_ref`` µs: the time the plane's flow describes, the mean timestamp
    ``mu_t`` (eqs. (6)-(7)) of the points of the final fit (the inliers when ``refit_inliers``),
    ``t_ref = t - round(mean age)``, rounded to the nearest µs, ties toward the earlier time
-   (:func:`_ref_time`). The support of a fit lies behind the edge, so ``t_ref < t``.
+   (:func:`ref_time`). The support of a fit lies behind the edge, so ``t_ref < t``.
 
 The device functions read the surface directly (no per-event scratch): moment sums are taken
 over square bands of rings (Chebyshev distance from the event), so that the multi-level variant
 gets its 5x5, 7x7 and 9x9 sums from one pass over the 9x9 window. Surface indices are cast to
 unsigned (they are >= 0 by construction: checked events, padded planes), which spares numba's
 negative-index wraparound test at every read.
+
+The compiled building blocks (:func:`band_sums`, :func:`add_sums`, :func:`fit_plane`,
+:func:`ref_time`, :func:`write_surface`) are public: the regularized kernels of
+``pcaflow.flow.regularize`` are made of them; :func:`pca_flow_kernel` is the raw kernel behind
+``pcaflow.flow.estimator``'s validating wrapper.
 """
 
 from __future__ import annotations
@@ -40,7 +45,7 @@ import math
 import numpy as np
 
 from pcaflow._jit import njit
-from pcaflow.flow.filters import _filter_event
+from pcaflow.flow.filters import filter_event
 from pcaflow.flow.options import PcaFlowOptions
 from pcaflow.flow.result import Reason
 
@@ -158,7 +163,7 @@ def _smallest_eigvec(a00, a01, a02, a11, a12, a22):
 
 
 @njit
-def _band_sums(flat, centre, wp, t, r_in, r_out, max_age_us):
+def band_sums(flat, centre, wp, t, r_in, r_out, max_age_us):
     """Raw moment sums ``(n, Sx, Sy, St, Sxx, Sxy, Sxt, Syy, Syt, Stt)`` of the active events
     with ring ``r_in < max(|dx|, |dy|) <= r_out`` around flat index ``centre`` of one polarity
     plane (row length ``wp``); ``dx``, ``dy`` px, ``dt`` s (<= 0). ``r_in = -1``: full square.
@@ -215,7 +220,7 @@ def _band_sums(flat, centre, wp, t, r_in, r_out, max_age_us):
 
 
 @njit
-def _add_sums(a, b):
+def add_sums(a, b):
     return (a[0] + b[0], a[1] + b[1], a[2] + b[2], a[3] + b[3], a[4] + b[4], a[5] + b[5],
             a[6] + b[6], a[7] + b[7], a[8] + b[8], a[9] + b[9])
 
@@ -248,11 +253,11 @@ def _plane(sums, scale):
 
 @njit
 def _masked_sums(flat, centre, wp, t, r, horizon_us, a, b, c, tol):
-    """Raw moment sums (as :func:`_band_sums`) of the active events of the ``(2 r + 1)^2``
+    """Raw moment sums (as :func:`band_sums`) of the active events of the ``(2 r + 1)^2``
     window with age ``<= horizon_us`` (float µs) and ``|a dx + b dy + c dt| <= tol`` (the
     consensus of eq. (10) for the plane through the event).
 
-    Branch-free over the cells and factored by row as :func:`_band_sums` (exact int64 sums: the
+    Branch-free over the cells and factored by row as :func:`band_sums` (exact int64 sums: the
     order of the additions does not matter); the residual is the same float64 expression per
     cell as a plain loop's, so the inlier test is bit for bit the same."""
     n = 0
@@ -304,7 +309,7 @@ def _masked_sums(flat, centre, wp, t, r, horizon_us, a, b, c, tol):
 
 @njit
 def _horizon_sums(flat, centre, wp, t, r, horizon_us):
-    """Raw moment sums (as :func:`_band_sums`) of the active events of the ``(2 r + 1)^2``
+    """Raw moment sums (as :func:`band_sums`) of the active events of the ``(2 r + 1)^2``
     window with age ``<= horizon_us`` (float µs): :func:`_masked_sums` without the plane
     (ages are >= 0, so its residual with ``a = b = c = 0`` is 0 and passes ``tol = inf``)."""
     n = 0
@@ -351,7 +356,7 @@ def _horizon_sums(flat, centre, wp, t, r, horizon_us):
 
 
 @njit
-def _fit_plane(sums, flat, centre, wp, t, r, max_age_us, prm):
+def fit_plane(sums, flat, centre, wp, t, r, max_age_us, prm):
     """PCA plane and consensus of the ``(2 r + 1)^2`` window whose moment sums (events at most
     ``max_age_us`` old) are ``sums``; the steps of :class:`~pcaflow.flow.options.PcaFlowOptions`:
     fit (over 2, 4, ... times ``max_age_us``, at most ``max_horizon_us``, where ``max_age_us``
@@ -430,14 +435,14 @@ def _fit_plane(sums, flat, centre, wp, t, r, max_age_us, prm):
 
 
 @njit
-def _ref_time(t, lag_us):
+def ref_time(t, lag_us):
     """Reference time ``t - lag_us`` (µs, int64) rounded to the nearest µs, ties toward the
     earlier time; ``lag_us`` >= 0 is the (weighted) mean age of the fit's points, float µs."""
     return t - np.int64(math.floor(lag_us + 0.5))
 
 
 @njit
-def _write_surface(flat, fire, centre, t, refresh_us):
+def write_surface(flat, fire, centre, t, refresh_us):
     """Write the accepted event at flat index ``centre``, time ``t`` µs, into the surface and
     return True, unless the pixel's previous accepted event (same polarity, ``fire``) is less
     than ``refresh_us`` old (``PcaFlowOptions.surface_refresh_us``): then the event continues
@@ -453,7 +458,7 @@ def _write_surface(flat, fire, centre, t, refresh_us):
     return True
 
 
-#: Neighbourhood radius ``r`` (``n = 2 r + 1``) whose loops :func:`_pca_flow_kernel` compiles
+#: Neighbourhood radius ``r`` (``n = 2 r + 1``) whose loops :func:`pca_flow_kernel` compiles
 #: with ``r`` a constant (unrolled): the default 7 x 7 (``PcaFlowOptions.neighbourhood``).
 #: Other sizes run the same code with ``r`` a variable (same results); the constant saved
 #: about 15 % of the kernel's time at 7 x 7 (docs/benchmarks.md).
@@ -461,7 +466,7 @@ SPECIALIZED_RADIUS = 3
 
 
 @njit
-def _pca_flow_kernel(t, x, y, p, last_t, rate, clock, ref_on, ref_same, ref_opp, act_on, min_nb,
+def pca_flow_kernel(t, x, y, p, last_t, rate, clock, ref_on, ref_same, ref_opp, act_on, min_nb,
                      support, tau, area, surface, fire, r, prm,
                      vx, vy, life, reason, t_ref, planarity):
     """Filters (§4.1) + PCA flow (§4.2) for a chunk; state arrays updated in place.
@@ -486,7 +491,7 @@ def _pca_flow_kernel(t, x, y, p, last_t, rate, clock, ref_on, ref_same, ref_opp,
 def _pca_flow_chunk(t, x, y, p, last_t, rate, clock, ref_on, ref_same, ref_opp, act_on, min_nb,
                     support, tau, area, surface, fire, r, prm,
                     vx, vy, life, reason, t_ref, planarity):
-    """:func:`_pca_flow_kernel`'s loop over the events, for one neighbourhood radius ``r``."""
+    """:func:`pca_flow_kernel`'s loop over the events, for one neighbourhood radius ``r``."""
     nan = math.nan
     hp = surface.shape[1]
     wp = surface.shape[2]
@@ -501,7 +506,7 @@ def _pca_flow_chunk(t, x, y, p, last_t, rate, clock, ref_on, ref_same, ref_opp, 
         xi = np.int64(x[i])
         yi = np.int64(y[i])
         ti = t[i]
-        code = _filter_event(last_t, rate, clock, xi, yi, pi, ti, ref_on, ref_same, ref_opp,
+        code = filter_event(last_t, rate, clock, xi, yi, pi, ti, ref_on, ref_same, ref_opp,
                              act_on, min_nb, support, tau, area)
         if code != _OK:
             reason[i] = code
@@ -512,7 +517,7 @@ def _pca_flow_chunk(t, x, y, p, last_t, rate, clock, ref_on, ref_same, ref_opp, 
             planarity[i] = nan
             continue
         centre = (pi * hp + yi + PAD) * wp + xi + PAD
-        if not _write_surface(flat, fire_flat, centre, ti, refresh):
+        if not write_surface(flat, fire_flat, centre, ti, refresh):
             reason[i] = _REFRACTORY
             vx[i] = nan
             vy[i] = nan
@@ -520,12 +525,12 @@ def _pca_flow_chunk(t, x, y, p, last_t, rate, clock, ref_on, ref_same, ref_opp, 
             t_ref[i] = ti
             planarity[i] = nan
             continue
-        sums = _band_sums(flat, centre, wp, ti, -1, r, max_age)
-        code, fx, fy, lt, nf, age_sum, ratio = _fit_plane(sums, flat, centre, wp, ti, r, max_age,
+        sums = band_sums(flat, centre, wp, ti, -1, r, max_age)
+        code, fx, fy, lt, nf, age_sum, ratio = fit_plane(sums, flat, centre, wp, ti, r, max_age,
                                                           prm)
         planarity[i] = ratio
         reason[i] = code
         vx[i] = fx
         vy[i] = fy
         life[i] = lt
-        t_ref[i] = _ref_time(ti, age_sum / nf) if code == _OK else ti
+        t_ref[i] = ref_time(ti, age_sum / nf) if code == _OK else ti

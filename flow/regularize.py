@@ -24,7 +24,7 @@ weighted, the same weights ``w_i`` applied to the stored reference times of the 
 (buffer ``flow_tref`` int64 µs beside ``flow_t``: the centroid time of each raw PCA fit);
 multi-level, the mean of the accepted levels' centroid times (as their flows are averaged).
 Both are computed as a mean age relative to the event in float64 and rounded to the nearest µs,
-ties toward the earlier time (:func:`pcaflow.flow.pca._ref_time`).
+ties toward the earlier time (:func:`pcaflow.flow.pca.ref_time`).
 """
 
 from __future__ import annotations
@@ -34,9 +34,9 @@ import math
 import numpy as np
 
 from pcaflow._jit import njit
-from pcaflow.flow.filters import _filter_event
-from pcaflow.flow.pca import (P_MAX_AGE, P_MAX_SPEED, P_MIN_SPEED, P_REFRESH, PAD, _add_sums,
-                              _band_sums, _fit_plane, _ref_time, _write_surface)
+from pcaflow.flow.filters import filter_event
+from pcaflow.flow.pca import (P_MAX_AGE, P_MAX_SPEED, P_MIN_SPEED, P_REFRESH, PAD, add_sums,
+                              band_sums, fit_plane, ref_time, write_surface)
 from pcaflow.flow.result import Reason
 
 _OK = int(Reason.OK)
@@ -58,7 +58,7 @@ def _finish(code, sx, sy, prm):
 
 
 @njit
-def _weighted_flow_kernel(t, x, y, p, last_t, rate, clock, ref_on, ref_same, ref_opp, act_on,
+def weighted_flow_kernel(t, x, y, p, last_t, rate, clock, ref_on, ref_same, ref_opp, act_on,
                           min_nb, support, tau, area, surface, fire,
                           r, prm, flow_vx, flow_vy, flow_t, flow_tref, rw, min_dt_us, max_age_w_us,
                           fill, orient_pow, vx, vy, life, reason, t_ref):
@@ -80,7 +80,7 @@ def _weighted_flow_kernel(t, x, y, p, last_t, rate, clock, ref_on, ref_same, ref
         xi = np.int64(x[i])
         yi = np.int64(y[i])
         ti = t[i]
-        code = _filter_event(last_t, rate, clock, xi, yi, pi, ti, ref_on, ref_same, ref_opp,
+        code = filter_event(last_t, rate, clock, xi, yi, pi, ti, ref_on, ref_same, ref_opp,
                              act_on, min_nb, support, tau, area)
         if code != _OK:
             reason[i] = code
@@ -90,20 +90,20 @@ def _weighted_flow_kernel(t, x, y, p, last_t, rate, clock, ref_on, ref_same, ref
             t_ref[i] = ti
             continue
         centre = (pi * hp + yi + PAD) * wp + xi + PAD
-        if not _write_surface(flat, fire_flat, centre, ti, refresh):
+        if not write_surface(flat, fire_flat, centre, ti, refresh):
             reason[i] = _REFRACTORY
             vx[i] = nan
             vy[i] = nan
             life[i] = nan
             t_ref[i] = ti
             continue
-        sums = _band_sums(flat, centre, wp, ti, -1, r, max_age)
-        code, fx, fy, lt, nf, age_sum, _ = _fit_plane(sums, flat, centre, wp, ti, r, max_age, prm)
+        sums = band_sums(flat, centre, wp, ti, -1, r, max_age)
+        code, fx, fy, lt, nf, age_sum, _ = fit_plane(sums, flat, centre, wp, ti, r, max_age, prm)
         if code == _OK:
             fvx[centre] = fx
             fvy[centre] = fy
             ft[centre] = ti
-            ftr[centre] = _ref_time(ti, age_sum / nf)
+            ftr[centre] = ref_time(ti, age_sum / nf)
         elif not fill:
             reason[i] = code
             vx[i] = nan
@@ -145,11 +145,11 @@ def _weighted_flow_kernel(t, x, y, p, last_t, rate, clock, ref_on, ref_same, ref
         vx[i] = fx
         vy[i] = fy
         life[i] = lt
-        t_ref[i] = _ref_time(ti, slag) if code == _OK else ti
+        t_ref[i] = ref_time(ti, slag) if code == _OK else ti
 
 
 @njit
-def _levels_flow_kernel(t, x, y, p, last_t, rate, clock, ref_on, ref_same, ref_opp, act_on,
+def levels_flow_kernel(t, x, y, p, last_t, rate, clock, ref_on, ref_same, ref_opp, act_on,
                         min_nb, support, tau, area, surface, fire,
                         sizes, base, min_valid, prm, vx, vy, life, reason, t_ref):
     """Filters + PCA at the neighbourhood ``sizes`` (ascending, odd) averaged over accepted
@@ -169,7 +169,7 @@ def _levels_flow_kernel(t, x, y, p, last_t, rate, clock, ref_on, ref_same, ref_o
         xi = np.int64(x[i])
         yi = np.int64(y[i])
         ti = t[i]
-        code = _filter_event(last_t, rate, clock, xi, yi, pi, ti, ref_on, ref_same, ref_opp,
+        code = filter_event(last_t, rate, clock, xi, yi, pi, ti, ref_on, ref_same, ref_opp,
                              act_on, min_nb, support, tau, area)
         if code != _OK:
             reason[i] = code
@@ -179,7 +179,7 @@ def _levels_flow_kernel(t, x, y, p, last_t, rate, clock, ref_on, ref_same, ref_o
             t_ref[i] = ti
             continue
         centre = (pi * hp + yi + PAD) * wp + xi + PAD
-        if not _write_surface(flat, fire_flat, centre, ti, refresh):
+        if not write_surface(flat, fire_flat, centre, ti, refresh):
             reason[i] = _REFRACTORY
             vx[i] = nan
             vy[i] = nan
@@ -196,9 +196,9 @@ def _levels_flow_kernel(t, x, y, p, last_t, rate, clock, ref_on, ref_same, ref_o
         sums = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
         for lv in range(n_levels):
             rl = sizes[lv] // 2
-            sums = _add_sums(sums, _band_sums(flat, centre, wp, ti, r_prev, rl, max_age))
+            sums = add_sums(sums, band_sums(flat, centre, wp, ti, r_prev, rl, max_age))
             r_prev = rl
-            c, fx, fy, lt, nf, age_sum, _ = _fit_plane(sums, flat, centre, wp, ti, rl, max_age, prm)
+            c, fx, fy, lt, nf, age_sum, _ = fit_plane(sums, flat, centre, wp, ti, rl, max_age, prm)
             if c == _OK:
                 sx += fx
                 sy += fy
@@ -219,4 +219,4 @@ def _levels_flow_kernel(t, x, y, p, last_t, rate, clock, ref_on, ref_same, ref_o
         vx[i] = fx
         vy[i] = fy
         life[i] = lt
-        t_ref[i] = _ref_time(ti, slag / n_ok) if code == _OK else ti
+        t_ref[i] = ref_time(ti, slag / n_ok) if code == _OK else ti

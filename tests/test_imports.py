@@ -18,8 +18,6 @@ dependency, and a circle through one is still a circle). The rules:
    whose names start with ``<stem>`` (``prophesee_kernels`` -> ``prophesee``,
    ``aedat_kernels`` -> ``aedat2``, ``aedat3``); and ``pcaflow._jit`` (the project's numba
    settings), usable by all. Tests are not checked: they test private kernels on purpose.
-   The flow kernels' shared compiled helpers are listed in :data:`KNOWN_PRIVATE_USES`, a list
-   that may only shrink.
 3. **Direction**: ``datasets -> flow -> vo -> apps``: a module imports from its own folder or
    from folders to its left. ``calib`` may be used by all and itself uses only the base
    modules; the base modules at the root (``errors``, ``config``, ``atomic``, ``geometry``,
@@ -43,24 +41,8 @@ BASE = {"pcaflow", "pcaflow.errors", "pcaflow.config", "pcaflow.atomic", "pcaflo
         "pcaflow._jit"}
 #: Private modules usable outside their package.
 SHARED_PRIVATE_MODULES = {"pcaflow._jit"}
-#: Known exceptions to rule 2, to be removed, never added to: flow's numba kernels and their
-#: compiled helpers are shared across pca.py, regularize.py, filters.py and estimator.py (the
-#: wrappers), pending the rework of the kernels' signatures (issue 13). The test below fails
-#: when an entry is no longer needed, so this list only shrinks.
 #: Known circles, to be removed, never added to (the test fails when one is gone).
 KNOWN_CIRCLES: list[list[str]] = []
-KNOWN_PRIVATE_USES = {
-    ("pcaflow.flow.estimator", "pcaflow.flow.pca", "_pca_flow_kernel"),
-    ("pcaflow.flow.estimator", "pcaflow.flow.regularize", "_levels_flow_kernel"),
-    ("pcaflow.flow.estimator", "pcaflow.flow.regularize", "_weighted_flow_kernel"),
-    ("pcaflow.flow.pca", "pcaflow.flow.filters", "_filter_event"),
-    ("pcaflow.flow.regularize", "pcaflow.flow.filters", "_filter_event"),
-    ("pcaflow.flow.regularize", "pcaflow.flow.pca", "_add_sums"),
-    ("pcaflow.flow.regularize", "pcaflow.flow.pca", "_band_sums"),
-    ("pcaflow.flow.regularize", "pcaflow.flow.pca", "_fit_plane"),
-    ("pcaflow.flow.regularize", "pcaflow.flow.pca", "_ref_time"),
-    ("pcaflow.flow.regularize", "pcaflow.flow.pca", "_write_surface"),
-}
 SKIP_DIRS = {"tests", "docs", ".venv", "build", "dist", "__pycache__"}
 
 
@@ -271,11 +253,8 @@ def private_uses() -> list[tuple[str, str, str, str]]:
 
 
 def test_no_module_imports_another_modules_private_names():
-    uses = private_uses()
-    bad = [text for m, src, name, text in uses if (m, src, name) not in KNOWN_PRIVATE_USES]
+    bad = [text for _, _, _, text in private_uses()]
     assert not bad, "private names used across modules:\n" + "\n".join(bad)
-    stale = KNOWN_PRIVATE_USES - {(m, src, name) for m, src, name, _ in uses}
-    assert not stale, f"no longer needed, remove from KNOWN_PRIVATE_USES: {sorted(stale)}"
 
 
 def test_imports_follow_the_folders_direction():
