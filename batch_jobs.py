@@ -70,7 +70,9 @@ def default_warmup_us(method: str, options: dict) -> int:
     a PCA fit may read and ``surface_refresh_us``, weighted ``max_age_us``), and at least
     ``RATE_TAU_FACTOR`` time constants of the event-rate smoothing when the activity filter is
     on. Defaults: 4 s (the activity support at the lowest rates and the PCA horizon of slow
-    edges, 1 s each)."""
+    edges, 1 s each). The planarity window remembers fits, not time (its last
+    ``pca.eigen_ratio_window``); a warm-up with fewer fits than that leaves a seam whose digest
+    differs, and the merge recomputes it with a longer one."""
     h = [0]
     ref, act, pca = options.get("refractory"), options.get("activity"), options.get("pca")
     if ref is not None and ref.enabled:

@@ -205,10 +205,13 @@ def run_flow_eval(out_md: Path, *, duration_s: float = 1.0, repeats: int = 3, se
                 + (f"{p[0]:.3f} ± {p[1]:.3f} | {p[2]:.2f} ± {p[3]:.2f} |" if p else "– | – |"))
         lines.append("")
     lines += ["The paper's \"Local Plane\" row is listed beside both our plane variants. "
-              "`+planar`: the same method with the planarity test (λmin/λmid ≤ 0.05), a refit on "
-              "the consensus inliers and the refresh-free surface (`--pca-max-eigen-ratio 0.05 "
-              "--pca-refit-inliers --pca-surface-refresh-us 40000`), off by default because they "
-              "move the 12 ms lifetime mode of the real stripes.mat by 5 %. `pca-weighted+orient`: "
+              "Every PCA method runs the planarity test (a plane whose λmin/λmid is above "
+              "max(0.05, 3 × the lower quartile of the last 1000 fits' ratios) is rejected) on "
+              "the refresh-free surface (a pixel's re-fires within 40 ms of its previous event "
+              "leave the surface alone) and takes the flow of a second fit on the consensus "
+              "inliers. `-paper`: Algorithm 1 as printed, without the three "
+              "(`--pca-max-eigen-ratio 1 --no-pca-refit-inliers --pca-surface-refresh-us 0`). "
+              "`pca-weighted+orient`: "
               "the weighted regularization with each stored flow's weight also multiplied by "
               "max(cos θ, 0)^64, θ the angle to the event's own PCA flow "
               "(`--weighted-orientation-power 64`; the paper weights by time only): "
@@ -216,14 +219,16 @@ def run_flow_eval(out_md: Path, *, duration_s: float = 1.0, repeats: int = 3, se
 
     def life_rows(rows, title, note):
         out = [f"## Table 1 — lifetimes, {title}", "", note, "",
-               "| method | slow_stripes max bin (ms) | share % | error % | fast_stripes max bin (ms) | share % | error % | coverage | paper slow (ms, %) | paper fast (ms, %) |",
-               "|---|---|---|---|---|---|---|---|---|---|"]
+               "| method | slow_stripes max bin (ms) | share % | error % | density mode (ms) | fast_stripes max bin (ms) | share % | error % | density mode (ms) | coverage | paper slow (ms, %) | paper fast (ms, %) |",
+               "|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in rows:
             ps, pf = X.PAPER_TABLE1.get(r.method, (("–", "–"), ("–", "–")))
             out.append(f"| {r.method} | {_fmt(r.slow.max_bin_ms, '.2f')} | {100 * r.slow.share:.2f} | "
                        f"{_fmt(100 * r.slow.rel_error_of_max_bin if r.slow.rel_error_of_max_bin is not None else None, '.2f')} | "
+                       f"{_fmt(r.slow.density_mode_ms, '.2f')} | "
                        f"{_fmt(r.fast.max_bin_ms, '.2f')} | {100 * r.fast.share:.2f} | "
                        f"{_fmt(100 * r.fast.rel_error_of_max_bin if r.fast.rel_error_of_max_bin is not None else None, '.2f')} | "
+                       f"{_fmt(r.fast.density_mode_ms, '.2f')} | "
                        f"{r.coverage:.3f} | {ps[0]}, {ps[1]} | {pf[0]}, {pf[1]} |")
         return out + [""]
 
@@ -234,7 +239,10 @@ def run_flow_eval(out_md: Path, *, duration_s: float = 1.0, repeats: int = 3, se
                            "11.25 % for 10.65 ms) imply these values, although a 6 ms lifetime is the "
                            "*faster* edge. Events are grouped by their true lifetime (noise events in "
                            "neither group); share = events of the group in the "
-                           "fullest 0.1 ms bin / events of the group with an estimate.")
+                           "fullest 0.1 ms bin / events of the group with an estimate; density mode = "
+                           "the mode of a Gaussian kernel density estimate of the group's lifetimes "
+                           "(Silverman's bandwidth), which a plateau of nearly equal 0.1 ms bins does "
+                           "not leave to chance as it does the fullest bin.")
     if real_life is not None:
         lines += life_rows(real_life, "real `stripes.mat` (DVS128)",
                            "No labels: events are grouped by their estimated lifetime (below / above "

@@ -13,6 +13,9 @@ import numpy as np
 ECD_MOCAP = "ecd_mocap/shapes_rotation_2s"
 AEDAT2_IMU = "aedat2/IMU_translBoxes.aedat"
 FLOW_METHODS = ("pca", "pca-weighted", "pca-levels", "plane", "plane-sg", "lk")
+#: The flow the mocap field's one unknown (the poster's depth) is fitted to: the paper's PCA
+#: (Algorithm 1 as printed), which has none of our additions and the densest PCA estimates.
+REFERENCE_FLOW = "pca-paper"
 SOLVERS = ("auto", "planar", "rotation", "general")
 
 
@@ -170,14 +173,16 @@ def flow_rows(data: Path, log=print) -> tuple[list[dict], dict]:
 
     The mocap gives the camera's angular and linear velocity; the one unknown of the field is
     the depth of the poster (a plane facing the camera). Its inverse depth is fitted once, to
-    the ``pca`` estimates together with a free speed scale (so the fit does not force the
-    scale: it comes out 1.01), and every method is compared with that same field: coverage,
+    the :data:`REFERENCE_FLOW` estimates together with a free speed scale (so the fit does not
+    force the scale: it comes out 1.01), and every method (that one too, as a row) is compared
+    with that same field: coverage,
     median ratio of the estimated to the true speed along the estimated normal, median
     relative error of that speed, share of estimates whose direction is more than 90 deg off
     (the true speed along it is negative). Also each method's own joint fit of scale and depth,
     and its ratio against the rotational field alone (what a pure-rotation reference, as with a
     gyro, would say)."""
     from pcaflow.datasets.registry import open_sequence
+    from pcaflow.flow.experiments import VARIANTS, variant_options
     from pcaflow.flow.run import estimate_flow
     seq = open_sequence(data / ECD_MOCAP)
     ev = seq.events.read()
@@ -186,14 +191,15 @@ def flow_rows(data: Path, log=print) -> tuple[list[dict], dict]:
     v = mocap_velocity(seq.groundtruth, t0, t1)
     cam = seq.camera
     per_method = {}
-    for method in FLOW_METHODS:
-        r = estimate_flow(ev, method=method, camera=cam)
+    for method in (*FLOW_METHODS, REFERENCE_FLOW):
+        base, options = VARIANTS.get(method, (method, {}))
+        r = estimate_flow(ev, method=base, camera=cam, **variant_options(base, options))
         ok = r.valid & np.isfinite(r.vx_n)
         xy = cam.normalize_events(ev.x[ok], ev.y[ok])
         s = np.hypot(r.vx_n[ok], r.vy_n[ok])
         rot, trans = _normal_fields(xy[:, 0], xy[:, 1], r.vx_n[ok] / s, r.vy_n[ok] / s, omega, v)
         per_method[method] = (float(ok.mean()), s, rot, trans)
-    _, s, rot, trans = per_method["pca"]
+    _, s, rot, trans = per_method[REFERENCE_FLOW]
     k_ref, rho = _scale_and_inverse_depth(s, rot, trans)
     rows = []
     for method, (coverage, s, rot, trans) in per_method.items():
@@ -313,14 +319,20 @@ def run_real_eval(out_md: Path, data: Path, log=print, progress=None) -> None:
           f"The ECD window is a hand-held rotation, and the hand translates too: the mocap gives "
           f"ω = ({omega[0]:.3f}, {omega[1]:.3f}, {omega[2]:.3f}) rad/s and v = ({v[0]:.3f}, "
           f"{v[1]:.3f}, {v[2]:.3f}) m/s in the camera frame (quadratic fits over the window). "
-          f"The field's one unknown, the depth of the poster, is fitted once to the `pca` "
-          f"estimates together with a free speed scale: {fit['depth_m']:.2f} m at scale "
-          f"{fit['k_ref']:.2f}, so the fit does not force the scale. Every method is compared "
-          "with that same field, speeds along each estimate's own normal, in normalized "
-          "coordinates. The last two columns: each method's own joint fit of scale and depth "
-          "(the PCA methods agree on both; a baseline needing another depth is biased), and its "
-          "ratio against the rotational field alone, as a gyro-only reference would see it: "
-          "the translation adds about a quarter to the speeds here.", "",
+          f"The field's one unknown, the depth of the poster, is fitted once to the estimates of "
+          f"`{REFERENCE_FLOW}` (the paper's Algorithm 1 as printed, without our planarity test, "
+          f"inlier refit and refresh-free surface) together with a free speed scale: "
+          f"{fit['depth_m']:.2f} m at scale {fit['k_ref']:.2f}, so the fit does not force the "
+          "scale. Every method is compared with that same field, speeds along each estimate's "
+          "own normal, in normalized coordinates. The last two columns: each method's own joint "
+          "fit of scale and depth, and its ratio against the rotational field alone, as a "
+          "gyro-only reference would see it: the translation adds about a quarter to the speeds "
+          "here. One window constrains the joint fit weakly (the translation's field is a "
+          "quarter of the rotation's): over bootstrap resamples of the estimates it spans "
+          "0.47-0.75 m for `pca-paper` and 1.01-1.63 m (scale 1.07-1.13) for the default `pca`, "
+          "whose planarity test keeps another subset of the edges; against the one field above, "
+          "the default's speeds are within 3 % (median ratio) and closer (median relative "
+          "error).", "",
           "| method | coverage | estimates | median speed ratio (estimated / true) | median "
           "relative speed error | wrong direction (%) | own fit: scale, depth (m) | ratio against "
           "rotation only |", "|---|---|---|---|---|---|---|---|"]

@@ -283,7 +283,7 @@ def run_vo_eval(out_md: Path, data_dir: Path | None, seeds=DEFAULT_SEEDS, durati
          f"1 kHz IMU, seeds {' '.join(map(str, seeds))}, motions per scene ({runs}), each through "
          "every sensor preset:", ""]
     L += [f"- {preset_description(p)}." for p in presets]
-    L += ["", "Default configuration (`pcaflow vo`: PCA flow with its `+planar` options, solver "
+    L += ["", "Default configuration (`pcaflow vo`: PCA flow with its planarity test applied per window, solver "
           "`auto`, 20 ms windows, baselines k→k+1 and k→k+2, Huber pose graph, IMU fused when "
           "present). The solver column is the model `auto` chose, with the probe's median "
           "planar / general residual ratio (–: no probe window gave both, and `auto` keeps the "

@@ -29,7 +29,7 @@ from pcaflow.errors import ConfigError
 from pcaflow.flow.filters import NEVER, EventFilter, check_events
 from pcaflow.flow.options import (ActivityOptions, LevelsOptions, PcaFlowOptions,
                                   RefractoryOptions, WeightedOptions)
-from pcaflow.flow.pca import PAD, pca_flow_kernel, pca_params
+from pcaflow.flow.pca import PAD, pca_flow_kernel, pca_params, planarity_window
 from pcaflow.flow.regularize import levels_flow_kernel, weighted_flow_kernel
 from pcaflow.flow.result import FlowResult, Reason
 
@@ -112,6 +112,16 @@ class _PcaBase(FlowEstimator):
         #: µs, time of every accepted event per polarity and pixel (the surface keeps a
         #: passage's first: ``PcaFlowOptions.surface_refresh_us``)
         self.fire = np.full_like(self.surface, NEVER)
+        #: the adaptive planarity limit's window per neighbourhood size (flow/pca.py)
+        self.planarity_ring, self.planarity_hist, self.planarity_meta = planarity_window(
+            self.pca, self._planarity_levels())
+
+    def _planarity_levels(self) -> int:
+        """Neighbourhood sizes that fit a plane per event (each has its planarity window)."""
+        return 1
+
+    def _planarity_state(self) -> tuple:
+        return self.planarity_ring, self.planarity_hist, self.planarity_meta
 
     def options(self) -> dict:
         return {"pca": self.pca, "refractory": self.filter.refractory,
@@ -137,7 +147,7 @@ class PcaFlow(_PcaBase):
         vx, vy, life, reason, t_ref = self._outputs(len(events))
         planarity = np.empty(len(events), np.float64)
         pca_flow_kernel(*self._common_args(events), self.pca.neighbourhood // 2, self._prm,
-                         vx, vy, life, reason, t_ref, planarity)
+                        *self._planarity_state(), vx, vy, life, reason, t_ref, planarity)
         self.filter.n_seen += len(events)
         return dataclasses.replace(self._result(vx, vy, life, reason, t_ref), planarity=planarity)
 
@@ -170,10 +180,10 @@ class PcaWeightedFlow(_PcaBase):
         w = self.weighted
         vx, vy, life, reason, t_ref = self._outputs(len(events))
         weighted_flow_kernel(*self._common_args(events), self.pca.neighbourhood // 2, self._prm,
-                              self.flow_vx, self.flow_vy, self.flow_t, self.flow_tref,
-                              w.neighbourhood // 2, np.int64(w.min_dt_us),
-                              np.int64(w.max_age_us), bool(w.fill_invalid),
-                              float(w.orientation_power), vx, vy, life, reason, t_ref)
+                             *self._planarity_state(), self.flow_vx, self.flow_vy, self.flow_t,
+                             self.flow_tref, w.neighbourhood // 2, np.int64(w.min_dt_us),
+                             np.int64(w.max_age_us), bool(w.fill_invalid),
+                             float(w.orientation_power), vx, vy, life, reason, t_ref)
         self.filter.n_seen += len(events)
         return self._result(vx, vy, life, reason, t_ref)
 
@@ -198,11 +208,14 @@ class PcaLevelsFlow(_PcaBase):
     def options(self) -> dict:
         return {**super().options(), "levels": self.levels}
 
+    def _planarity_levels(self) -> int:
+        return len(self._sizes)
+
     def _process(self, events: EventArray) -> FlowResult:
         vx, vy, life, reason, t_ref = self._outputs(len(events))
         levels_flow_kernel(*self._common_args(events), self._sizes, len(self._sizes) // 2,
-                            self.levels.required_levels(), self._prm, vx, vy, life, reason,
-                            t_ref)
+                           self.levels.required_levels(), self._prm, *self._planarity_state(),
+                           vx, vy, life, reason, t_ref)
         self.filter.n_seen += len(events)
         return self._result(vx, vy, life, reason, t_ref)
 

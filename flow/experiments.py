@@ -20,7 +20,7 @@ import numpy as np
 
 from pcaflow.datasets.events import EventArray
 from pcaflow.flow.estimator import METHODS, make_estimator
-from pcaflow.flow.options import PLANAR_PCA
+from pcaflow.flow.options import PAPER_PCA
 from pcaflow.flow.metrics import FlowErrors, LifetimeStats, flow_errors, lifetime_stats
 from pcaflow.flow.result import FlowResult
 
@@ -28,11 +28,12 @@ from pcaflow.flow.result import FlowResult
 ALL_METHODS = tuple(METHODS)
 
 #: Variants reported beside the paper's methods: label -> (method, option overrides per
-#: component). ``+planar``: :data:`pcaflow.flow.options.PLANAR_PCA`. ``+orient``: the weighted
+#: component). ``-paper``: :data:`pcaflow.flow.options.PAPER_PCA` (Algorithm 1 as printed: no
+#: planarity test, no inlier refit, no refresh-free surface). ``+orient``: the weighted
 #: regularization with the orientation weight ``cos^64`` (WeightedOptions.orientation_power; the
 #: paper weights by time only).
 ORIENTED_WEIGHTS = {"weighted": {"orientation_power": 64.0}}
-VARIANTS = {"pca+planar": ("pca", PLANAR_PCA), "pca-levels+planar": ("pca-levels", PLANAR_PCA),
+VARIANTS = {"pca-paper": ("pca", PAPER_PCA), "pca-levels-paper": ("pca-levels", PAPER_PCA),
             "pca-weighted+orient": ("pca-weighted", ORIENTED_WEIGHTS)}
 
 

@@ -76,9 +76,11 @@ def flow_errors(vx, vy, valid, gt_vx, gt_vy, min_gt_speed: float = 1e-9) -> Flow
 class LifetimeStats:
     """Table 1 statistics of estimated lifetimes: the fullest histogram bin and its share.
 
-    ``max_bin_ms``: centre of the fullest bin; ``share``: fraction of the events with an
-    estimate that fall in it; ``median_ms``; ``rel_error_of_max_bin``: |max_bin - true| / true
-    when a true lifetime is given.
+    ``max_bin_ms``: centre of the fullest bin (the paper's statistic); ``share``: fraction of
+    the events with an estimate that fall in it; ``median_ms``; ``rel_error_of_max_bin``:
+    |max_bin - true| / true when a true lifetime is given; ``density_mode_ms``: the mode of a
+    kernel density estimate (:func:`density_mode`), which a plateau of nearly equal bins does
+    not leave to chance as it does the fullest bin.
     """
 
     n: int
@@ -86,6 +88,7 @@ class LifetimeStats:
     share: float
     median_ms: float
     rel_error_of_max_bin: float | None
+    density_mode_ms: float = float("nan")
 
 
 def lifetime_stats(lifetime_s, valid, bin_ms: float = 0.1, max_ms: float = 50.0,
@@ -101,7 +104,27 @@ def lifetime_stats(lifetime_s, valid, bin_ms: float = 0.1, max_ms: float = 50.0,
     centre = 0.5 * (edges[k] + edges[k + 1])
     rel = None if true_ms is None else abs(centre - true_ms) / true_ms
     return LifetimeStats(int(lt.size), float(centre), float(counts[k]) / lt.size,
-                         float(np.median(lt)), rel)
+                         float(np.median(lt)), rel, density_mode(lt[lt <= max_ms]))
+
+
+def density_mode(values) -> float:
+    """Mode of the Gaussian kernel density estimate of ``values`` with Silverman's bandwidth
+    ``h = 0.9 min(std, IQR / 1.34) n^(-1/5)``, binned: a histogram of ``h / 10`` bins smoothed
+    by a Gaussian of 10 bins. NaN for fewer than two values; the median where ``h`` is 0."""
+    from scipy.ndimage import gaussian_filter1d
+    v = np.asarray(values, np.float64)
+    v = v[np.isfinite(v)]
+    if v.size < 2:
+        return float("nan")
+    q75, q25 = np.percentile(v, [75, 25])
+    h = 0.9 * min(float(v.std()), (q75 - q25) / 1.34) * v.size ** -0.2
+    if not h > 0:
+        return float(np.median(v))
+    step = h / 10
+    edges = v.min() - 4 * h + step * np.arange(int(np.ceil((np.ptp(v) + 8 * h) / step)) + 2)
+    counts, _ = np.histogram(v, bins=edges)
+    k = int(np.argmax(gaussian_filter1d(counts.astype(np.float64), 10.0, mode="constant")))
+    return float(0.5 * (edges[k] + edges[k + 1]))
 
 
 def lifetime_errors(lifetime_s, valid, gt_lifetime_s) -> dict:

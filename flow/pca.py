@@ -60,8 +60,19 @@ _REFRACTORY = int(Reason.FILTERED_REFRACTORY)
 
 # indices into the float64 parameter vector of the PCA device functions
 (P_MAX_AGE, P_SCALE, P_INLIER_PX, P_INLIER_MIN_S, P_EPS, P_MIN_SPEED, P_MAX_SPEED,
- P_HORIZON, P_MIN_HORIZON, P_MAX_HORIZON, P_MAX_RATIO, P_REFIT, P_REFRESH) = range(13)
-N_PARAMS = 13
+ P_HORIZON, P_MIN_HORIZON, P_MAX_HORIZON, P_MAX_RATIO, P_REFIT, P_REFRESH,
+ P_RATIO_FACTOR, P_RATIO_QUANTILE) = range(15)
+N_PARAMS = 15
+
+#: The adaptive planarity limit (``PcaFlowOptions.eigen_ratio_factor``) keeps the planarity
+#: ratios of the last fits as bins of ``1 / RATIO_BINS_PER_DECADE`` decade over
+#: ``[10^RATIO_LOG_MIN, 1]`` (smaller ratios fall in the first bin).
+RATIO_BINS_PER_DECADE = 16
+RATIO_LOG_MIN = -6
+RATIO_BINS = -RATIO_LOG_MIN * RATIO_BINS_PER_DECADE
+#: Columns of the planarity window's bookkeeping row: next slot of the ring, ratios held,
+#: bin of their quantile (``eigen_ratio_quantile``), ratios in the bins below it.
+(W_HEAD, W_COUNT, W_QUANTILE, W_BELOW) = range(4)
 
 #: Planarity a fit must pass when its window had to grow past ``max_age_us``: a fast edge's
 #: first arrival, grown back to the previous passage of an edge, is a step, not a plane.
@@ -93,7 +104,84 @@ def pca_params(options: PcaFlowOptions) -> np.ndarray:
     prm[P_MAX_RATIO] = o.max_eigen_ratio
     prm[P_REFIT] = 1.0 if o.refit_inliers else 0.0
     prm[P_REFRESH] = o.surface_refresh_us
+    prm[P_RATIO_FACTOR] = o.eigen_ratio_factor
+    prm[P_RATIO_QUANTILE] = o.eigen_ratio_quantile
     return prm
+
+
+def planarity_window(options: PcaFlowOptions, levels: int = 1) -> tuple[np.ndarray, ...]:
+    """Empty state of the adaptive planarity limit, one row per neighbourhood size (``levels``):
+    the ring of the last ``eigen_ratio_window`` tested ratios' bins (int16), the count of each
+    bin among them (int64) and the bookkeeping row (``W_*``, int64)."""
+    n = options.eigen_ratio_window
+    return (np.zeros((levels, n), np.int16), np.zeros((levels, RATIO_BINS), np.int64),
+            np.zeros((levels, 4), np.int64))
+
+
+@njit
+def ratio_bin(ratio):
+    """Bin of a planarity ratio in the planarity window (0 for ratios <= 10^RATIO_LOG_MIN)."""
+    if not ratio > 0.0:
+        return 0
+    b = int(math.floor((math.log10(ratio) - RATIO_LOG_MIN) * RATIO_BINS_PER_DECADE))
+    return min(max(b, 0), RATIO_BINS - 1)
+
+
+@njit
+def planarity_limit(prm, hist, meta, lv):
+    """The planarity limit of the next fit at level ``lv``: ``max(max_eigen_ratio, k x q)``,
+    ``q`` the centre of the bin of the window's quantile (``k = eigen_ratio_factor``; the fixed
+    ``max_eigen_ratio`` while ``k = 0`` or the window is empty)."""
+    floor = prm[P_MAX_RATIO]
+    k = prm[P_RATIO_FACTOR]
+    if not k > 0.0 or meta[lv, W_COUNT] == 0:
+        return floor
+    q = 10.0 ** ((meta[lv, W_QUANTILE] + 0.5) / RATIO_BINS_PER_DECADE + RATIO_LOG_MIN)
+    return max(floor, k * q)
+
+
+@njit
+def quantile_rank(quantile, count):
+    """1-based rank of the window's quantile among ``count`` ratios: ``ceil(quantile count)``,
+    at least 1."""
+    return max(int(math.ceil(quantile * count)), 1)
+
+
+@njit
+def record_planarity(ratio, ring, hist, meta, lv, quantile):
+    """Add a tested planarity ratio (NaN: none, ignored) to level ``lv``'s window, dropping the
+    oldest once it holds ``ring.shape[1]``, and move its quantile bin (the bin of the
+    :func:`quantile_rank`-th smallest ratio) by the counts of the bins it passes."""
+    if not ratio == ratio:
+        return
+    n = ring.shape[1]
+    v = ratio_bin(ratio)
+    head = meta[lv, W_HEAD]
+    count = meta[lv, W_COUNT]
+    m = meta[lv, W_QUANTILE]
+    below = meta[lv, W_BELOW]
+    if count == n:
+        u = ring[lv, head]
+        hist[lv, u] -= 1
+        if u < m:
+            below -= 1
+    else:
+        count += 1
+    ring[lv, head] = v
+    hist[lv, v] += 1
+    if v < m:
+        below += 1
+    rank = quantile_rank(quantile, count)
+    while below >= rank:
+        m -= 1
+        below -= hist[lv, m]
+    while below + hist[lv, m] < rank:
+        below += hist[lv, m]
+        m += 1
+    meta[lv, W_HEAD] = head + 1 if head + 1 < n else 0
+    meta[lv, W_COUNT] = count
+    meta[lv, W_QUANTILE] = m
+    meta[lv, W_BELOW] = below
 
 
 @njit
@@ -356,12 +444,13 @@ def _horizon_sums(flat, centre, wp, t, r, horizon_us):
 
 
 @njit
-def fit_plane(sums, flat, centre, wp, t, r, max_age_us, prm):
+def fit_plane(sums, flat, centre, wp, t, r, max_age_us, prm, max_ratio):
     """PCA plane and consensus of the ``(2 r + 1)^2`` window whose moment sums (events at most
     ``max_age_us`` old) are ``sums``; the steps of :class:`~pcaflow.flow.options.PcaFlowOptions`:
     fit (over 2, 4, ... times ``max_age_us``, at most ``max_horizon_us``, where ``max_age_us``
     holds too few events), speed-relative
-    horizon and refit, planarity test, consensus, refit on the inliers.
+    horizon and refit, planarity test (reject above ``max_ratio``: :func:`planarity_limit`),
+    consensus, refit on the inliers.
 
     Returns ``(reason, vx px/s, vy px/s, lifetime s, n, age_sum_us, planarity)``: ``n`` points
     of the final fit (the inliers when refitting) and the sum of their ages ``t - t_i``, µs (an
@@ -410,7 +499,7 @@ def fit_plane(sums, flat, centre, wp, t, r, max_age_us, prm):
             if not (speed >= prm[P_MIN_SPEED] and speed <= prm[P_MAX_SPEED]):
                 return _DEGENERATE, nan, nan, nan, 0.0, 0.0, nan
     tested = ratio
-    if ratio > prm[P_MAX_RATIO] or (grown and ratio > GROWN_MAX_RATIO):
+    if ratio > max_ratio or (grown and ratio > GROWN_MAX_RATIO):
         return _REJECTED, nan, nan, nan, 0.0, 0.0, tested
     lifetime = 1.0 / speed
     delta = max(prm[P_INLIER_PX] * lifetime, prm[P_INLIER_MIN_S])
@@ -467,9 +556,10 @@ SPECIALIZED_RADIUS = 3
 
 @njit
 def pca_flow_kernel(t, x, y, p, last_t, rate, clock, ref_on, ref_same, ref_opp, act_on, min_nb,
-                     support, tau, area, surface, fire, r, prm,
-                     vx, vy, life, reason, t_ref, planarity):
-    """Filters (§4.1) + PCA flow (§4.2) for a chunk; state arrays updated in place.
+                    support, tau, area, surface, fire, r, prm, ring, hist, meta,
+                    vx, vy, life, reason, t_ref, planarity):
+    """Filters (§4.1) + PCA flow (§4.2) for a chunk; state arrays updated in place (``ring``,
+    ``hist``, ``meta``: the planarity window, :func:`planarity_window`).
 
     Outputs per event: ``vx``, ``vy`` px/s, ``life`` s (NaN unless OK), ``reason`` uint8,
     ``t_ref`` int64 µs (centroid time of the final fit, step 6; the event's time unless OK),
@@ -480,16 +570,16 @@ def pca_flow_kernel(t, x, y, p, last_t, rate, clock, ref_on, ref_same, ref_opp, 
     if r == SPECIALIZED_RADIUS:
         _pca_flow_chunk(t, x, y, p, last_t, rate, clock, ref_on, ref_same, ref_opp, act_on,
                         min_nb, support, tau, area, surface, fire, SPECIALIZED_RADIUS, prm,
-                        vx, vy, life, reason, t_ref, planarity)
+                        ring, hist, meta, vx, vy, life, reason, t_ref, planarity)
     else:
         _pca_flow_chunk(t, x, y, p, last_t, rate, clock, ref_on, ref_same, ref_opp, act_on,
                         min_nb, support, tau, area, surface, fire, r, prm,
-                        vx, vy, life, reason, t_ref, planarity)
+                        ring, hist, meta, vx, vy, life, reason, t_ref, planarity)
 
 
 @njit
 def _pca_flow_chunk(t, x, y, p, last_t, rate, clock, ref_on, ref_same, ref_opp, act_on, min_nb,
-                    support, tau, area, surface, fire, r, prm,
+                    support, tau, area, surface, fire, r, prm, ring, hist, meta,
                     vx, vy, life, reason, t_ref, planarity):
     """:func:`pca_flow_kernel`'s loop over the events, for one neighbourhood radius ``r``."""
     nan = math.nan
@@ -527,7 +617,8 @@ def _pca_flow_chunk(t, x, y, p, last_t, rate, clock, ref_on, ref_same, ref_opp, 
             continue
         sums = band_sums(flat, centre, wp, ti, -1, r, max_age)
         code, fx, fy, lt, nf, age_sum, ratio = fit_plane(sums, flat, centre, wp, ti, r, max_age,
-                                                          prm)
+                                                         prm, planarity_limit(prm, hist, meta, 0))
+        record_planarity(ratio, ring, hist, meta, 0, prm[P_RATIO_QUANTILE])
         planarity[i] = ratio
         reason[i] = code
         vx[i] = fx

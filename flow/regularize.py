@@ -35,8 +35,10 @@ import numpy as np
 
 from pcaflow._jit import njit
 from pcaflow.flow.filters import filter_event
-from pcaflow.flow.pca import (P_MAX_AGE, P_MAX_SPEED, P_MIN_SPEED, P_REFRESH, PAD, add_sums,
-                              band_sums, fit_plane, ref_time, write_surface)
+from pcaflow.flow.pca import (P_MAX_AGE, P_MAX_SPEED, P_MIN_SPEED, P_RATIO_QUANTILE, P_REFRESH,
+                              PAD, add_sums,
+                              band_sums, fit_plane, planarity_limit, record_planarity, ref_time,
+                              write_surface)
 from pcaflow.flow.result import Reason
 
 _OK = int(Reason.OK)
@@ -59,10 +61,11 @@ def _finish(code, sx, sy, prm):
 
 @njit
 def weighted_flow_kernel(t, x, y, p, last_t, rate, clock, ref_on, ref_same, ref_opp, act_on,
-                          min_nb, support, tau, area, surface, fire,
-                          r, prm, flow_vx, flow_vy, flow_t, flow_tref, rw, min_dt_us, max_age_w_us,
-                          fill, orient_pow, vx, vy, life, reason, t_ref):
-    """Filters + PCA + weighted regularization (eq. (13)) for a chunk; state updated in place.
+                         min_nb, support, tau, area, surface, fire,
+                         r, prm, ring, hist, meta, flow_vx, flow_vy, flow_t, flow_tref, rw,
+                         min_dt_us, max_age_w_us, fill, orient_pow, vx, vy, life, reason, t_ref):
+    """Filters + PCA + weighted regularization (eq. (13)) for a chunk; state updated in place
+    (``ring``, ``hist``, ``meta``: the planarity window, ``pcaflow.flow.pca.planarity_window``).
     ``t_ref`` int64 µs: the flow's weights applied to the neighbours' stored ``flow_tref``."""
     nan = math.nan
     hp = surface.shape[1]
@@ -98,7 +101,9 @@ def weighted_flow_kernel(t, x, y, p, last_t, rate, clock, ref_on, ref_same, ref_
             t_ref[i] = ti
             continue
         sums = band_sums(flat, centre, wp, ti, -1, r, max_age)
-        code, fx, fy, lt, nf, age_sum, _ = fit_plane(sums, flat, centre, wp, ti, r, max_age, prm)
+        code, fx, fy, lt, nf, age_sum, ratio = fit_plane(sums, flat, centre, wp, ti, r, max_age,
+                                                         prm, planarity_limit(prm, hist, meta, 0))
+        record_planarity(ratio, ring, hist, meta, 0, prm[P_RATIO_QUANTILE])
         if code == _OK:
             fvx[centre] = fx
             fvy[centre] = fy
@@ -150,10 +155,11 @@ def weighted_flow_kernel(t, x, y, p, last_t, rate, clock, ref_on, ref_same, ref_
 
 @njit
 def levels_flow_kernel(t, x, y, p, last_t, rate, clock, ref_on, ref_same, ref_opp, act_on,
-                        min_nb, support, tau, area, surface, fire,
-                        sizes, base, min_valid, prm, vx, vy, life, reason, t_ref):
+                       min_nb, support, tau, area, surface, fire,
+                       sizes, base, min_valid, prm, ring, hist, meta, vx, vy, life, reason, t_ref):
     """Filters + PCA at the neighbourhood ``sizes`` (ascending, odd) averaged over accepted
-    levels, for a chunk; ``base``: index of the level whose reason is reported on failure.
+    levels, for a chunk; ``base``: index of the level whose reason is reported on failure;
+    ``ring``, ``hist``, ``meta``: the planarity window of each level (row ``lv``).
     ``t_ref`` int64 µs: the mean of the accepted levels' centroid times.
     The moment sums of a level are those of the previous level plus the band of rings between."""
     nan = math.nan
@@ -198,7 +204,9 @@ def levels_flow_kernel(t, x, y, p, last_t, rate, clock, ref_on, ref_same, ref_op
             rl = sizes[lv] // 2
             sums = add_sums(sums, band_sums(flat, centre, wp, ti, r_prev, rl, max_age))
             r_prev = rl
-            c, fx, fy, lt, nf, age_sum, _ = fit_plane(sums, flat, centre, wp, ti, rl, max_age, prm)
+            c, fx, fy, lt, nf, age_sum, ratio = fit_plane(sums, flat, centre, wp, ti, rl, max_age,
+                                                          prm, planarity_limit(prm, hist, meta, lv))
+            record_planarity(ratio, ring, hist, meta, lv, prm[P_RATIO_QUANTILE])
             if c == _OK:
                 sx += fx
                 sy += fy

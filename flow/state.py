@@ -14,6 +14,7 @@ import hashlib
 import numpy as np
 
 from pcaflow.flow.filters import NEVER
+from pcaflow.flow.pca import W_HEAD
 
 #: Flow methods whose streaming state :func:`state_digest` knows (others are never sharded).
 SHARDABLE_METHODS = ("pca", "pca-weighted", "pca-levels")
@@ -28,7 +29,9 @@ def state_digest(est, t_us: int) -> str:
     times ``fire``
     (``surface_refresh_us``), the weighted flow buffer (``weighted.max_age_us``; its flows
     and reference times count only where its time does). The event-rate estimate and its
-    clock are hashed bit for bit when the activity filter is on. Any other state array is
+    clock are hashed bit for bit when the activity filter is on. The planarity window's ring
+    is hashed oldest first, without the position of its next slot (which counts every fit
+    since the stream's start). Any other state array is
     hashed whole: an unknown array can only make a seam look different (a recomputation),
     never equal when it is not."""
     f = est.filter
@@ -49,6 +52,8 @@ def state_digest(est, t_us: int) -> str:
             continue
         if name in horizons:
             a = np.where(t_us - a > horizons[name] + 1, NEVER, a)
+        elif name in ("planarity_ring", "planarity_meta"):
+            a = _planarity_canonical(name, a, est.planarity_meta)
         sha.update(name.encode() + np.ascontiguousarray(a).tobytes())
     if act.enabled:
         sha.update(f.rate.tobytes() + f.clock.tobytes())
@@ -58,3 +63,13 @@ def state_digest(est, t_us: int) -> str:
             sha.update(name.encode() + np.ascontiguousarray(np.where(live, getattr(est, name),
                                                                      0)).tobytes())
     return sha.hexdigest()
+
+
+def _planarity_canonical(name: str, a: np.ndarray, meta: np.ndarray) -> np.ndarray:
+    """The planarity window (``pcaflow.flow.pca.planarity_window``) without where its ring
+    starts: each level's ring rolled to oldest first, the next-slot column zeroed."""
+    if name == "planarity_ring":
+        return np.stack([np.roll(row, -int(head)) for row, head in zip(a, meta[:, W_HEAD])])
+    out = a.copy()
+    out[:, W_HEAD] = 0
+    return out

@@ -10,6 +10,7 @@ timestamps and rounded to the nearest µs, ties toward the earlier time.
 
 from __future__ import annotations
 
+import collections
 import math
 from fractions import Fraction
 
@@ -85,13 +86,53 @@ def nearest_us(t_us):
     return math.ceil(Fraction(t_us) - Fraction(1, 2))
 
 
+class NaivePlanarityLimit:
+    """The adaptive planarity limit of one neighbourhood size, plainly: the bins (1/16 decade
+    of ``log10`` ratio from 1e-6, clamped) of the ratios of the last ``eigen_ratio_window``
+    fits that reached the planarity test; the limit is ``max(max_eigen_ratio, k x the centre
+    of the bin of their quantile)``, the quantile being the ``ceil(q n)``-th smallest of the
+    ``n`` held (the fixed ``max_eigen_ratio`` with none yet, or k = 0)."""
+
+    def __init__(self, o: PcaFlowOptions):
+        self.o = o
+        self.last = collections.deque(maxlen=o.eigen_ratio_window)
+
+    def quantile_bin(self) -> int:
+        rank = max(math.ceil(self.o.eigen_ratio_quantile * len(self.last)), 1)
+        return sorted(self.last)[rank - 1]
+
+    def limit(self) -> float:
+        if not self.o.eigen_ratio_factor > 0 or not self.last:
+            return self.o.max_eigen_ratio
+        b = self.quantile_bin()
+        return max(self.o.max_eigen_ratio, self.o.eigen_ratio_factor * 10.0 ** ((b + 0.5) / 16 - 6))
+
+    def record(self, ratio: float) -> None:
+        if not math.isnan(ratio):
+            b = math.floor((math.log10(ratio) + 6) * 16) if ratio > 0 else 0
+            self.last.append(min(max(b, 0), 95))
+
+
 def naive_plane_flow(surface, width, height, x, y, p, t, n, o: PcaFlowOptions, exact_t=False,
-                     planarity=None):
+                     planarity=None, limit=None):
     """(reason, vx, vy, lifetime, t_ref) of the event at (x, y, p, t) from ``surface`` (dict
     (p, x, y) -> latest accepted time, the event itself included), neighbourhood n x n.
     ``t_ref``: mean timestamp (µs) of the points of the final fit, rounded to the nearest µs
     (``exact_t``: the unrounded Fraction); ``t`` unless the reason is OK. ``planarity``: a
-    one-element list that receives the ratio the planarity test saw (NaN if none)."""
+    one-element list that receives the ratio the planarity test saw (NaN if none). ``limit``:
+    a :class:`NaivePlanarityLimit` that gives the planarity limit and records the ratio."""
+    nan = math.nan
+    box = [nan]
+    out = _plane_flow(surface, width, height, x, y, p, t, n, o, exact_t, box,
+                      o.max_eigen_ratio if limit is None else limit.limit())
+    if limit is not None:
+        limit.record(box[0])
+    if planarity is not None:
+        planarity[0] = box[0]
+    return out
+
+
+def _plane_flow(surface, width, height, x, y, p, t, n, o, exact_t, planarity, max_ratio):
     nan = math.nan
     fail = (nan, nan, nan, t)
     if planarity is not None:
@@ -156,7 +197,7 @@ def naive_plane_flow(surface, width, height, x, y, p, t, n, o: PcaFlowOptions, e
     m = len(pts)
     if planarity is not None:
         planarity[0] = ratio
-    if ratio > o.max_eigen_ratio or (grown and ratio > 0.05):   # not planar (corner, step)
+    if ratio > max_ratio or (grown and ratio > 0.05):   # not planar (corner, step)
         return int(Reason.PLANE_REJECTED), *fail
     lifetime = 1.0 / speed
     d = -(a * 0 + b * 0 + c * 0)                              # eq. (9): through the event
@@ -223,10 +264,12 @@ def naive_pca(events, pca=PcaFlowOptions(), refractory=RefractoryOptions(),
     none)."""
     W, H = events.width, events.height
     seen = {}
+    limit = NaivePlanarityLimit(pca)
 
     def per_event(s, x, y, p, t):
         box = [math.nan]
-        out = naive_plane_flow(s, W, H, x, y, p, t, pca.neighbourhood, pca, planarity=box)
+        out = naive_plane_flow(s, W, H, x, y, p, t, pca.neighbourhood, pca, planarity=box,
+                               limit=limit)
         seen[len(seen)] = box[0]
         return out
 
@@ -249,10 +292,11 @@ def naive_weighted(events, pca=PcaFlowOptions(), weighted=WeightedOptions(),
     """Filters + PCA + inverse-time weighted active flow (eq. (13), Algorithm 2)."""
     W, H = events.width, events.height
     active = {}   # (p, x, y) -> (vx, vy, t, t_ref) of the latest accepted raw PCA flow
+    limit = NaivePlanarityLimit(pca)
 
     def per_event(surface, x, y, p, t):
         code, vx, vy, life, t_ref = naive_plane_flow(surface, W, H, x, y, p, t,
-                                                     pca.neighbourhood, pca)
+                                                     pca.neighbourhood, pca, limit=limit)
         if code == OK:
             active[(p, x, y)] = (vx, vy, t, t_ref)
         elif not weighted.fill_invalid:
@@ -286,10 +330,11 @@ def naive_levels(events, pca=PcaFlowOptions(), levels=LevelsOptions(),
     """Filters + PCA at several neighbourhood sizes, mean of the accepted levels (Algorithm 2)."""
     W, H = events.width, events.height
     sizes = sorted(levels.sizes)
+    limits = [NaivePlanarityLimit(pca) for _ in sizes]
 
     def per_event(surface, x, y, p, t):
-        results = [naive_plane_flow(surface, W, H, x, y, p, t, n, pca, exact_t=True)
-                   for n in sizes]
+        results = [naive_plane_flow(surface, W, H, x, y, p, t, n, pca, exact_t=True, limit=lim)
+                   for n, lim in zip(sizes, limits)]
         good = [(vx, vy, t_ref) for code, vx, vy, _, t_ref in results if code == OK]
         need = len(sizes) // 2 + 1 if levels.min_valid_levels is None else levels.min_valid_levels
         if len(good) >= need:

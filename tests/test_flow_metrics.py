@@ -76,3 +76,15 @@ def test_accuracy_table_scores_pca_also_at_its_reference_time():
                              methods=("pca",), repeats=1, signal=~sim.is_noise,
                              gt_normal_at=sim.normal_flow_at)
     assert rows[0].vs_normal_at_ref.rel_magnitude < rows[0].vs_normal.rel_magnitude
+
+
+def test_density_mode_finds_the_peak_of_the_density():
+    """The kernel density mode (Silverman's bandwidth): the centre of one Gaussian, the
+    narrower and denser of two, the value of a constant sample, NaN for fewer than two."""
+    from pcaflow.flow.metrics import density_mode
+    rng = np.random.default_rng(3)
+    assert abs(density_mode(rng.normal(12.0, 0.8, 30_000)) - 12.0) < 0.15
+    mixed = np.concatenate([rng.normal(5.0, 1.0, 7_000), rng.normal(9.0, 0.2, 3_000)])
+    assert abs(density_mode(mixed) - 9.0) < 0.1
+    assert density_mode(np.full(10, 6.5)) == 6.5
+    assert np.isnan(density_mode([1.0])) and np.isnan(density_mode([]))

@@ -8,14 +8,16 @@ import dataclasses
 import numpy as np
 import pytest
 
-from naive_flow import merge, moving_edges, naive_pca, rotating_bar, uniform_noise
+from naive_flow import (NaivePlanarityLimit, merge, moving_edges, naive_pca, rotating_bar,
+                        uniform_noise)
 from pcaflow.datasets.events import ArraySource, EventArray
 from pcaflow.errors import ConfigError, EventFileError
 from pcaflow.flow.estimator import METHODS, FlowEstimator, make_estimator
 from pcaflow.flow.run import estimate_flow, run_flow
 from pcaflow.flow.state import state_digest
 from pcaflow.flow.options import ActivityOptions, PcaFlowOptions, RefractoryOptions
-from pcaflow.flow.pca import _smallest_eigvec
+from pcaflow.flow.pca import (W_COUNT, W_QUANTILE, _smallest_eigvec, pca_params, planarity_limit,
+                              planarity_window, record_planarity)
 from pcaflow.flow.result import FlowResult, Reason
 
 NO_FILTERS = dict(refractory=RefractoryOptions(enabled=False),
@@ -98,6 +100,8 @@ def _assert_same(result: FlowResult, ref, events: EventArray, rtol=1e-9):
                     surface_refresh_us=30_000), NO_FILTERS),
     (PcaFlowOptions(surface_refresh_us=40_000), {}),
     (PcaFlowOptions(surface_refresh_us=30_000, max_eigen_ratio=0.05), NO_FILTERS),
+    (PcaFlowOptions(max_eigen_ratio=0.002, eigen_ratio_factor=3.0, eigen_ratio_window=40), {}),
+    (PcaFlowOptions(max_eigen_ratio=0.01, eigen_ratio_factor=0.0), {}),
 ])
 def test_kernel_matches_reference(name, pca, filters):
     ev = _streams()[name]
@@ -112,6 +116,59 @@ def test_kernel_matches_reference(name, pca, filters):
     seen = ~np.isnan(want)
     assert seen.sum() > 50
     np.testing.assert_allclose(result.planarity[seen], want[seen], rtol=1e-6, atol=1e-9)
+
+
+def test_planarity_window_holds_the_quantile_of_the_last_ratios():
+    """The kernel's incremental window (a ring of bins, their counts and a quantile bin moved
+    by the counts it passes) gives the limit of the reference's sorted deque after every ratio:
+    NaNs (no test) ignored, ratios at 0, below 1e-6, at 1, runs of one bin, a full ring."""
+    rng = np.random.default_rng(5)
+    ratios = np.concatenate([10 ** rng.uniform(-7, 0, 300), np.zeros(20), np.ones(20),
+                             np.full(40, 0.03), np.full(30, np.nan), 10 ** rng.uniform(-3, -1, 300)])
+    rng.shuffle(ratios)
+    for window, factor, quantile in ((1, 2.0, 0.5), (7, 2.0, 0.5), (64, 3.0, 0.25),
+                                     (1000, 3.0, 0.25), (50, 6.0, 0.1), (30, 1.0, 1.0)):
+        o = PcaFlowOptions(max_eigen_ratio=0.004, eigen_ratio_factor=factor,
+                           eigen_ratio_quantile=quantile, eigen_ratio_window=window)
+        prm = pca_params(o)
+        ring, hist, meta = planarity_window(o, levels=2)
+        ref = NaivePlanarityLimit(o)
+        assert planarity_limit(prm, hist, meta, 1) == o.max_eigen_ratio   # empty: the floor
+        for r in ratios:
+            record_planarity(r, ring, hist, meta, 1, quantile)
+            ref.record(r)
+            assert planarity_limit(prm, hist, meta, 1) == ref.limit()
+            assert meta[1, W_COUNT] == len(ref.last) == hist[1].sum()
+            assert meta[1, W_QUANTILE] == ref.quantile_bin()
+        assert meta[0].tolist() == [0, 0, 0, 0] and not hist[0].any()       # level 0 untouched
+    assert planarity_limit(pca_params(PcaFlowOptions(max_eigen_ratio=0.004,
+                                                     eigen_ratio_factor=0.0)), hist, meta, 1) == 0.004
+
+
+def test_adaptive_planarity_limit_follows_the_noise_of_the_recording():
+    """Edges whose timestamps scatter by 0.6 px along the flow (4 ms at 150 px/s) are planes
+    thickened by noise, not corners: a fixed limit of 0.05 rejects a fifth of their events; the
+    adaptive one (the defaults: k = 3 times the lower quartile of the ratios of the last fits)
+    keeps them. Clean edges that cross each other (X-junctions) have a lower quartile far
+    below 0.05 / k: there the adaptive limit is the fixed one (but for the first fits, while
+    the window fills), and rejects the junctions."""
+    adaptive = PcaFlowOptions(max_eigen_ratio=0.05)
+    fixed = dataclasses.replace(adaptive, eigen_ratio_factor=0.0)
+    noisy, _, _ = moving_edges(60, 45, 25, 150, spacing_px=15, duration_s=0.5, jitter_us=4000,
+                               seed=1)
+    cover = {name: make_estimator("pca", 60, 45, pca=o).process(noisy).valid.mean()
+             for name, o in (("off", PcaFlowOptions(max_eigen_ratio=1.0)), ("fixed", fixed),
+                             ("adaptive", adaptive))}
+    assert cover["fixed"] < 0.85 * cover["off"]
+    assert cover["adaptive"] > 0.95 * cover["off"]
+    a, _, _ = moving_edges(60, 45, 20, 150, spacing_px=15, duration_s=0.5, seed=1)
+    b, _, _ = moving_edges(60, 45, 110, 120, spacing_px=13, duration_s=0.5, seed=2)
+    crossing = merge(a, b)[0]
+    got = {name: make_estimator("pca", 60, 45, pca=o).process(crossing)
+           for name, o in (("fixed", fixed), ("adaptive", adaptive))}
+    assert np.nanpercentile(got["adaptive"].planarity, 25) < 0.05 / 3
+    assert np.mean(got["adaptive"].reason != got["fixed"].reason) < 0.001
+    assert (got["fixed"].reason == Reason.PLANE_REJECTED).sum() > 0.2 * len(crossing)
 
 
 def _refired(ev, delay_us=25_000):
@@ -142,7 +199,8 @@ def test_surface_refresh_keeps_the_first_event_of_a_burst(filters):
     assert kept.sum() > 1000
     assert set(r.reason[src == 1][kept].tolist()) == {Reason.FILTERED_REFRACTORY}
     _assert_same(r, naive_pca(both, o, **filters), both)
-    off = make_estimator("pca", ev.width, ev.height, **filters).process(both)
+    off = make_estimator("pca", ev.width, ev.height, pca=PcaFlowOptions(surface_refresh_us=0),
+                         **filters).process(both)
     assert off.valid[src == 1].sum() > 100               # re-fires pass the 20 ms refractory
     assert not np.array_equal(off.vx[src == 0], alone.vx, equal_nan=True)
 
@@ -181,6 +239,12 @@ def test_chunking_does_not_change_the_result():
         np.testing.assert_array_equal(got.vx, whole.vx)
         np.testing.assert_array_equal(got.reason, whole.reason)
         np.testing.assert_array_equal(got.t_ref_us, whole.t_ref_us)
+    o = PcaFlowOptions(max_eigen_ratio=0.002, eigen_ratio_factor=3.0, eigen_ratio_window=40)
+    whole = estimate_flow(ev, pca=o)
+    for chunk in (1, 977):
+        got = estimate_flow(ev, chunk_events=chunk, pca=o)
+        np.testing.assert_array_equal(got.reason, whole.reason)
+        np.testing.assert_array_equal(got.planarity, whole.planarity)
     both, _ = _refired(ev)
     o = PcaFlowOptions(surface_refresh_us=40_000)
     whole = estimate_flow(both, pca=o)
@@ -275,38 +339,47 @@ def test_adaptive_time_scale_makes_the_flow_independent_of_the_time_unit():
 
 def test_stripes_lifetimes_on_the_simulator():
     """The paper's lifetime benchmark (Table 1) on the simulated two-stripes scene: the two
-    modes of the estimated lifetime are the two stripes' 1 / speed."""
+    modes of the estimated lifetime are the two stripes' 1 / speed. The slow (12 ms) stripe's
+    pixels fire again after the 20 ms refractory period: the refresh-free surface (the
+    default ``surface_refresh_us``) keeps each burst's first event; without it the surface
+    holds the latest, is not planar, and the planarity test rejects nearly all of that stripe
+    (the fast stripe's clean planes set the adaptive limit)."""
     sim = pytest.importorskip("pcaflow.datasets.sim.simulator")
     res = sim.simulate(sim.SimulatorOptions(scene="stripes", duration_s=0.6, seed=2))
+    bands = [np.abs(res.lifetime_s - b["lifetime_s"]) < 1e-6 for b in res.scene_info["bands"]]
+    signal = ~res.is_noise & np.isfinite(res.lifetime_s)
     r = make_estimator("pca", res.events.width, res.events.height).process(res.events)
-    ok = r.valid & ~res.is_noise & np.isfinite(res.lifetime_s)
+    ok = r.valid & signal
     rel = np.abs(r.lifetime_s[ok] - res.lifetime_s[ok]) / res.lifetime_s[ok]
-    assert ok.sum() > 20_000
-    assert np.median(rel) < 0.035                           # measured 0.030
-    bands = [b["lifetime_s"] for b in res.scene_info["bands"]]
-    for true_life in bands:                                 # 6 ms and 12 ms
-        near = np.abs(res.lifetime_s[ok] - true_life) < 1e-6
-        assert near.sum() > 0.2 * ok.sum()
-        # measured medians: -0.3 % (6 ms), +2.4 % (12 ms)
-        assert np.median(r.lifetime_s[ok][near]) == pytest.approx(true_life, rel=0.03)
+    assert np.median(rel) < 0.035                           # measured 0.020
+    for band, true_life in zip(bands, (0.006, 0.012)):
+        assert (ok & band).sum() > 20_000                   # 68 540 / 32 190
+        # measured medians: -0.3 % (6 ms), -0.3 % (12 ms)
+        assert np.median(r.lifetime_s[ok & band]) == pytest.approx(true_life, rel=0.03)
+    latest = make_estimator("pca", res.events.width, res.events.height,
+                            pca=PcaFlowOptions(surface_refresh_us=0)).process(res.events)
+    assert (latest.valid & signal & bands[1]).sum() < 0.05 * (ok & bands[1]).sum()   # 639
 
 
 @pytest.mark.realdata
 def test_real_stripes_lifetime_modes(shared_data):
     """The paper's real ``stripes`` recording (DVS128): two stripes whose lifetimes are 6 ms and
-    12 ms (paper §5.3: 5.35 ms is a 10.83 % error, 10.65 ms an 11.25 % one). Measured modes of
-    the estimated lifetime (0.1 ms bins): 6.15 ms and 12.45 ms."""
+    12 ms (paper §5.3: 5.35 ms is a 10.83 % error, 10.65 ms an 11.25 % one). The mode of each
+    band's lifetimes, as a kernel density estimate's (Silverman's bandwidth, 0.06 / 0.12 ms):
+    measured 6.22 ms and 11.48 ms. The paper's statistic, the fullest 0.1 ms bin, is not asserted:
+    the 12 ms band is a plateau from about 11.3 to 12.6 ms whose bins differ by a few per cent,
+    and over 200 bootstrap resamples of the band's events its fullest bin lies within 5 % of
+    12 ms in only a third of them (with the defaults; with the paper's Algorithm 1, 94 %)."""
     from pcaflow.datasets.registry import open_events
+    from pcaflow.flow.metrics import density_mode
     ev = open_events(shared_data / "lifetime" / "stripes.mat", sort=True).read()
     r = estimate_flow(ev)
     life_ms = r.lifetime_s[r.valid] * 1e3
-    assert r.valid.sum() > 80_000
+    assert r.valid.sum() > 80_000                                       # measured 89 181
     for true_ms, lo, hi in ((6.0, 4.5, 8.0), (12.0, 10.0, 14.5)):
         band = life_ms[(life_ms > lo) & (life_ms < hi)]
         assert len(band) > 0.25 * len(life_ms)
-        hist, edges = np.histogram(band, bins=np.arange(lo, hi, 0.1))
-        mode = edges[np.argmax(hist)] + 0.05
-        assert abs(mode / true_ms - 1) < 0.05
+        assert abs(density_mode(band) / true_ms - 1) < 0.05
 
 
 # ------------------------------------------------------------------------------- reasons

@@ -3,6 +3,8 @@ levels; kernels vs references, chunking, measured accuracy."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -77,6 +79,26 @@ def test_weighted_kernel_matches_reference(name, weighted):
     _assert_same(r, naive_weighted(ev, PcaFlowOptions(), weighted), ev)
     if weighted.fill_invalid and name == "rotating+noise":
         assert (r.reason == Reason.NO_REGULARIZATION_SUPPORT).any()
+
+
+#: the adaptive planarity limit with a short window, well above its floor on these streams
+ADAPTIVE = PcaFlowOptions(max_eigen_ratio=0.002, eigen_ratio_factor=3.0, eigen_ratio_window=40)
+
+
+@pytest.mark.parametrize("name", ["edges", "rotating+noise"])
+@pytest.mark.parametrize("method", ["pca-weighted", "pca-levels"])
+def test_adaptive_planarity_matches_reference(name, method):
+    """Each PCA fit of the regularized kernels has its window: one for the weighted flow's,
+    one per neighbourhood size for the levels'."""
+    ev = _streams()[name]
+    r = make_estimator(method, ev.width, ev.height, pca=ADAPTIVE).process(ev)
+    naive = naive_weighted(ev, ADAPTIVE, WeightedOptions()) if method == "pca-weighted" else \
+        naive_levels(ev, ADAPTIVE, LevelsOptions())
+    _assert_same(r, naive, ev)
+    fixed = make_estimator(method, ev.width, ev.height, pca=dataclasses.replace(
+        ADAPTIVE, eigen_ratio_factor=0.0)).process(ev)
+    if name == "rotating+noise":
+        assert not np.array_equal(r.reason, fixed.reason)
 
 
 @pytest.mark.parametrize("name", ["edges", "rotating+noise"])

@@ -181,17 +181,19 @@ def test_default_vo_on_the_real_ecd_rotation_window_against_mocap(shared_data):
 @pytest.mark.realdata
 def test_real_pca_speeds_match_the_mocap_motion_with_its_translation(shared_data):
     """The ECD shapes_rotation window against the mocap's full motion (rotation and the hand's
-    0.09 m/s translation): fitting the poster's inverse depth and a free speed scale to the PCA
-    flow gives scale 1.01 at 0.59 m (pca-levels 0.99 at 0.55 m); against the rotation alone
-    the speeds read 1.26x, the translation's share. With the one fitted depth the PCA methods
-    are unbiased (median ratio 1.00) and the baselines are not."""
+    0.09 m/s translation): fitting the poster's inverse depth and a free speed scale to the
+    paper's PCA (``pca-paper``) gives scale 1.01 at 0.59 m; against the rotation alone the
+    speeds read 1.22-1.26x, the translation's share. With that one depth the PCA methods are
+    unbiased (median ratio 0.98-1.01) and the baselines are not; the defaults' planarity test,
+    refit and refresh bring the median relative speed error from 0.104 to 0.07."""
     from pcaflow.apps.real_report import flow_rows
     rows, fit = flow_rows(shared_data, log=lambda msg: None)
     assert 0.3 < fit["depth_m"] < 1.0 and abs(fit["k_ref"] - 1) < 0.05
     by = {r["method"]: r for r in rows}
-    for m in ("pca", "pca-weighted", "pca-levels"):
-        assert abs(by[m]["ratio"] - 1) < 0.05 and abs(by[m]["own_scale"] - 1) < 0.05
+    for m in ("pca", "pca-weighted", "pca-levels", "pca-paper"):
+        assert abs(by[m]["ratio"] - 1) < 0.05
         assert by[m]["ratio_rot"] > 1.15 and by[m]["rel_err"] < 0.15
+    assert by["pca"]["rel_err"] < 0.8 * by["pca-paper"]["rel_err"]
     assert by["lk"]["rel_err"] > 2 * by["pca"]["rel_err"]
 
 

@@ -19,7 +19,6 @@ import numpy as np
 from pcaflow.datasets.sequence import Sequence
 from pcaflow.errors import CalibrationError, ConfigError, TrajectoryError
 from pcaflow.flow.chunk import FlowChunk
-from pcaflow.flow.options import PLANAR_PCA
 from pcaflow.flow.run import default_options, run_flow
 from pcaflow.vo.egomotion import EgoMotionEstimate, EgoMotionOptions
 from pcaflow.vo.frontend import VoFrontend, VoOptions, WindowRecord
@@ -75,18 +74,14 @@ VO_EGOMOTION = EgoMotionOptions(lmeds_iterations=50, irls_max_iterations=10, irl
 
 def default_vo_options(flow_method: str = "pca") -> dict:
     """The full configuration of a VO run with its defaults: ``vo``, ``egomotion``
-    (:data:`VO_EGOMOTION`) and the flow method's components; the PCA methods with the
-    ``+planar`` options (:data:`pcaflow.flow.options.PLANAR_PCA`: corner and burst estimates
-    rejected, each plane refitted on its inliers). On the 6-DoF simulation they halve the
-    robust rms of the normal-flow equations the ego-motion solves (pca 6.9 -> 3.2 px/s) and
-    the visual ATE (docs/algorithms.md). For ``pca`` the planarity test moves to the VO, which
+    (:data:`VO_EGOMOTION`) and the flow method's defaults (for the PCA methods: the planarity
+    test, the inlier refit and the refresh-free surface; on the 6-DoF simulation they halve the
+    robust rms of the normal-flow equations the ego-motion solves, pca 6.9 -> 3.2 px/s, and the
+    visual ATE: docs/algorithms.md). For ``pca`` the planarity test moves to the VO, which
     applies it per window with an event budget (``VoOptions.max_eigen_ratio``,
     ``min_planar_events``): the flow runs with ``max_eigen_ratio = 1`` and reports each
     estimate's ratio."""
     flow = default_options(flow_method)
-    for component, fields in PLANAR_PCA.items():
-        if component in flow:
-            flow[component] = dataclasses.replace(flow[component], **fields)
     vo = VoOptions(flow_method=flow_method)
     if flow_method == "pca":
         vo = dataclasses.replace(vo, max_eigen_ratio=flow["pca"].max_eigen_ratio)
