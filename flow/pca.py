@@ -398,49 +398,9 @@ def _masked_sums(flat, centre, wp, t, r, horizon_us, a, b, c, tol):
 @njit
 def _horizon_sums(flat, centre, wp, t, r, horizon_us):
     """Raw moment sums (as :func:`band_sums`) of the active events of the ``(2 r + 1)^2``
-    window with age ``<= horizon_us`` (float µs): :func:`_masked_sums` without the plane
-    (ages are >= 0, so its residual with ``a = b = c = 0`` is 0 and passes ``tol = inf``)."""
-    n = 0
-    sx = 0
-    sy = 0
-    st = 0
-    sxx = 0
-    sxy = 0
-    sxt = 0
-    syy = 0
-    syt = 0
-    stt = 0
-    for dy in range(-r, r + 1):
-        base = centre + dy * wp
-        rn = 0
-        rx = 0
-        rxx = 0
-        rt = 0
-        rxt = 0
-        rtt = 0
-        for dx in range(-r, r + 1):
-            age = t - flat[np.uint64(base + dx)]
-            on = float(age) <= horizon_us
-            w = 1 if on else 0
-            ag = age if on else 0
-            rn += w
-            rx += w * dx
-            rxx += w * dx * dx
-            rt += ag
-            rxt += dx * ag
-            rtt += ag * ag
-        n += rn
-        sx += rx
-        sy += dy * rn
-        st += rt
-        sxx += rxx
-        sxy += dy * rx
-        sxt += rxt
-        syy += dy * dy * rn
-        syt += dy * rt
-        stt += rtt
-    return (float(n), float(sx), float(sy), -1e-6 * float(st), float(sxx), float(sxy),
-            -1e-6 * float(sxt), float(syy), -1e-6 * float(syt), 1e-12 * float(stt))
+    window with age ``<= horizon_us`` (float µs): :func:`_masked_sums` without the plane (ages
+    are >= 0, so its residual with ``a = b = c = 0`` is 0 and passes ``tol = inf``)."""
+    return _masked_sums(flat, centre, wp, t, r, horizon_us, 0.0, 0.0, 0.0, math.inf)
 
 
 @njit
