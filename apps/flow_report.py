@@ -206,7 +206,7 @@ def run_flow_eval(out_md: Path, *, duration_s: float = 1.0, repeats: int = 3, se
         lines.append("")
     lines += ["The paper's \"Local Plane\" row is listed beside both our plane variants. "
               "Every PCA method runs the planarity test (a plane whose λmin/λmid is above "
-              "max(0.05, 3 × the lower quartile of the last 1000 fits' ratios) is rejected) on "
+              "max(0.02, 3 × the lower quartile of the last 1000 fits' ratios) is rejected) on "
               "the refresh-free surface (a pixel's re-fires within 40 ms of its previous event "
               "leave the surface alone) and takes the flow of a second fit on the consensus "
               "inliers. `-paper`: Algorithm 1 as printed, without the three "

@@ -329,7 +329,7 @@ def run_real_eval(out_md: Path, data: Path, log=print, progress=None) -> None:
           "gyro-only reference would see it: the translation adds about a quarter to the speeds "
           "here. One window constrains the joint fit weakly (the translation's field is a "
           "quarter of the rotation's): over bootstrap resamples of the estimates it spans "
-          "0.47-0.75 m for `pca-paper` and 1.01-1.63 m (scale 1.07-1.13) for the default `pca`, "
+          "0.47-0.75 m for `pca-paper` and 1.04-1.68 m (scale 1.08-1.14) for the default `pca`, "
           "whose planarity test keeps another subset of the edges; against the one field above, "
           "the default's speeds are within 3 % (median ratio) and closer (median relative "
           "error).", "",

@@ -134,15 +134,16 @@ class PcaFlowOptions:
       (``eigen_ratio_quantile``) of the ratios of the last ``eigen_ratio_window`` fits and
       ``k = eigen_ratio_factor`` (3): a recording whose edges are all thickened by timestamp
       noise and repeated firing (the real IMU_translBoxes: median ratio 0.31) raises the limit
-      to its own noise, where a fixed 0.05 would reject every plane; on the simulator and the
-      sharp ECD scenes ``k q`` stays below 0.05 nearly always, and the limit is the fixed one.
-      With the refresh and the refit below, held out of the tuning (1 s, pca, mean AAE against
-      the normal flow, the paper's Algorithm 1 -> the defaults): checkerboard translation seed 7
-      4.98 -> 2.21 deg, shapes translation seed 3 5.76 -> 4.31, cards 6-DoF seed 2 10.48 ->
-      5.01, DAVIS240C-preset boxes translation seed 4 9.50 -> 5.08; the real ECD
-      shapes_rotation window against the mocap's motion field, median relative speed error
-      0.104 -> 0.072 at coverage 0.177 -> 0.138 (docs/algorithms.md).
-      ``max_eigen_ratio = 1`` turns the test off, ``eigen_ratio_factor = 0`` fixes the limit.
+      to its own noise, where a fixed limit would reject every plane; on the simulator and the
+      sharp ECD scenes ``k q`` stays below the floor ``max_eigen_ratio`` (0.02) nearly always.
+      With the refresh and the refit below, on sequences not used to choose them (1 s, pca,
+      mean AAE against the normal flow, the paper's Algorithm 1 -> the defaults):
+      checkerboard rotation seed 11 5.41 -> 1.06 deg, shapes 6-DoF seed 12 5.91 -> 3.82,
+      DAVIS240C-preset cards translation seed 13 12.38 -> 4.78, DAVIS240C-preset boxes 6-DoF
+      seed 14 10.09 -> 4.67; the real ECD shapes_rotation window against the mocap's motion
+      field, median relative speed error 0.104 -> 0.073 at coverage 0.177 -> 0.125
+      (docs/algorithms.md). ``max_eigen_ratio = 1`` turns the test off,
+      ``eigen_ratio_factor = 0`` fixes the limit.
     * ``refit_inliers`` (on by default): the flow is that of a second PCA on the consensus
       inliers only (the paper uses the first fit). With the refresh-free surface it keeps the
       real speeds unbiased: median speed ratio against the mocap on the ECD window 0.979, 1.106
@@ -188,7 +189,7 @@ class PcaFlowOptions:
     horizon_lifetimes: float = 4.0    #: k: final fit over age <= k lifetimes (0 = off)
     min_horizon_us: int = 50_000      #: µs, lower bound of that horizon
     max_horizon_us: int = 1_000_000   #: µs, upper bound of that horizon
-    max_eigen_ratio: float = 0.05     #: planarity: the floor of the limit on l_min / l_mid (1 = off)
+    max_eigen_ratio: float = 0.02     #: planarity: the floor of the limit on l_min / l_mid (1 = off)
     eigen_ratio_factor: float = 3.0   #: k: reject above max(max_eigen_ratio, k q); 0 = fixed
     eigen_ratio_quantile: float = 0.25  #: q is this quantile of the recent fits' ratios
     eigen_ratio_window: int = 1000    #: number of recent fits whose ratios q is taken over

@@ -353,12 +353,12 @@ def test_stripes_lifetimes_on_the_simulator():
     rel = np.abs(r.lifetime_s[ok] - res.lifetime_s[ok]) / res.lifetime_s[ok]
     assert np.median(rel) < 0.035                           # measured 0.020
     for band, true_life in zip(bands, (0.006, 0.012)):
-        assert (ok & band).sum() > 20_000                   # 68 540 / 32 190
+        assert (ok & band).sum() > 20_000                   # 68 332 / 31 296
         # measured medians: -0.3 % (6 ms), -0.3 % (12 ms)
         assert np.median(r.lifetime_s[ok & band]) == pytest.approx(true_life, rel=0.03)
     latest = make_estimator("pca", res.events.width, res.events.height,
                             pca=PcaFlowOptions(surface_refresh_us=0)).process(res.events)
-    assert (latest.valid & signal & bands[1]).sum() < 0.05 * (ok & bands[1]).sum()   # 639
+    assert (latest.valid & signal & bands[1]).sum() < 0.05 * (ok & bands[1]).sum()   # 198
 
 
 @pytest.mark.realdata
@@ -366,7 +366,7 @@ def test_real_stripes_lifetime_modes(shared_data):
     """The paper's real ``stripes`` recording (DVS128): two stripes whose lifetimes are 6 ms and
     12 ms (paper §5.3: 5.35 ms is a 10.83 % error, 10.65 ms an 11.25 % one). The mode of each
     band's lifetimes, as a kernel density estimate's (Silverman's bandwidth, 0.06 / 0.12 ms):
-    measured 6.22 ms and 11.48 ms. The paper's statistic, the fullest 0.1 ms bin, is not asserted:
+    measured 6.22 ms and 11.45 ms. The paper's statistic, the fullest 0.1 ms bin, is not asserted:
     the 12 ms band is a plateau from about 11.3 to 12.6 ms whose bins differ by a few per cent,
     and over 200 bootstrap resamples of the band's events its fullest bin lies within 5 % of
     12 ms in only a third of them (with the defaults; with the paper's Algorithm 1, 94 %)."""
@@ -375,7 +375,7 @@ def test_real_stripes_lifetime_modes(shared_data):
     ev = open_events(shared_data / "lifetime" / "stripes.mat", sort=True).read()
     r = estimate_flow(ev)
     life_ms = r.lifetime_s[r.valid] * 1e3
-    assert r.valid.sum() > 80_000                                       # measured 89 181
+    assert r.valid.sum() > 80_000                                       # measured 85 439
     for true_ms, lo, hi in ((6.0, 4.5, 8.0), (12.0, 10.0, 14.5)):
         band = life_ms[(life_ms > lo) & (life_ms < hi)]
         assert len(band) > 0.25 * len(life_ms)

@@ -84,7 +84,6 @@ def default_vo_options(flow_method: str = "pca") -> dict:
     flow = default_options(flow_method)
     vo = VoOptions(flow_method=flow_method)
     if flow_method == "pca":
-        vo = dataclasses.replace(vo, max_eigen_ratio=flow["pca"].max_eigen_ratio)
         flow["pca"] = dataclasses.replace(flow["pca"], max_eigen_ratio=1.0)
     return {"vo": vo, "egomotion": VO_EGOMOTION, **flow}
 
