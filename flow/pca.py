@@ -148,12 +148,15 @@ def quantile_rank(quantile, count):
 
 
 @njit
-def record_planarity(ratio, ring, hist, meta, lv, quantile):
+def record_planarity(ratio, ring, hist, meta, lv, prm):
     """Add a tested planarity ratio (NaN: none, ignored) to level ``lv``'s window, dropping the
     oldest once it holds ``ring.shape[1]``, and move its quantile bin (the bin of the
-    :func:`quantile_rank`-th smallest ratio) by the counts of the bins it passes."""
-    if not ratio == ratio:
+    :func:`quantile_rank`-th smallest ratio) by the counts of the bins it passes. Nothing is
+    kept where the window cannot move the limit (a fixed limit, or the test off: the VO's
+    flow)."""
+    if not (ratio == ratio and prm[P_RATIO_FACTOR] > 0.0 and prm[P_MAX_RATIO] < 1.0):
         return
+    quantile = prm[P_RATIO_QUANTILE]
     n = ring.shape[1]
     v = ratio_bin(ratio)
     head = meta[lv, W_HEAD]
@@ -578,7 +581,7 @@ def _pca_flow_chunk(t, x, y, p, last_t, rate, clock, ref_on, ref_same, ref_opp, 
         sums = band_sums(flat, centre, wp, ti, -1, r, max_age)
         code, fx, fy, lt, nf, age_sum, ratio = fit_plane(sums, flat, centre, wp, ti, r, max_age,
                                                          prm, planarity_limit(prm, hist, meta, 0))
-        record_planarity(ratio, ring, hist, meta, 0, prm[P_RATIO_QUANTILE])
+        record_planarity(ratio, ring, hist, meta, 0, prm)
         planarity[i] = ratio
         reason[i] = code
         vx[i] = fx

@@ -35,8 +35,7 @@ import numpy as np
 
 from pcaflow._jit import njit
 from pcaflow.flow.filters import filter_event
-from pcaflow.flow.pca import (P_MAX_AGE, P_MAX_SPEED, P_MIN_SPEED, P_RATIO_QUANTILE, P_REFRESH,
-                              PAD, add_sums,
+from pcaflow.flow.pca import (P_MAX_AGE, P_MAX_SPEED, P_MIN_SPEED, P_REFRESH, PAD, add_sums,
                               band_sums, fit_plane, planarity_limit, record_planarity, ref_time,
                               write_surface)
 from pcaflow.flow.result import Reason
@@ -103,7 +102,7 @@ def weighted_flow_kernel(t, x, y, p, last_t, rate, clock, ref_on, ref_same, ref_
         sums = band_sums(flat, centre, wp, ti, -1, r, max_age)
         code, fx, fy, lt, nf, age_sum, ratio = fit_plane(sums, flat, centre, wp, ti, r, max_age,
                                                          prm, planarity_limit(prm, hist, meta, 0))
-        record_planarity(ratio, ring, hist, meta, 0, prm[P_RATIO_QUANTILE])
+        record_planarity(ratio, ring, hist, meta, 0, prm)
         if code == _OK:
             fvx[centre] = fx
             fvy[centre] = fy
@@ -206,7 +205,7 @@ def levels_flow_kernel(t, x, y, p, last_t, rate, clock, ref_on, ref_same, ref_op
             r_prev = rl
             c, fx, fy, lt, nf, age_sum, ratio = fit_plane(sums, flat, centre, wp, ti, rl, max_age,
                                                           prm, planarity_limit(prm, hist, meta, lv))
-            record_planarity(ratio, ring, hist, meta, lv, prm[P_RATIO_QUANTILE])
+            record_planarity(ratio, ring, hist, meta, lv, prm)
             if c == _OK:
                 sx += fx
                 sy += fy

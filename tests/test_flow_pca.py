@@ -135,7 +135,7 @@ def test_planarity_window_holds_the_quantile_of_the_last_ratios():
         ref = NaivePlanarityLimit(o)
         assert planarity_limit(prm, hist, meta, 1) == o.max_eigen_ratio   # empty: the floor
         for r in ratios:
-            record_planarity(r, ring, hist, meta, 1, quantile)
+            record_planarity(r, ring, hist, meta, 1, prm)
             ref.record(r)
             assert planarity_limit(prm, hist, meta, 1) == ref.limit()
             assert meta[1, W_COUNT] == len(ref.last) == hist[1].sum()
@@ -143,6 +143,11 @@ def test_planarity_window_holds_the_quantile_of_the_last_ratios():
         assert meta[0].tolist() == [0, 0, 0, 0] and not hist[0].any()       # level 0 untouched
     assert planarity_limit(pca_params(PcaFlowOptions(max_eigen_ratio=0.004,
                                                      eigen_ratio_factor=0.0)), hist, meta, 1) == 0.004
+    for off in (PcaFlowOptions(max_eigen_ratio=1.0), PcaFlowOptions(eigen_ratio_factor=0.0)):
+        ring, hist, meta = planarity_window(off)        # where the window cannot move the limit
+        for r in ratios:                                # it keeps nothing
+            record_planarity(r, ring, hist, meta, 0, pca_params(off))
+        assert not meta.any() and not hist.any()
 
 
 def test_adaptive_planarity_limit_follows_the_noise_of_the_recording():
