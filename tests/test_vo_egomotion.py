@@ -38,8 +38,9 @@ def _plane_points(rng, n):
     return x[keep], y[keep], rho[keep]
 
 
-def _random_depth_points(rng, n, cell=0.05):
-    """Random inverse depth per image cell (depth uniform in 1..5 m): the general model."""
+def _random_depth_points(rng, n, cell=EgoMotionOptions().cell_size_n):
+    """Random inverse depth per image cell of the general solver's size (depth uniform in
+    1..5 m): the general model."""
     x, y = mf.random_image_points(rng, n)
     keys, inv = np.unique(grid_cell_keys(x, y, cell), return_inverse=True)
     return x, y, 1.0 / rng.uniform(1.0, 5.0, len(keys))[inv]
@@ -427,7 +428,7 @@ def test_general_noise_free_random_depth_scene():
     assert _angle_deg(est.translation_direction, T_DIR) < 1e-4
     assert np.linalg.norm(est.omega_rad_s - OMEGA) < 1e-6
     cells = est.cells
-    truth = np.array([rho[np.flatnonzero(grid_cell_keys(x, y, 0.05) == k)[0]]
+    truth = np.array([rho[np.flatnonzero(grid_cell_keys(x, y, EgoMotionOptions().cell_size_n) == k)[0]]
                       for k in cells.key])
     assert np.allclose(cells.inverse_depth, truth * np.linalg.norm(V), rtol=1e-5)
 
@@ -450,6 +451,21 @@ def test_general_noisy_with_20_percent_outliers():
     assert not ls.valid or _angle_deg(ls.translation_direction, T_DIR) > 2 * max(t_err)
     assert np.linalg.norm(ls.omega_rad_s - OMEGA) > 5 * max(w_err)
 
+
+
+def test_general_prior_direction_is_a_candidate_not_a_bound():
+    """A wrong prior direction (the last window's, 90 deg off the truth) does not keep the
+    search near it: the whole sphere is searched with the prior as one more candidate."""
+    rng = np.random.default_rng(17)
+    x, y, rho = _random_depth_points(rng, 3000)
+    d = mf.synthetic_normal_flow(rng, x, y, rho, V, OMEGA, **NOISE)
+    wrong = np.cross(T_DIR, [0.0, 1.0, 0.0])
+    assert abs(_angle_deg(wrong, T_DIR) - 90.0) < 1e-6
+    free = _run(d, _opts("general"))
+    est = _run(d, _opts("general"), prior=MotionPrior(translation_direction=wrong))
+    assert est.valid
+    assert _angle_deg(est.translation_direction, T_DIR) < 1.5
+    assert _angle_deg(est.translation_direction, free.translation_direction) < 0.1
 
 @pytest.mark.slow
 def test_general_covariance_monte_carlo():

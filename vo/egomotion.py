@@ -102,10 +102,14 @@ class EgoMotionOptions:
     1.32 deg (ATE 0.92 -> 1.14 %), the windows it moves to the rotation model losing their
     translation.
     ``min_positive_depth``: a plane candidate must put this share of the events in front.
-    ``cell_size_n``: side of the general solver's depth cells (normalized units);
+    ``cell_size_n``: side of the general solver's depth cells (normalized units; 0.1 is about
+    20 px at 200 px focal length). Each cell's free depth also absorbs part of the flow's
+    errors and, with them, of the rotation (the bas-relief ambiguity), so finer cells cost
+    accuracy: simulator's boxes scene, 6-DoF, seeds 0-5, PCA flow, ``--vo-solver general``,
+    visual ATE % / rotation deg: 0.05 -> 5.71 / 5.85, 0.1 -> 2.88 / 2.35, 0.15 -> 3.70 / 2.60,
+    0.2 -> 3.69 / 2.13; DAVIS240C preset 0.05 -> 6.66 / 6.27, 0.1 -> 4.49 / 2.86.
     ``min_events_per_cell``: events of sparser cells are not used. ``sphere_directions``: coarse
     search grid (600 ~ 8 deg spacing); ``refine_levels``: pattern-search levels (step / 3 each);
-    ``prior_cone_deg``: with a prior direction, the search stays within this cone.
     """
 
     solver: str = "general"
@@ -125,11 +129,10 @@ class EgoMotionOptions:
     translation_f_quantile: float = 0.999999
     min_translation_share: float = 0.0
     min_positive_depth: float = 0.9
-    cell_size_n: float = 0.05
+    cell_size_n: float = 0.1
     min_events_per_cell: int = 5
     sphere_directions: int = 600
     refine_levels: int = 6
-    prior_cone_deg: float = 30.0
     direction_sigma_rad: float = 0.0
 
     def validate(self) -> "EgoMotionOptions":
@@ -154,7 +157,6 @@ class EgoMotionOptions:
                              ("translation_f_quantile", 0.0, 1.0),
                              ("min_translation_share", -1e-300, 1.0),
                              ("min_positive_depth", 0.5, 1.0), ("cell_size_n", 0.0, math.inf),
-                             ("prior_cone_deg", 0.0, 180.0),
                              ("direction_sigma_rad", -1e-300, 1.0)):
             v = getattr(self, name)
             _require(isinstance(v, (int, float)) and lo < v <= hi, name, v, f"in ({lo:g}, {hi:g}]")

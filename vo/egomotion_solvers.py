@@ -687,9 +687,11 @@ def solve_general(c, b, m, cell, n_cells, opts, prior_t=None) -> GeneralFit:
     """General scene, unknown depth: IRLS around a variable-projection search over the sphere.
 
     Each IRLS round: per-cell statistics with the current weights, coarse search over
-    ``opts.sphere_directions`` Fibonacci directions (only those within ``opts.prior_cone_deg``
-    of ``prior_t`` if given), pattern-search refinement of the 3 best separated minima, then new
-    robust weights from the residuals.
+    ``opts.sphere_directions`` Fibonacci directions plus ``prior_t`` if given (a candidate, not
+    a bound: a search kept within 30 deg of the last window's direction stayed 90-160 deg off
+    for 30 windows of the simulator's boxes scene, seed 5, after a first window of 518 events
+    started it wrong, even with the simulator's exact normal flow), pattern-search refinement of
+    the 3 best separated minima, then new robust weights from the residuals.
     """
     n = len(m)
     loss = opts.robust_loss
@@ -699,8 +701,7 @@ def solve_general(c, b, m, cell, n_cells, opts, prior_t=None) -> GeneralFit:
     spacing = float(np.sqrt(4.0 * np.pi / opts.sphere_directions))
     if prior_t is not None:
         prior_t = np.asarray(prior_t, float) / np.linalg.norm(prior_t)
-        dirs = np.concatenate([prior_t[None], dirs[dirs @ prior_t >= np.cos(np.radians(
-            opts.prior_cone_deg))]])
+        dirs = np.concatenate([prior_t[None], dirs])
     w = np.ones(n)
     t = None
     rounds = opts.general_irls_rounds if loss != "none" else 1
