@@ -453,6 +453,28 @@ def test_general_noisy_with_20_percent_outliers():
 
 
 
+def test_general_fits_the_rate_of_the_angular_velocity():
+    """A rotation that changes over the window (2 rad/s^2, as the simulator's 6-DoF motion):
+    exact with the rate fitted; a constant twist turns it into rotation error."""
+    rng = np.random.default_rng(18)
+    x, y, rho = _random_depth_points(rng, 3000)
+    order = np.argsort(x)         # times in x order, as under an edge sweeping the image
+    x, y, rho = x[order], y[order], rho[order]
+    alpha = np.array([1.2, -1.0, 1.3])
+    d = mf.synthetic_normal_flow(rng, x, y, rho, V, OMEGA, omega_rate=alpha)
+    est = _run(d, _opts("general"))
+    assert est.valid and _opts("general").omega_rate
+    # omega at the middle of the window's events (est.t_mid_us), not of the nominal window
+    truth = OMEGA + alpha * (est.t_mid_us - 10_000) * 1e-6
+    assert np.linalg.norm(est.omega_rad_s - truth) < 1e-6
+    assert _angle_deg(est.translation_direction, T_DIR) < 1e-4
+    const = _run(d, _opts("general", omega_rate=False))
+    assert np.linalg.norm(const.omega_rad_s - truth) > 0.01     # measured 0.017 rad/s
+    # a constant rotation: the rate comes out zero, the estimate is the constant model's
+    d0 = mf.synthetic_normal_flow(rng, x, y, rho, V, OMEGA)
+    assert np.linalg.norm(_run(d0, _opts("general")).omega_rad_s - OMEGA) < 1e-6
+
+
 def test_general_prior_direction_is_a_candidate_not_a_bound():
     """A wrong prior direction (the last window's, 90 deg off the truth) does not keep the
     search near it: the whole sphere is searched with the prior as one more candidate."""

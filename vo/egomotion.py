@@ -108,6 +108,18 @@ class EgoMotionOptions:
     accuracy: simulator's boxes scene, 6-DoF, seeds 0-5, PCA flow, ``--vo-solver general``,
     visual ATE % / rotation deg: 0.05 -> 5.71 / 5.85, 0.1 -> 2.88 / 2.35, 0.15 -> 3.70 / 2.60,
     0.2 -> 3.69 / 2.13; DAVIS240C preset 0.05 -> 6.66 / 6.27, 0.1 -> 4.49 / 2.86.
+    ``omega_rate``: the general solver also fits the angular velocity's rate of change over the
+    window, ``omega(t) = omega + alpha (t - t_mid)`` (3 more unknowns; ``omega`` is the value at
+    the window's middle). A twist that changes within the window leaves a structured residual
+    that the free depths turn into rotation error: on the simulator's boxes scene (6-DoF,
+    seed 0, windows 20-29, events placed at their flow's time) the exact motion field along the
+    PCA estimates' normals gives omega errors of 9-75 % with a constant twist and 2-6 % with
+    its rate; over seeds 0-5 with the simulator's exact normal flow the per-window omega error
+    falls from 4.4 to 1.0 % and the visual ATE / rotation from 2.02 % / 3.38 deg to 1.77 % /
+    1.25 deg, with the PCA flow (``--vo-solver general``) omega 14.5 -> 11.5 %, ATE 2.88 ->
+    2.60 %, rotation 2.35 -> 2.61 deg (DAVIS240C preset: 13.8 -> 11.7 %, 4.49 -> 4.25 %,
+    2.86 -> 3.77 deg; checkerboard plane seeds 0-2: 14.0 -> 9.5 %, 4.85 -> 3.94 %, 3.45 ->
+    2.44 deg).
     ``min_events_per_cell``: events of sparser cells are not used. ``sphere_directions``: coarse
     search grid (600 ~ 8 deg spacing); ``refine_levels``: pattern-search levels (step / 3 each);
     """
@@ -130,6 +142,7 @@ class EgoMotionOptions:
     min_translation_share: float = 0.0
     min_positive_depth: float = 0.9
     cell_size_n: float = 0.1
+    omega_rate: bool = True
     min_events_per_cell: int = 5
     sphere_directions: int = 600
     refine_levels: int = 6
@@ -137,6 +150,7 @@ class EgoMotionOptions:
 
     def validate(self) -> "EgoMotionOptions":
         _require(self.solver in SOLVERS, "solver", self.solver, f"one of {SOLVERS}")
+        _require(isinstance(self.omega_rate, bool), "omega_rate", self.omega_rate, "true or false")
         _require(self.robust_loss in S.LOSSES, "robust_loss", self.robust_loss,
                  f"one of {S.LOSSES}")
         _require(self.robust_k is None or (isinstance(self.robust_k, (int, float))
@@ -351,7 +365,11 @@ def estimate_window(xn, yn, vx_n, vy_n, t_us, options: EgoMotionOptions | None =
         return _planar_estimate(S.solve_planar(x, y, nx, ny, m, c, b, opts), prior, mask, common)
     ukeys, inv, counts = cells
     prior_t = None if prior is None else prior.translation_direction
-    fit = S.solve_general(c, b, m, inv, len(ukeys), opts, prior_t)
+    tau = None
+    if opts.omega_rate:     # omega at the estimate's t_mid_us
+        t0, t1 = _bounds(t)
+        tau = (t[idx].astype(float) - 0.5 * (t0 + t1)) * 1e-6
+    fit = S.solve_general(c, b, m, inv, len(ukeys), opts, prior_t, tau)
     cx = np.bincount(inv, weights=x, minlength=len(ukeys)) / counts
     cy = np.bincount(inv, weights=y, minlength=len(ukeys)) / counts
     depths = CellDepths(ukeys, cx, cy, counts, fit.sigma_cells, fit.active)
@@ -368,8 +386,8 @@ def _with_rotation_fallback(est: EgoMotionEstimate, rotation, mask) -> EgoMotion
     if est.reason != EgoReason.TRANSLATION_UNOBSERVABLE or rotation is None:
         return est
     cov = np.full((6, 6), np.nan)
-    cov[:3, :3] = rotation.cov
-    return dataclasses.replace(est, omega_rad_s=rotation.theta, v=np.full(3, np.nan),
+    cov[:3, :3] = rotation.cov[:3, :3]      # (with omega's rate: its block, marginalized)
+    return dataclasses.replace(est, omega_rad_s=rotation.theta[:3], v=np.full(3, np.nan),
                                covariance=cov, translation_direction=None, cells=None,
                                plane_candidates=(), plane_normal=None, ambiguous=False,
                                n_inliers=int(rotation.inliers.sum()),

@@ -536,33 +536,35 @@ class CellProblem:
         self.n_cells = n_cells
         F = np.concatenate([
             (w[:, None, None] * c[:, :, None] * c[:, None, :]).reshape(-1, 9),
-            (w[:, None, None] * c[:, :, None] * b[:, None, :]).reshape(-1, 9),
+            (w[:, None, None] * c[:, :, None] * b[:, None, :]).reshape(-1, 3 * b.shape[1]),
             (w * m)[:, None] * c], axis=1)
         S = np.stack([np.bincount(cell, weights=F[:, q], minlength=n_cells)
                       for q in range(F.shape[1])], axis=1)
+        q = b.shape[1]
         self.Ccc = S[:, :9].reshape(-1, 3, 3)
-        self.Ccb = S[:, 9:18].reshape(-1, 3, 3)
-        self.Ccm = S[:, 18:]
+        self.Ccb = S[:, 9:9 + 3 * q].reshape(-1, 3, q)
+        self.Ccm = S[:, 9 + 3 * q:]
         self.Bbb = b.T @ (w[:, None] * b)
         self.Bbm = b.T @ (w * m)
         self.mm = float(w @ (m * m))
         self.eps = 1e-10 * np.trace(self.Ccc, axis1=1, axis2=2) + 1e-300
-        self.ridge = 1e-12 * np.trace(self.Bbb) * np.eye(3)
+        self.ridge = 1e-12 * np.trace(self.Bbb) * np.eye(b.shape[1])
 
     def evaluate(self, T: np.ndarray, rounds: int = 6):
         """Cost (K,), omega (K, 3), sigma (K, J) and active cells (K, J) for directions T (K, 3)."""
         K, J = len(T), self.n_cells
         saa = (T[:, :, None] * T[:, None, :]).reshape(K, 9) @ self.Ccc.reshape(J, 9).T
-        g = (T @ self.Ccb.transpose(1, 0, 2).reshape(3, 3 * J)).reshape(K, J, 3)
+        q = self.Ccb.shape[2]
+        g = (T @ self.Ccb.transpose(1, 0, 2).reshape(3, q * J)).reshape(K, J, q)
         s = T @ self.Ccm.T
         ok = saa > self.eps
         safe = np.where(ok, saa, 1.0)
-        gg = (g[..., :, None] * g[..., None, :]).reshape(K, J, 9)
+        gg = (g[..., :, None] * g[..., None, :]).reshape(K, J, q * q)
         gs = g * s[..., None]
         act = ok
         for _ in range(rounds):
             inv = np.where(act, 1.0 / safe, 0.0)
-            N = self.Bbb + self.ridge - np.einsum("kj,kjq->kq", inv, gg).reshape(K, 3, 3)
+            N = self.Bbb + self.ridge - np.einsum("kj,kjq->kq", inv, gg).reshape(K, q, q)
             rhs = self.Bbm - np.einsum("kj,kjx->kx", inv, gs)
             omega = np.linalg.solve(N, rhs[..., None])[..., 0]
             gw = (g @ omega[..., None])[..., 0]
@@ -662,13 +664,14 @@ def general_covariance(c, b, cell, n_cells, t, sigma_cells, active, r, w, dpsi):
     act_ev = active[cell]
     jt = np.concatenate([b, np.where(act_ev, sigma_cells[cell], 0.0)[:, None] * (c @ E)], axis=1)
     ja = np.where(act_ev, a, 0.0)
-    n, p = len(r), 5 + int(active.sum())
+    P = b.shape[1] + 2
+    n, p = len(r), P + int(active.sum())
     q = (w * r) ** 2 * (n / max(n - p, 1))
 
     def blocks(h):
         Htt = jt.T @ (h[:, None] * jt)
         Hts = np.stack([np.bincount(cell, weights=h * ja * jt[:, k], minlength=n_cells)
-                        for k in range(5)], axis=0)
+                        for k in range(P)], axis=0)
         Hss = np.bincount(cell, weights=h * ja * ja, minlength=n_cells)
         return Htt, Hts[:, active], Hss[active]
 
@@ -683,7 +686,7 @@ def general_covariance(c, b, cell, n_cells, t, sigma_cells, active, r, w, dpsi):
     return (cov + cov.T) / 2.0, E, cond
 
 
-def solve_general(c, b, m, cell, n_cells, opts, prior_t=None) -> GeneralFit:
+def solve_general(c, b, m, cell, n_cells, opts, prior_t=None, tau=None) -> GeneralFit:
     """General scene, unknown depth: IRLS around a variable-projection search over the sphere.
 
     Each IRLS round: per-cell statistics with the current weights, coarse search over
@@ -692,8 +695,14 @@ def solve_general(c, b, m, cell, n_cells, opts, prior_t=None) -> GeneralFit:
     for 30 windows of the simulator's boxes scene, seed 5, after a first window of 518 events
     started it wrong, even with the simulator's exact normal flow), pattern-search refinement of
     the 3 best separated minima, then new robust weights from the residuals.
+
+    ``tau`` (n,): the events' times from the window's middle (s); given, the rotational rows
+    ``b`` gain ``tau b`` for the angular velocity's rate (``omega + alpha tau``), which the
+    covariance marginalizes; ``GeneralFit.omega`` is the value at the middle.
     """
     n = len(m)
+    if tau is not None:
+        b = np.concatenate([b, tau[:, None] * b], axis=1)
     loss = opts.robust_loss
     k = opts.robust_k if opts.robust_k is not None else DEFAULT_K[loss]
     floor = 1e-12 * max(float(np.sqrt(np.mean(m * m))), 1e-300)
@@ -727,13 +736,17 @@ def solve_general(c, b, m, cell, n_cells, opts, prior_t=None) -> GeneralFit:
     w, dpsi = robust_weights(r / scale, loss, k)
     inliers = np.abs(r) <= opts.inlier_sigma * scale
     n_act = int(act.sum())
-    F, significant, rot = translation_f_test(b, m, inliers, r, n_act + 2, n_act + 5, opts)
+    # against rotation only with the same omega(t): the test is of the translation alone
+    F, significant, rot = translation_f_test(b, m, inliers, r, n_act + 2, n_act + 2 + b.shape[1],
+                                             opts)
     share = np.nan
     if significant:
         share = translation_share(b @ omega, sig[cell] * (c @ t), inliers)
         significant = not share < opts.min_translation_share
     try:
-        cov5, E, cond = general_covariance(c, b, cell, n_cells, t, sig, act, r, w, dpsi)
+        covq, E, cond = general_covariance(c, b, cell, n_cells, t, sig, act, r, w, dpsi)
+        sel = [0, 1, 2, covq.shape[0] - 2, covq.shape[0] - 1]
+        cov5 = covq[np.ix_(sel, sel)]
         T6 = np.zeros((6, 5))
         T6[:3, :3] = np.eye(3)
         T6[3:, 3:] = E
@@ -756,4 +769,4 @@ def solve_general(c, b, m, cell, n_cells, opts, prior_t=None) -> GeneralFit:
                                                    f"{cond:.3g} > {opts.max_condition:.3g}")
     elif not (np.all(np.isfinite(omega)) and np.all(np.isfinite(cov))):
         status = Status(EgoReason.NUMERICAL_FAILURE, "non-finite estimate or covariance")
-    return GeneralFit(omega, t, cov, sig, act, r, w, scale, inliers, cond, F, rotation, status)
+    return GeneralFit(omega[:3], t, cov, sig, act, r, w, scale, inliers, cond, F, rotation, status)

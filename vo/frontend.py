@@ -415,10 +415,12 @@ class VoFrontend:
         n_full = max(1, span // w_us)
         planar = dataclasses.replace(self.ego, solver="planar")
         # a residual scale needs no fine direction search: a third of the sphere grid and of
-        # the IRLS rounds (the probe then costs ~0.15 s per window instead of ~0.45 s)
+        # the IRLS rounds (the probe then costs ~0.15 s per window instead of ~0.45 s); both
+        # scene models with a constant twist, so that the ratio compares the scenes only
         general = dataclasses.replace(self.ego, solver="general",
                                       sphere_directions=max(20, self.ego.sphere_directions // 3),
-                                      general_irls_rounds=max(1, self.ego.general_irls_rounds // 3))
+                                      general_irls_rounds=max(1, self.ego.general_irls_rounds // 3),
+                                      omega_rate=False)
         ratios = []
         for j in np.unique(np.linspace(0, n_full - 1, min(n_full, _PROBE_WINDOWS)).round().astype(int)):
             sel = k == j

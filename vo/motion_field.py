@@ -175,7 +175,8 @@ def synthetic_normal_flow(rng: np.random.Generator, xn, yn, inv_depth, v, omega,
                           t0_us: int = 0, duration_us: int = 20_000,
                           magnitude_noise: float = 0.0, direction_noise_rad: float = 0.0,
                           outlier_fraction: float = 0.0,
-                          outlier_scale: float | None = None) -> SyntheticNormalFlow:
+                          outlier_scale: float | None = None,
+                          omega_rate=None) -> SyntheticNormalFlow:
     """Normal flow of the motion field MF-2 along random gradient directions, with noise.
 
     Each point gets a gradient direction ``n`` uniform on the circle; the measured normal flow
@@ -183,7 +184,10 @@ def synthetic_normal_flow(rng: np.random.Generator, xn, yn, inv_depth, v, omega,
     turned by ``N(0, direction_noise_rad^2)``. A fraction ``outlier_fraction`` of the points
     (chosen at random) get instead a random direction and a magnitude uniform in
     ``[0, outlier_scale]`` (default: twice the largest true flow speed). Times are uniform in
-    ``[t0_us, t0_us + duration_us]``, sorted. Inputs are not modified.
+    ``[t0_us, t0_us + duration_us]``, sorted. ``omega_rate`` (3,), rad/s^2: the angular
+    velocity changes over the window, ``omega + omega_rate (t - t_mid)`` (``omega`` at the
+    middle ``t_mid``; the flow's reported ``ux``, ``uy`` are those at the middle). Inputs are
+    not modified.
     """
     x = np.array(xn, float)
     y = np.array(yn, float)
@@ -205,6 +209,13 @@ def synthetic_normal_flow(rng: np.random.Generator, xn, yn, inv_depth, v, omega,
         ang = rng.uniform(0.0, 2.0 * np.pi, n_out)
         vx[idx], vy[idx] = mag * np.cos(ang), mag * np.sin(ang)
     t_us = np.sort(rng.integers(t0_us, t0_us + duration_us + 1, n)).astype(np.int64)
+    if omega_rate is not None:
+        tau = (t_us - (t0_us + duration_us / 2.0)) * 1e-6
+        ax, ay = motion_field(x, y, 0.0, np.zeros(3), np.asarray(omega_rate, float))
+        dm = tau * (np.cos(theta) * ax + np.sin(theta) * ay)
+        keep = ~outlier
+        vx[keep] += dm[keep] * np.cos(theta_meas[keep])
+        vy[keep] += dm[keep] * np.sin(theta_meas[keep])
     return SyntheticNormalFlow(x, y, vx, vy, t_us, rho, ux, uy, outlier)
 
 
