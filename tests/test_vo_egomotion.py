@@ -462,17 +462,17 @@ def test_general_fits_the_rate_of_the_angular_velocity():
     x, y, rho = x[order], y[order], rho[order]
     alpha = np.array([1.2, -1.0, 1.3])
     d = mf.synthetic_normal_flow(rng, x, y, rho, V, OMEGA, omega_rate=alpha)
-    est = _run(d, _opts("general"))
-    assert est.valid and _opts("general").omega_rate
+    est = _run(d, _opts("general", omega_rate=True))
+    assert est.valid
     # omega at the middle of the window's events (est.t_mid_us), not of the nominal window
     truth = OMEGA + alpha * (est.t_mid_us - 10_000) * 1e-6
     assert np.linalg.norm(est.omega_rad_s - truth) < 1e-6
     assert _angle_deg(est.translation_direction, T_DIR) < 1e-4
-    const = _run(d, _opts("general", omega_rate=False))
+    const = _run(d, _opts("general"))
     assert np.linalg.norm(const.omega_rad_s - truth) > 0.01     # measured 0.017 rad/s
     # a constant rotation: the rate comes out zero, the estimate is the constant model's
     d0 = mf.synthetic_normal_flow(rng, x, y, rho, V, OMEGA)
-    assert np.linalg.norm(_run(d0, _opts("general")).omega_rad_s - OMEGA) < 1e-6
+    assert np.linalg.norm(_run(d0, _opts("general", omega_rate=True)).omega_rad_s - OMEGA) < 1e-6
 
 
 def test_general_prior_direction_is_a_candidate_not_a_bound():

@@ -97,12 +97,14 @@ def test_joined_trajectory_is_close_to_the_single_run(runs, sim):
 
 
 def test_the_join_checks_a_general_choice_as_the_single_run_does(sim):
-    """``scene_model_ratio`` 1 makes the probe take the general model on the plane; its
-    windows then disagree far beyond their covariances (chi-square ratio about 20), so the
+    """``scene_model_ratio`` 1 makes the probe take the general model on the plane, and
+    ``max_chi2_ratio`` 1 makes its windows disagree beyond what the check accepts (the general
+    solver's chi-square ratio is above the planar solver's on the simulator's planes), so the
     join, like run_vo, keeps a planar pass over the recording: the planar solver's run, bit
     for bit, and says so. One shard: the general pass runs once."""
     cfg = default_vo_options()
-    cfg["vo"] = dataclasses.replace(cfg["vo"], scene_model_ratio=1.0, use_imu=False)
+    cfg["vo"] = dataclasses.replace(cfg["vo"], scene_model_ratio=1.0, max_chi2_ratio=1.0,
+                                    use_imu=False)
     _, last, _ = bj.time_range(str(sim))
     joined, _, plan = run_vo_sharded(lambda: open_sequence(sim), cfg, 10_000_000,
                                      warmup_us=WARMUP_US, last_us=last)

@@ -119,7 +119,10 @@ class EgoMotionOptions:
     1.25 deg, with the PCA flow (``--vo-solver general``) omega 14.5 -> 11.5 %, ATE 2.88 ->
     2.60 %, rotation 2.35 -> 2.61 deg (DAVIS240C preset: 13.8 -> 11.7 %, 4.49 -> 4.25 %,
     2.86 -> 3.77 deg; checkerboard plane seeds 0-2: 14.0 -> 9.5 %, 4.85 -> 3.94 %, 3.45 ->
-    2.44 deg).
+    2.44 deg). Off by default: on the real ECD shapes_rotation window (a hand-held rotation,
+    four 20 ms windows) the general solver's rotation error against the mocap rises from 13.9
+    to 31.1 % with it; the simulator's sinusoidal 6-DoF motion accelerates much faster than
+    that hand.
     ``min_events_per_cell``: events of sparser cells are not used. ``sphere_directions``: coarse
     search grid (600 ~ 8 deg spacing); ``refine_levels``: pattern-search levels (step / 3 each);
     """
@@ -142,7 +145,7 @@ class EgoMotionOptions:
     min_translation_share: float = 0.0
     min_positive_depth: float = 0.9
     cell_size_n: float = 0.1
-    omega_rate: bool = True
+    omega_rate: bool = False
     min_events_per_cell: int = 5
     sphere_directions: int = 600
     refine_levels: int = 6

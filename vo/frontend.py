@@ -47,17 +47,19 @@ class VoOptions:
     and the general model, and the scene is taken as not one plane (``general``) where the
     median ratio of their robust residual scales, planar over general, is at least the
     threshold ``scene_model_ratio``, else ``planar``. ``scene_model_ratio``: the planar /
-    general residual ratio from which ``auto`` takes the general model. The per-cell depths of the general model absorb
-    part of the flow's (spatially correlated) errors, so the ratio exceeds 1 on planes too:
-    medians 1.16-1.27 on the simulated 6-DoF and translation planes, 1.23-1.44 on the real ECD
-    poster and shapes windows, 1.58 / 1.70 on the real ECD boxes windows (the two models on the
-    same events: those in the general model's dense cells), 1.29-2.87 on the simulator's boxes
-    scene (seeds 2, 1, 0); fewer than three probe windows with enough events keep ``planar``.
-    The choice is right about the scene but not yet about the result: on the boxes scene with
-    the simulator's exact normal flow the general model gives ATE 1.0 % / rotation 0.53 deg
-    (seed 0; planar 2.3 % / 3.5 deg), with the PCA flow 6.6 % / 4.0 deg (planar 5.0 % / 3.9
-    deg; seed 1: general 2.8 % / 3.4 deg, planar 9.0 % / 5.3 deg), and the general windows
-    disagree 34-63x beyond their covariances, so :func:`pcaflow.vo.pipeline.run_vo` checks a
+    general residual ratio from which ``auto`` takes the general model. The per-cell depths
+    of the general model absorb part of the flow's (spatially correlated) errors, so the ratio
+    exceeds 1 on planes too: medians 1.04-1.33 on the simulated checkerboard planes (every
+    motion, both sensors), 1.11-1.47 on the real ECD poster, shapes and dynamic windows,
+    1.18 / 1.62 on the real ECD boxes windows (the two models on the same events: those in the
+    general model's dense cells), 1.08-2.36 on the simulator's boxes scene; fewer than three
+    probe windows with enough events keep ``planar``. The choice is right about the scene but
+    not yet about the result: on the boxes scene (seeds 0-5) the general solver
+    (``--vo-solver general``) gives visual ATE 2.88 % / rotation 2.35 deg on average (planar
+    5.34 % / 3.80 deg), but its windows disagree 10-22x beyond their covariances (planar 0.6x),
+    as they do on planes (18-55x on checkerboard seeds 0-2, where it gives 3.9-6.2 % /
+    2.6-5.0 deg against the planar 0.5-0.7 % / 0.5-0.7 deg), so
+    :func:`pcaflow.vo.pipeline.run_vo` checks a
     general choice on its result and keeps the planar run there. Rotation-only or translating is
     decided per window either way (``EgoMotionOptions``: ``translation_f_quantile``,
     ``min_translation_share``). ``baselines``: measured keyframe gaps (1 = k -> k+1; 2 adds
@@ -121,8 +123,8 @@ class VoOptions:
     graph (how much more the windows' relative poses disagree than their covariances allow)
     the IMU is not fused and ``vo`` warns. Measured: the planar solver 0.56-0.85 on the
     simulator's plane and box scenes and 0.02-0.52 on the real ECD and IMU_translBoxes
-    recordings; the general solver 22-63 (plane and box scenes), where the fused rotation was
-    14-70 deg against 3-9 deg visual.
+    recordings; the general solver 10-22 on the box scene and 18-55 on planes, covariances
+    an IMU must not be weighed against.
     ``plane_normal_gain``: planar solver, the tracker's ``normal_gain``: the smallest gain with
     which the tracked plane normal moves towards each window's own (a Kalman gain from the two
     normals' variances when larger); the k -> k+1 twist, the long baselines and the bridges are

@@ -114,10 +114,9 @@ def run_vo(seq: Sequence, config: dict | None = None,
     (:func:`~pcaflow.vo.fusion.chi2_ratio` above ``vo.max_chi2_ratio``), the recording is run
     again with the planar model, and the result whose windows agree better is kept
     (``VoResult.scene_check`` says which and why; the second pass calls no hooks: its flow is
-    the first's). The probe's residual ratio alone misjudges planes: on a DAVIS240C-preset
-    6-DoF plane (seed 9) it reached 1.69 over 3 probe windows, beyond the 1.6 from which it
-    takes the general model, and the general solver there gave 8.4 % ATE and 9.9 deg
-    (chi-square ratio 43; the planar run kept instead: 0.99 % / 1.40 deg, ratio 1.2).
+    the first's). The check guards a probe that takes a plane for a general scene: on the
+    simulator's planes the general solver's windows disagree 18-55x beyond their covariances
+    and its ATE is 6-12x the planar solver's (:class:`~pcaflow.vo.frontend.VoOptions`).
     """
     cfg = dict(config or default_vo_options())
     vo: VoOptions = cfg.pop("vo").validate()
