@@ -526,7 +526,8 @@ class CellProblem:
     - m_i`` for event ``i`` in cell ``j``, ``t`` the unit translation direction and
     ``sigma_j = rho_j |v| >= 0`` (1/s). For fixed ``t`` the cost ``sum w r^2`` is quadratic in
     ``(omega, sigma)``; eliminating each ``sigma_j`` in closed form leaves 3x3 normal equations
-    in omega built from per-cell sums (``sum w c c^T``, ``sum w c b^T``, ``sum w c m``), so one
+    in omega (6x6 with its rate: ``b`` then has the 6 columns ``(b, tau b)``) built from
+    per-cell sums (``sum w c c^T``, ``sum w c b^T``, ``sum w c m``), so one
     evaluation costs O(cells), not O(events), and many ``t`` are evaluated at once.
     Positivity: cells whose ``sigma_j`` comes out negative are clamped to 0 and omega re-solved
     (active set, a few rounds), which makes ``-t`` (all depths negative) as bad as no translation.
@@ -551,7 +552,9 @@ class CellProblem:
         self.ridge = 1e-12 * np.trace(self.Bbb) * np.eye(b.shape[1])
 
     def evaluate(self, T: np.ndarray, rounds: int = 6):
-        """Cost (K,), omega (K, 3), sigma (K, J) and active cells (K, J) for directions T (K, 3)."""
+        """Cost (K,), omega (K, q), sigma (K, J) and active cells (K, J) for directions T (K, 3);
+        ``q`` the columns of ``b``: 3 (omega), or 6 (omega and its rate, ``solve_general``'s
+        ``tau``)."""
         K, J = len(T), self.n_cells
         saa = (T[:, :, None] * T[:, None, :]).reshape(K, 9) @ self.Ccc.reshape(J, 9).T
         q = self.Ccb.shape[2]
@@ -656,7 +659,8 @@ def _event_residuals(c, b, m, cell, t, omega, sigma_cells):
 
 
 def general_covariance(c, b, cell, n_cells, t, sigma_cells, active, r, w, dpsi):
-    """Sandwich covariance (5x5) of ``(omega, dt)`` with the cell depths marginalized (Schur
+    """Sandwich covariance (q+2 square) of ``(omega, dt)`` (``omega`` the q rotational unknowns
+    of ``b``'s columns) with the cell depths marginalized (Schur
     complement), from per-cell blocks; ``dt`` in the tangent basis of ``t``. Also returns the
     equilibrated condition of the Schur complement."""
     E = tangent_basis(t)
