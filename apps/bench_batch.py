@@ -1,10 +1,11 @@
 """``pcaflow bench batch``: the speed-up of ``pcaflow batch`` with 2 workers against 1, and what
 the batch costs per job against a plain loop.
 
-Six simulated 6-DoF checkerboard sequences of 2 s (seeds 0-5, about 2.5 M events each) times
-two configurations (``vo.window_us`` 20 and 40 ms) make 12 jobs, each running flow, VO and
-evaluation. Three
-ways of running them are timed, each in a fresh process from its start to its end (imports,
+Six simulated 6-DoF checkerboard sequences (seeds 0-5, about 1.3 M events per second of
+sequence) times two configurations (``vo.window_us`` 20 and 40 ms) make 12 jobs, each running
+flow, VO and evaluation; one grid of sequences of 2 s and one of 6 s, because Ray's start and
+shutdown cost the same whatever the jobs' length. Three
+ways of running each grid are timed, each in a fresh process from its start to its end (imports,
 Ray's start and shutdown, the workers' start-up and numba's first calls, the status files and
 the report included), in turn, ``repeats`` times:
 
@@ -106,9 +107,27 @@ def _task_seconds(out: Path) -> float:
     return sum(json.loads(p.read_text())["metrics"]["task_s"] for p in out.glob("*/*/status.json"))
 
 
-def bench_batch(n_sequences: int = 6, duration_s: float = 2.0, repeats: int = 3,
-                workdir: str | None = None, log=print, progress=None) -> dict:
-    out = {"environment": f"{environment_line()}; commit {commit()}"}
+def bench_batch(n_sequences: int = 6, durations_s: tuple[float, ...] = (2.0, 6.0),
+                repeats: int = 3, workdir: str | None = None, log=print,
+                progress=None) -> dict:
+    """One grid of ``n_sequences`` x 2 configurations per sequence duration in ``durations_s``
+    (:func:`bench_grid`): Ray's start and shutdown are a fixed cost, so the whole run's
+    speed-up grows with the jobs' length toward the speed-up of the jobs between them."""
+    out = {"environment": f"{environment_line()}; commit {commit()}", "grids": {}}
+    steps = 3 * repeats * len(durations_s)
+    for g, duration_s in enumerate(durations_s):
+        def sub(k, n, what, g=g, duration_s=duration_s):
+            if progress is not None:
+                progress(g * 3 * repeats + k, steps, f"{duration_s:g} s grid: {what}")
+        out["grids"][duration_s] = bench_grid(n_sequences, duration_s, repeats, workdir, log,
+                                              sub)
+    return out
+
+
+def bench_grid(n_sequences: int, duration_s: float, repeats: int, workdir: str | None,
+               log=print, progress=None) -> dict:
+    """The three kinds of run on one grid of ``n_sequences`` sequences of ``duration_s``."""
+    out: dict = {}
     with tempfile.TemporaryDirectory(dir=workdir) as d:
         root = Path(d)
         paths = [root / "sims" / f"s{k}" for k in range(n_sequences)]
@@ -118,7 +137,7 @@ def bench_batch(n_sequences: int = 6, duration_s: float = 2.0, repeats: int = 3,
         spec.write_text(SPEC.format(sequences=", ".join(f'"{p}"' for p in paths)))
         n_jobs = 2 * n_sequences
         events = 2 * sum(counts)
-        log(f"grid: {n_sequences} simulated 6-DoF checkerboard sequences of {duration_s} s "
+        log(f"{duration_s:g} s grid: {n_sequences} simulated 6-DoF checkerboard sequences of {duration_s} s "
             f"({sum(counts):,} events) x 2 configurations = {n_jobs} jobs (flow, vo, eval); "
             f"each run a fresh process, {repeats} runs of each in turn")
         runs: dict[str, list] = {"loop": [], "1": [], "2": []}
@@ -163,9 +182,9 @@ def bench_batch(n_sequences: int = 6, duration_s: float = 2.0, repeats: int = 3,
             f"{med_of(kind, 'shutdown_s'):.1f} s, the jobs between them "
             f"{med_of(kind, 'run_s'):.1f} s; jobs' own seconds in the workers "
             f"{med_of(kind, 'task_s'):.1f} s")
-        log(f"{name}: median {med[kind]:.1f} s (runs {walls}), {n_jobs / med[kind]:.2f} jobs/s, "
+        log(f"{duration_s:g} s grid, {name}: median {med[kind]:.1f} s (runs {walls}), {n_jobs / med[kind]:.2f} jobs/s, "
             f"{events / med[kind] / 1e6:.2f} M events/s{extra}")
-    log(f"speed-up 2 workers / 1 worker: {speedup:.2f}x, {run_speedup:.2f}x between Ray's "
+    log(f"{duration_s:g} s grid: speed-up 2 workers / 1 worker: {speedup:.2f}x, {run_speedup:.2f}x between Ray's "
         f"start and shutdown (2 workers / loop: "
         f"{med['loop'] / med['2']:.2f}x); overhead per job (batch with 1 worker - loop) / "
         f"{n_jobs}: {per_job:.2f} s; work per job with 2 workers sharing the cores "

@@ -21,6 +21,7 @@ BENCHES = {
            "the whole VO pipeline (read, filter, flow, ego-motion, fusion) against real time"),
     "batch": ("pcaflow.apps.bench_batch", "bench_batch",
               "pcaflow batch with 2 workers against 1 on 6 sequences x 2 configurations "
+              "(sequences of 2 s and of 6 s) "
               "(speed-up, jobs/s, events/s), and its overhead per job against a plain loop"),
     "simulate": ("pcaflow.apps.bench_simulate", "bench_simulate",
                  "pcaflow simulate at 1280x720 (imx636): events/s and peak RSS at two durations"),
@@ -73,5 +74,5 @@ def run(args) -> int:
 QUICK = {"io": {"size_mb": 20, "repeats": 3, "rss_size_mb": 0, "aedat2_events": 1_000_000},
          "flow": {"duration_s": 0.2, "repeats": 2, "memory_events": 0},
          "vo": {"duration_s": 0.4, "repeats": 1},
-         "batch": {"n_sequences": 2, "duration_s": 0.3, "repeats": 1},
+         "batch": {"n_sequences": 2, "durations_s": (0.3,), "repeats": 1},
          "simulate": {"durations_s": (0.01, 0.02)}}
