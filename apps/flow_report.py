@@ -242,15 +242,20 @@ def run_flow_eval(out_md: Path, *, duration_s: float = 1.0, repeats: int = 3, se
                f"{duration_s} s each; seeds and scenes no default was tuned on (the tuning set: "
                "docs/algorithms.md); cards and boxes have depth and occlusions. Against the normal "
                "flow, signal events. *Off / near edge*: events more / less than 2 px from an "
-               "occlusion boundary (`near_edge` of the simulator). There the simulator's normal "
-               "flow is the motion field of the surface seen at the pixel projected on that "
-               "surface's texture gradient, while the event is made by the boundary, whose normal "
-               "is another: *own normal* = median ||u| / (u_full · u/|u|) − 1|, the estimate's "
-               "speed against the true motion along the estimate's own direction, which is the "
-               "constraint the ego-motion uses. *At t_ref*: off the boundaries, against the "
-               "normal flow at the estimate's reference time (as in Table 2): most of the "
-               "magnitude error at the event's time is the plane's lag behind an edge whose "
-               "speed changes.", "",
+               "occlusion boundary (`near_edge` of the simulator); the normal flow of an event "
+               "made by an edge between two surfaces sweeping its pixel (a boundary or a crease) "
+               "is that edge's motion across itself (docs/formats.md). *Own normal* = median "
+               "||u| / (u_full · u/|u|) − 1|, the estimate's speed against the true motion along "
+               "the estimate's own direction, which is the constraint the ego-motion uses. *At "
+               "t_ref*: off the boundaries, against the normal flow at the estimate's reference "
+               "time (as in Table 2): most of the magnitude error at the event's time is the "
+               "plane's lag behind an edge whose speed changes. The `natural` texture (1/f "
+               "noise, features down to 3 px) has no edges: a pixel's last events belong to "
+               "different intensity levels, so the surface of active events is not a plane, "
+               "every method's direction is that of the structure at its neighbourhood's scale "
+               "rather than the point gradient the truth takes (the own-normal column: the "
+               "speeds along it are consistent), and no method reaches the edge scenes' "
+               "errors there.", "",
                "| sequence | method | coverage | rel. AEPE / AAE ° (all) | off edge: rel. AEPE / AAE ° | off edge at t_ref: rel. AEPE / rel. magnitude | near edge: share, rel. AEPE / AAE ° | own normal off / near edge |",
                "|---|---|---|---|---|---|---|---|"]
         for r in rows:

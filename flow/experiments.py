@@ -279,7 +279,8 @@ def reference_table(runs: dict[str, MethodRun], events: EventArray, reference_s:
 #: Sequences no default was chosen on (the PCA defaults were tuned on other seeds and scenes,
 #: docs/algorithms.md): (scene, motion, seed, sensor preset). Two with depth and occlusion.
 HELD_OUT = (("checkerboard", "rotation", 11, "ideal"), ("shapes", "6dof", 12, "ideal"),
-            ("cards", "translation", 13, "davis240c"), ("boxes", "6dof", 14, "davis240c"))
+            ("cards", "translation", 13, "davis240c"), ("boxes", "6dof", 14, "davis240c"),
+            ("natural", "6dof", 15, "davis240c"))
 
 
 @dataclasses.dataclass

@@ -278,3 +278,51 @@ def scene_of(res):
     from pcaflow.datasets.sim import simulator
     renderer, _, _ = simulator._scene(res.options, simulator._rngs(res.options.seed))
     return renderer.scene
+
+
+def edge_made(res, scene, i) -> tuple[int, int] | None:
+    """The two surfaces event ``i``'s pixel sees at the render samples before and after it, by
+    the naive ray caster, if they differ (an edge between them swept across the pixel: the
+    event is the edge's), else None."""
+    t = (int(res.events.t[i]) - res.options.t0_us) * 1e-6
+    ts = res.sample_times_s
+    k = min(max(int(np.searchsorted(ts, t, side="right")) - 1, 0), len(ts) - 2)
+    ray = res.camera.undistortion_lut()[res.events.y[i], res.events.x[i]]
+    s0, s1 = (scene_hit(scene, *pose_P(res.motion, ts[j]), ray)[0] for j in (k, k + 1))
+    return (s0, s1) if s0 != s1 else None
+
+
+def edge_normal_flow(res, scene, i, surfaces_seen, h=1e-5, samples=2001):
+    """``(normal flow (2,) px/s, distance px)`` of the finite rectangle edge of
+    ``surfaces_seen`` whose image passes nearest event ``i``'s pixel: the edge sampled densely
+    in 3-D, projected through the lens (OpenCV) at the event's time; its normal in pixels from
+    the neighbouring samples' tangent, its motion across itself from central differences of
+    the nearest sample's projection. None if neither surface has a finite edge in view."""
+    t = (int(res.events.t[i]) - res.options.t0_us) * 1e-6
+    px = np.array([float(res.events.x[i]), float(res.events.y[i])])
+    R, c = pose_P(res.motion, t)
+    best = None
+    for k in surfaces_seen:
+        if not np.all(np.isfinite(scene.rectangles[k].bounds_m)):
+            continue            # the background plane: no edge
+        corners = scene.rectangles[k].corners_m()
+        for m in range(4):
+            a, b = corners[m], corners[(m + 1) % 4]
+            pts = a + np.linspace(0.0, 1.0, samples)[:, None] * (b - a)
+            pc = (pts - c) @ R
+            if np.any(pc[:, 2] <= 1e-6):
+                continue
+            uv = opencv_project(res.camera, pc)
+            j = int(np.argmin(np.hypot(*(uv - px).T)))
+            dist = float(np.hypot(*(uv[j] - px)))
+            if best is None or dist < best[0]:
+                lo, hi = max(j - 1, 0), min(j + 1, samples - 1)
+                best = (dist, pts[j], uv[hi] - uv[lo])
+    if best is None:
+        return None
+    dist, p, tangent = best
+    n = np.array([-tangent[1], tangent[0]]) / np.hypot(*tangent)
+    after = lens_project(*pose_P(res.motion, t + h), p, res.camera)
+    before = lens_project(*pose_P(res.motion, t - h), p, res.camera)
+    speed = float((after - before) @ n) / (2 * h)
+    return speed * n, dist

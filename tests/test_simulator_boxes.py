@@ -10,9 +10,9 @@ import sys
 import numpy as np
 import pytest
 
-from naive_simulator import (ECD_K, RADTAN, SMALL, pick_events as _pick, scene_of as _scene_of,
-                             lens_project, pose_P, render_scene, scene_hit,
-                             scene_max_displacement, scene_value)
+from naive_simulator import (ECD_K, RADTAN, SMALL, edge_made, edge_normal_flow,
+                             pick_events as _pick, scene_of as _scene_of, lens_project, pose_P,
+                             render_scene, scene_hit, scene_max_displacement, scene_value)
 from pcaflow.calib import CameraModel
 from pcaflow.datasets.sim import motion as sim_motion
 from pcaflow.datasets.sim import render as sim_render
@@ -123,6 +123,8 @@ def test_flow_is_the_displacement_of_the_seen_3d_point(sim_boxes):
     h = 1e-5
     faces = 0
     for i in _pick(len(res.events), 300, seed=2):
+        if not res.is_noise[i] and edge_made(res, scene, i):
+            continue        # the flow of the edge's owner (the next test)
         k, _, p, _, t = _seen(res, scene, i)
         faces += k > 0
         before = lens_project(*pose_P(res.motion, t - h), p, res.camera)
@@ -151,7 +153,7 @@ def test_normal_flow_from_the_rendered_gradient_of_the_seen_face(sim_boxes):
 
         x, y = float(res.events.x[i]), float(res.events.y[i])
         around = [L(x + e, y), L(x - e, y), L(x, y + e), L(x, y - e)]
-        if len({k for k, _ in around} | {int(res.surface[i])}) > 1:
+        if len({k for k, _ in around} | {int(res.surface[i])}) > 1 or edge_made(res, scene, i):
             continue
         g = np.array([around[0][1] - around[1][1], around[2][1] - around[3][1]]) / (2 * e)
         if np.hypot(*g) < 1e-3:
@@ -161,6 +163,27 @@ def test_normal_flow_from_the_rendered_gradient_of_the_seen_face(sim_boxes):
                                    atol=1e-3 * np.hypot(*u))
         checked += 1
     assert checked > 100
+
+
+def test_an_edge_swept_across_the_pixel_gives_the_edge_normal_flow(sim_boxes):
+    """An event whose pixel sees another surface at the render samples around it was made by
+    the edge between the two (an occlusion boundary or a crease) sweeping the pixel: its normal
+    flow is that edge's motion across itself, from OpenCV projections of the edge's 3-D points
+    at nearby times, not the texture's normal flow of the surface seen."""
+    res, scene = sim_boxes, _scene_of(sim_boxes)
+    sig = np.flatnonzero(~res.is_noise)
+    checked = near = 0
+    for i in sig[_pick(len(sig), 6000, seed=4)]:
+        seen = edge_made(res, scene, i)
+        if seen is None:
+            continue
+        expected, dist = edge_normal_flow(res, scene, i, seen)
+        near += dist <= 0.5          # the edge is at the pixel (within a sample's motion)
+        got = res.normal_flow_px_s[i]
+        err = np.hypot(*(got - expected)) / np.hypot(*expected)
+        checked += 1
+        assert err < 0.01, (i, seen, got, expected, dist)
+    assert checked > 40 and near == checked
 
 
 def test_plane_scenes_see_surface_zero():

@@ -11,8 +11,9 @@ import sys
 import numpy as np
 import pytest
 
-from naive_simulator import (ECD_K, RADTAN, SMALL, lens_project, pick_events as _pick, pose_P,
-                             render_scene, scene_hit, scene_of as _scene_of)
+from naive_simulator import (ECD_K, RADTAN, SMALL, edge_made, edge_normal_flow, lens_project,
+                             pick_events as _pick, pose_P, render_scene, scene_hit,
+                             scene_of as _scene_of)
 from pcaflow.calib import CameraModel
 from pcaflow.datasets.sim import motion as sim_motion
 from pcaflow.datasets.sim import render as sim_render
@@ -104,6 +105,8 @@ def test_flow_is_the_displacement_of_the_seen_3d_point(sim_cards):
     lut = res.camera.undistortion_lut()
     h, on_cards = 1e-5, 0
     for i in _pick(len(res.events), 300, seed=2):
+        if not res.is_noise[i] and edge_made(res, scene, i):
+            continue        # the flow of the card's edge (the next test)
         t = (int(res.events.t[i]) - res.options.t0_us) * 1e-6
         k, _, p = scene_hit(scene, *pose_P(res.motion, t), lut[res.events.y[i], res.events.x[i]])
         on_cards += k > 0
@@ -111,6 +114,26 @@ def test_flow_is_the_displacement_of_the_seen_3d_point(sim_cards):
         after = lens_project(*pose_P(res.motion, t + h), p, res.camera)
         np.testing.assert_allclose(res.flow_px_s[i], (after - before) / (2 * h), rtol=1e-5, atol=1e-4)
     assert on_cards > 30
+
+
+def test_a_card_edge_swept_across_the_pixel_gives_its_normal_flow(sim_cards):
+    """Events made by a card's outline sweeping their pixel (another surface seen at the
+    render samples before and after): the normal flow is the outline's motion across itself
+    (OpenCV projections of the card's edge at nearby times), the card's motion, not the
+    texture's of whichever surface the pixel sees at the event."""
+    res, scene = sim_cards, _scene_of(sim_cards)
+    sig = np.flatnonzero(~res.is_noise)
+    checked = 0
+    for i in sig[_pick(len(sig), 6000, seed=5)]:
+        seen = edge_made(res, scene, i)
+        if seen is None:
+            continue
+        expected, dist = edge_normal_flow(res, scene, i, seen)
+        got = res.normal_flow_px_s[i]
+        assert dist <= 0.5 and np.hypot(*(got - expected)) < 0.01 * np.hypot(*expected), (
+            i, seen, got, expected, dist)
+        checked += 1
+    assert checked > 40
 
 
 @pytest.mark.parametrize("motion", sim_motion.MOTIONS)

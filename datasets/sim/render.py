@@ -410,6 +410,134 @@ def _edge_distance_kernel(x, y, rays, jac_inv, pinhole, fx, fy, R, c, frame, bou
         out[n] = best
 
 
+@njit
+def _surface_id_kernel(x, y, rays, R, c, frame, bounds, group_sphere, group_range, out):
+    """Surface id (-1: none) that pixel ``(x[n], y[n])`` sees from pose ``R[n]``, ``c[n]``."""
+    consts = np.empty((frame.shape[0], 3))
+    group_consts = np.empty((group_sphere.shape[0], 4))
+    for n in range(x.shape[0]):
+        xn = rays[y[n], x[n], 0]
+        yn = rays[y[n], x[n], 1]
+        dx = R[n, 0, 0] * xn + R[n, 0, 1] * yn + R[n, 0, 2]
+        dy = R[n, 1, 0] * xn + R[n, 1, 1] * yn + R[n, 1, 2]
+        dz = R[n, 2, 0] * xn + R[n, 2, 1] * yn + R[n, 2, 2]
+        _surface_constants(frame, group_sphere, c[n, 0], c[n, 1], c[n, 2], consts, group_consts)
+        out[n], _, _, _ = _nearest_hit(frame, bounds, group_sphere, group_range, consts,
+                                       group_consts, dx, dy, dz)
+
+
+@njit(inline="always")
+def _segment_distance(px, py, ax, ay, bx, by):
+    """``(distance, u)``: from ``(px, py)`` to the segment from ``(ax, ay)`` to ``(bx, by)``,
+    and the parameter in [0, 1] of the segment's point nearest it."""
+    ex = bx - ax
+    ey = by - ay
+    ee = ex * ex + ey * ey
+    u = 0.0 if ee == 0.0 else min(1.0, max(0.0, ((px - ax) * ex + (py - ay) * ey) / ee))
+    qx = ax + u * ex - px
+    qy = ay + u * ey - py
+    return math.sqrt(qx * qx + qy * qy), u
+
+
+@njit
+def _boundary_kernel(x, y, rays, jac, jac_inv, pinhole, R, c, v, w, fx, fy, frame, bounds,
+                     s0, s1, flow_out, grad_out, flow_n_out, grad_n_out, owner_out):
+    """Ground truth of events made by an edge between two surfaces crossing their pixel (the
+    pixel sees surface ``s0[n]`` before the event and ``s1[n]`` after it: an occlusion
+    boundary or a crease).
+
+    The edge is the one of the two rectangles' finite edges nearest the pixel's ray in the
+    image (a 3-D segment projects to a segment in undistorted normalized coordinates), of the
+    rectangle it belongs to, the owner. Writes the motion (Longuet-Higgins & Prazdny) of the
+    edge's point nearest the pixel in the image (at most one sample's motion away) as the flow,
+    and the edge's unit normal (normalized coordinates) as the gradient, so that the normal
+    flow is the edge's motion across itself; per pixel through the lens at the pixel as in
+    :func:`_groundtruth_kernel` (the flow by ``jac``, the normal as a gradient by
+    ``jac_inv^T``). The point's own motion, not that of the owner's plane along the pixel's
+    ray: at a face seen nearly edge-on that plane meets the ray far from the edge.
+    ``owner_out[n]``: the owner, or -1 where neither rectangle has a finite edge in front of
+    the camera (the outputs of that event are left unchanged). Poses and twists per event as
+    for :func:`_groundtruth_kernel`."""
+    for n in range(x.shape[0]):
+        xi = x[n]
+        yi = y[n]
+        xn = rays[yi, xi, 0]
+        yn = rays[yi, xi, 1]
+        best = math.inf
+        owner = -1
+        tx = 0.0
+        ty = 0.0
+        ex = 0.0
+        ey = 0.0
+        ez = 0.0
+        for side in range(2):
+            k = s0[n] if side == 0 else s1[n]
+            if k < 0 or (side == 1 and k == s0[n]):
+                continue
+            a0, a1, b0, b1 = bounds[k, 0], bounds[k, 1], bounds[k, 2], bounds[k, 3]
+            if not (math.isfinite(a0) and math.isfinite(a1) and math.isfinite(b0)
+                    and math.isfinite(b1)):
+                continue
+            # the corners in order around the rectangle, projected
+            ux = np.empty(4)
+            uy = np.empty(4)
+            uz = np.empty(4)
+            front = np.empty(4, np.bool_)
+            for m in range(4):
+                a = a0 if m == 0 or m == 3 else a1
+                b = b0 if m < 2 else b1
+                qx = frame[k, 0, 0] + a * frame[k, 1, 0] + b * frame[k, 2, 0] - c[n, 0]
+                qy = frame[k, 0, 1] + a * frame[k, 1, 1] + b * frame[k, 2, 1] - c[n, 1]
+                qz = frame[k, 0, 2] + a * frame[k, 1, 2] + b * frame[k, 2, 2] - c[n, 2]
+                X = R[n, 0, 0] * qx + R[n, 1, 0] * qy + R[n, 2, 0] * qz
+                Y = R[n, 0, 1] * qx + R[n, 1, 1] * qy + R[n, 2, 1] * qz
+                Z = R[n, 0, 2] * qx + R[n, 1, 2] * qy + R[n, 2, 2] * qz
+                front[m] = Z > 1e-9
+                ux[m] = X / Z if front[m] else 0.0
+                uy[m] = Y / Z if front[m] else 0.0
+                uz[m] = Z
+            for m in range(4):
+                j = (m + 1) % 4
+                if not (front[m] and front[j]):
+                    continue
+                dist, u = _segment_distance(xn, yn, ux[m], uy[m], ux[j], uy[j])
+                if dist < best:
+                    best, owner = dist, k
+                    tx, ty = ux[j] - ux[m], uy[j] - uy[m]
+                    # the edge point seen at parameter u of the image segment (perspective:
+                    # 3-D parameter u Z_m / ((1 - u) Z_j + u Z_m))
+                    lam = u * uz[m] / ((1.0 - u) * uz[j] + u * uz[m])
+                    ez = (1.0 - lam) * uz[m] + lam * uz[j]
+                    ex = ux[m] + u * (ux[j] - ux[m])
+                    ey = uy[m] + u * (uy[j] - uy[m])
+        owner_out[n] = -1
+        tnorm = math.sqrt(tx * tx + ty * ty)
+        if owner < 0 or tnorm == 0.0:
+            continue
+        owner_out[n] = owner
+        # the motion of the edge point (image ex, ey; depth ez) nearest the pixel's ray
+        fux = (-v[n, 0] + ex * v[n, 2]) / ez + ex * ey * w[n, 0] - (1.0 + ex * ex) * w[n, 1] + ey * w[n, 2]
+        fuy = (-v[n, 1] + ey * v[n, 2]) / ez + (1.0 + ey * ey) * w[n, 0] - ex * ey * w[n, 1] - ex * w[n, 2]
+        gxn = -ty / tnorm
+        gyn = tx / tnorm
+        flow_n_out[n, 0] = fux
+        flow_n_out[n, 1] = fuy
+        grad_n_out[n, 0] = gxn
+        grad_n_out[n, 1] = gyn
+        if pinhole:
+            flow_out[n, 0] = fx * fux
+            flow_out[n, 1] = fy * fuy
+            grad_out[n, 0] = gxn / fx
+            grad_out[n, 1] = gyn / fy
+        else:
+            J = jac[yi, xi]
+            Ji = jac_inv[yi, xi]
+            flow_out[n, 0] = J[0, 0] * fux + J[0, 1] * fuy
+            flow_out[n, 1] = J[1, 0] * fux + J[1, 1] * fuy
+            grad_out[n, 0] = gxn * Ji[0, 0] + gyn * Ji[1, 0]
+            grad_out[n, 1] = gxn * Ji[0, 1] + gyn * Ji[1, 1]
+
+
 @njit(inline="always")
 def _hit_at(R, n, frame, bounds, group_sphere, group_range, consts, group_consts, xn, yn):
     """``(surface id, depth)`` along normalized ray ``(xn, yn)`` from pose ``n`` of ``R``."""
@@ -627,6 +755,58 @@ class SceneRenderer:
                                   float(step_px), int(directions), EDGE_SPAN_PX, EDGE_DEPTH_JUMP,
                                   out[sl])
         return out.astype(np.float32)
+
+    def surface_ids(self, x: np.ndarray, y: np.ndarray, t_s: np.ndarray) -> np.ndarray:
+        """Surface id (N,) int64 that each pixel ``(x, y)`` sees at its time ``t_s`` (s)."""
+        n = len(x)
+        out = np.empty(n, np.int64)
+        xi = np.asarray(x, np.intp)
+        yi = np.asarray(y, np.intp)
+        a = self.arrays
+        for i in range(0, n, _GT_CHUNK):
+            sl = slice(i, min(n, i + _GT_CHUNK))
+            R, c, _, _ = self.motion.state(t_s[sl])
+            _surface_id_kernel(xi[sl], yi[sl], self.rays, R, c, a["frame"], a["bounds"],
+                               a["group_sphere"], a["group_range"], out[sl])
+        return out
+
+    def boundary_groundtruth(self, x: np.ndarray, y: np.ndarray, t_s: np.ndarray,
+                             before_s: np.ndarray, after_s: np.ndarray, gt: dict) -> np.ndarray:
+        """Replace, in ``gt`` (:meth:`groundtruth` of the same events), the flow and gradient
+        of the events made by an edge crossing their pixel, and return their mask (N,) bool.
+
+        An event at ``t_s`` rendered between the samples at ``before_s`` and ``after_s`` whose
+        pixel sees another surface at each is made by the edge between those surfaces
+        sweeping across the pixel centre (within one sample's motion, at most
+        ``max_px_per_sample``), not by the texture of the surface it sees at ``t_s``: its
+        normal flow is that edge's motion across itself (:func:`_boundary_kernel`). The depth
+        and surface id stay those of the surface seen at ``t_s``."""
+        n = len(x)
+        mask = np.zeros(n, bool)
+        if len(self.scene.rectangles) == 1 or n == 0:
+            return mask
+        s0 = self.surface_ids(x, y, before_s)
+        s1 = self.surface_ids(x, y, after_s)
+        idx = np.flatnonzero(s0 != s1)
+        if idx.size == 0:
+            return mask
+        xi = np.asarray(x, np.intp)[idx]
+        yi = np.asarray(y, np.intp)[idx]
+        cols = ("flow_px_s", "grad_px", "flow_normalized_s", "grad_normalized")
+        sub = {k: np.ascontiguousarray(gt[k][idx]) for k in cols}
+        owner = np.empty(len(idx), np.int64)
+        a = self.arrays
+        for i in range(0, len(idx), _GT_CHUNK):
+            sl = slice(i, min(len(idx), i + _GT_CHUNK))
+            R, c, v, w = self.motion.state(np.asarray(t_s)[idx[sl]])
+            _boundary_kernel(xi[sl], yi[sl], self.rays, self.jac, self.jac_inv, self.pinhole,
+                             R, c, v, w, self.fx, self.fy, a["frame"], a["bounds"],
+                             s0[idx[sl]], s1[idx[sl]], sub["flow_px_s"][sl], sub["grad_px"][sl],
+                             sub["flow_normalized_s"][sl], sub["grad_normalized"][sl], owner[sl])
+        for k in cols:
+            gt[k][idx] = sub[k]
+        mask[idx[owner >= 0]] = True
+        return mask
 
     def flow_and_gradient(self, x: np.ndarray, y: np.ndarray, t_s: np.ndarray):
         """Motion field (N, 2) px/s and log-intensity gradient (N, 2) 1/px at events."""

@@ -641,6 +641,15 @@ class _Run:
             raise _no_ray(self.opt, float("nan"))
         if isinstance(self.renderer, sim_render.SceneRenderer):
             edge = self.renderer.edge_distance_px(events.x, events.y, t_ev)
+            # an edge between two surfaces swept across the pixel between the samples around
+            # a signal event: the event is the edge's, not the texture's (noise: never)
+            ts = self.sample_times_s
+            before, after = t_ev.copy(), t_ev.copy()
+            if ts is not None and len(ts) > 1:
+                sig = np.flatnonzero(source == 0)
+                k = np.clip(np.searchsorted(ts, t_ev[sig], side="right") - 1, 0, len(ts) - 2)
+                before[sig], after[sig] = ts[k], ts[k + 1]
+            self.renderer.boundary_groundtruth(events.x, events.y, t_ev, before, after, gt)
         else:
             edge = np.full(len(events), np.inf, np.float32)
         flow, normal, lifetime = normal_flow_and_lifetime(gt["flow_px_s"], gt["grad_px"])
