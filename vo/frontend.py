@@ -91,7 +91,15 @@ class VoOptions:
     / 0.61 / 0.46. On the real ECD windows: shapes_rotation against the mocap 8.6 -> 6.4 %
     (0.15), but the fast boxes_rotation, against its 2 ms rotation-only estimate, 0.1 ->
     13.7 % (0.15; its first window's translation then passes the F-test) and poster_rotation
-    1.0 -> 3.7 % (0.18: 0.3 % and 1.3 %). The cause is not found.
+    1.0 -> 3.7 % (0.18: 0.3 % and 1.3 %). Where the cost lies (same preset, seeds 0-5): the
+    simulator's normal flow with independent 3 % speed and 1.5 deg direction noise at PCA's
+    events gives the lens and the pinhole the same result (0.23 / 0.25 and 0.23 / 0.23), so
+    the VO's geometry is exact; that flow in place of PCA's at the outer events alone
+    (normalized radius above 0.8, 9 % of the lens's flow events, 0.6 % of the pinhole's) brings
+    the lens run to the pinhole's (0.90 / 0.96 -> 0.59 / 0.59; pinhole 0.59 / 0.64), although
+    the outer estimates' speed and direction errors match the inner ones' in median, 90th and
+    99th percentile. Their errors are correlated (along an edge, over time), and the outer
+    events carry the most leverage on the rotation; no weighting that undoes it is known.
     ``flow_delay_lifetimes``, ``max_flow_delay_us``: an event's flow describes the edge over the
     support behind it, so it is assigned to the window of its flow's time, not of ``t``: the
     PCA methods report that time (``t_ref_us``, the centroid of the fit's support; median 1.66
