@@ -8,6 +8,9 @@ cent), good enough to run the visual odometry; a calibration file replaces it.
 
 from __future__ import annotations
 
+import os
+from pathlib import Path
+
 from pcaflow.calib.camera import CameraModel
 from pcaflow.errors import ConfigError
 
@@ -44,3 +47,23 @@ def default_davis_camera(chip: str, width: int, height: int,
         raise ConfigError(f"lens focal length must be positive, got {focal_mm} mm")
     f_px = focal_mm * 1000.0 / pitch
     return CameraModel(width, height, f_px, f_px, (width - 1) / 2.0, (height - 1) / 2.0)
+
+
+def recording_camera(path: str | os.PathLike, chip: str | None, width: int, height: int,
+                     lens_focal_mm: float | None = None, lens_key: str | None = None):
+    """The calibration of an iniVation recording read without one: ``calib.txt`` beside the
+    file (ECD layout), else the nominal camera of ``chip`` (:func:`default_davis_camera`; the
+    lens from ``lens_focal_mm``, read from the recording's ``lens_key``, else
+    :data:`DEFAULT_LENS_MM`). Returns ``(camera or None, where it came from)``: None for a chip
+    of unknown pixel pitch."""
+    beside = Path(path).parent / "calib.txt"
+    if beside.is_file():
+        from pcaflow.calib import load_ecd_calib
+        return load_ecd_calib(beside, width=width, height=height), os.fspath(beside)
+    if chip is None or pixel_pitch_um(chip) is None:
+        return None, f"none (no pixel pitch known for chip {chip or 'unnamed'})"
+    cam = default_davis_camera(chip, width, height, lens_focal_mm)
+    focal = DEFAULT_LENS_MM if lens_focal_mm is None else lens_focal_mm
+    lens = f"{focal} mm lens from '{lens_key}'" if lens_key else f"default {DEFAULT_LENS_MM} mm lens"
+    return cam, (f"nominal {chip} camera: {lens}, {pixel_pitch_um(chip)} um pixels, "
+                 f"f = {cam.fx:.1f} px, centre ({cam.cx}, {cam.cy})")

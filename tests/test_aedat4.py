@@ -137,6 +137,28 @@ def test_sequence_extras(davis, dvx):
     assert len(aedat4.open_sequence(dvx).extra["triggers"]) == 0
 
 
+def test_camera_is_the_nominal_one_of_the_named_chip_or_a_calib_beside(davis, dvx, tmp_path):
+    """DV names the camera of each stream (``DAVIS346_00000104``, ``DVXplorer_DXB00010``): a
+    DAVIS346 gets the nominal pinhole of its 18.5 um pixels behind the default 4.5 mm lens
+    (f = 4500 / 18.5 px, centre of the array), as an AEDAT 2.0 DAVIS recording does; a chip of
+    unknown pitch gets none, and says so; a calib.txt beside the file wins."""
+    seq = aedat4.open_sequence(davis)
+    assert seq.events.source_name == "DAVIS346_00000104"
+    cam = seq.camera
+    assert (cam.width, cam.height) == (346, 260) and cam.distortion == "none"
+    assert cam.fx == cam.fy == pytest.approx(4500.0 / 18.5)
+    assert (cam.cx, cam.cy) == (172.5, 129.5)
+    assert seq.extra["camera_source"].startswith("nominal DAVIS346 camera: default 4.5 mm lens")
+    other = aedat4.open_sequence(dvx)
+    assert other.events.source_name == "DVXplorer_DXB00010" and other.camera is None
+    assert other.extra["camera_source"] == "none (no pixel pitch known for chip DVXplorer)"
+    (tmp_path / "rec.aedat4").symlink_to(davis)
+    (tmp_path / "calib.txt").write_text("300 301 170 130 -0.1 0.01 0 0 0\n")
+    beside = aedat4.open_sequence(tmp_path / "rec.aedat4")
+    assert (beside.camera.fx, beside.camera.fy, beside.camera.distortion) == (300, 301, "radtan")
+    assert beside.extra["camera_source"] == str(tmp_path / "calib.txt")
+
+
 # -- damaged files ------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("fraction", [0.1, 0.5, 0.9])

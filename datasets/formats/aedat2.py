@@ -18,7 +18,6 @@ import math
 import os
 import re
 from collections.abc import Iterator
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -399,22 +398,13 @@ def read_imu(source: Aedat2Source) -> tuple[ImuSamples | None, np.ndarray]:
 
 
 def default_camera(source: Aedat2Source):
-    """The calibration used when none is given: ``calib.txt`` beside the file, else the nominal
-    camera of the chip (:func:`pcaflow.calib.davis.default_davis_camera`) with the header's lens
-    focal length. Returns ``(camera or None, where it came from)``."""
-    from pcaflow.calib.davis import DEFAULT_LENS_MM, default_davis_camera, pixel_pitch_um
-    beside = Path(source.path).parent / "calib.txt"
-    if beside.is_file():
-        from pcaflow.calib import load_ecd_calib
-        return load_ecd_calib(beside, width=source.width, height=source.height), os.fspath(beside)
-    chip = source.header.chip
-    if chip is None or pixel_pitch_um(chip) is None:
-        return None, "none (no pixel pitch known for this chip)"
+    """The calibration used when none is given (:func:`pcaflow.calib.davis.recording_camera`:
+    ``calib.txt`` beside the file, else the nominal camera of the chip with the header's lens
+    focal length). Returns ``(camera or None, where it came from)``."""
+    from pcaflow.calib.davis import recording_camera
     focal, key = lens_focal_mm(source.header.prefs)
-    cam = default_davis_camera(chip, source.width, source.height, focal)
-    lens = f"{focal} mm lens from '{key}'" if key else f"default {DEFAULT_LENS_MM} mm lens"
-    return cam, (f"nominal {chip} camera: {lens}, {pixel_pitch_um(chip)} um pixels, "
-                 f"f = {cam.fx:.1f} px, centre ({cam.cx}, {cam.cy})")
+    return recording_camera(source.path, source.header.chip, source.width, source.height,
+                            focal, key)
 
 
 def open_sequence(path: str | os.PathLike, *, width: int | None = None, height: int | None = None,

@@ -29,6 +29,7 @@ from __future__ import annotations
 import contextlib
 import math
 import os
+import re
 import struct
 import sys
 from collections.abc import Iterator
@@ -275,6 +276,24 @@ def _stream_table(path: str) -> dict[int, dict[str, Any]]:
     return dict(sorted(table.items()))
 
 
+#: Bytes of the file searched for the IOHeader's XML stream description (:func:`_source_names`).
+_HEADER_SCAN_BYTES = 1 << 20
+
+
+def _source_names(path: str) -> dict[int, str]:
+    """Stream id -> the camera DV names as its source (``<attr key="source">`` of the stream's
+    ``info`` node in the IOHeader's XML, e.g. ``DAVIS346_00000104``); streams without one are
+    left out. Read from the file's first bytes as text: the decoder does not report it."""
+    with open(path, "rb") as f:
+        text = f.read(_HEADER_SCAN_BYTES).decode("latin-1")
+    names = {}
+    for m in re.finditer(r'outInfo/(\d+)/info/">(.*?)</node>', text, re.DOTALL):
+        src = re.search(r'key="source" type="string">([^<]*)<', m.group(2))
+        if src and src.group(1).strip():
+            names.setdefault(int(m.group(1)), src.group(1).strip())
+    return names
+
+
 def _packets(path: str) -> Iterator[tuple[int, dict[str, Any]]]:
     """(packet index, packet dict) of the whole file, errors wrapped with their position."""
     decoder = _open_decoder(path)
@@ -335,6 +354,9 @@ class Aedat4Source(EventSource):
                                      position=f"byte {len(MAGIC)} (IOHeader)")
             size.append(value)
         super().__init__(path, size[0], size[1], sort=sort, drop_off_sensor=drop_off_sensor)
+        #: the camera that recorded the events stream, as DV names it (``DAVIS346_00000104``),
+        #: or None
+        self.source_name = _source_names(path).get(self.stream_id)
         # (first event index, packet index) of the chunk last yielded, for position_of
         self._current = (0, 0, 0)
 
@@ -457,11 +479,17 @@ def open_sequence(path: str | os.PathLike, *, width: int | None = None, height: 
 
     ``extra`` holds ``triggers`` (structured array :data:`TRIGGER_DTYPE`: ``t_us``, ``source``, the DV
     trigger codes, e.g. 6/7 frame begin/end, 8/9 exposure begin/end), ``frames_t_us`` (int64
-    timestamps of the APS frames; pixels are not kept) and ``streams`` (the stream table).
+    timestamps of the APS frames; pixels are not kept), ``streams`` (the stream table) and
+    ``camera_source``. The camera: ``calib.txt`` beside the file, else the nominal pinhole of
+    the chip DV names as the events' source (a DAVIS346: 18.5 um pixels behind the default
+    4.5 mm lens, :func:`pcaflow.calib.davis.recording_camera`), else none.
     """
+    from pcaflow.calib.davis import recording_camera
     events = open_events(path, width=width, height=height, sort=sort,
                          drop_off_sensor=drop_off_sensor, stream_id=stream_id)
     side = _read_side_streams(events.path)
-    return Sequence(path=events.path, events=events, imu=side["imu"],
+    chip = events.source_name.split("_", 1)[0] if events.source_name else None
+    camera, camera_source = recording_camera(events.path, chip, events.width, events.height)
+    return Sequence(path=events.path, events=events, imu=side["imu"], camera=camera,
                     extra={"triggers": side["triggers"], "frames_t_us": side["frames_t_us"],
-                           "streams": side["streams"]})
+                           "streams": side["streams"], "camera_source": camera_source})
