@@ -135,3 +135,15 @@ def test_vo_warns_when_its_windows_disagree_beyond_their_covariances(sim_dir, tm
     assert "IMU fused" in planar.stderr
     assert factor > VoOptions().max_chi2_ratio
     assert (tmp_path / "g.txt").exists()
+
+
+def test_vo_on_a_recording_with_almost_no_flow_says_how_little(shared_data, tmp_path):
+    """The real DAVIS346 sample flickers at 100 Hz (events peak every 10 ms, most of a pixel's
+    consecutive events alternate polarity): the filters leave a few hundred events with flow in
+    its 0.13 s, no window can be measured, and the one-line error says how many had flow."""
+    out = tmp_path / "t.txt"
+    res = pcaflow("vo", shared_data / "aedat4" / "davis346.aedat4", "--out", out, check=False)
+    assert res.returncode != 0 and res.stderr.count("\n") == 1, res.stderr
+    assert "davis346.aedat4: no window of" in res.stderr
+    assert "of 117,667 events have flow the ego-motion can use" in res.stderr
+    assert not out.exists()

@@ -389,6 +389,8 @@ class VoFrontend:
         self.degenerate = 0
         self.bridged = 0
         self.n_events = 0
+        #: events whose flow the ego-motion can use (valid, fast enough, within the lens limit)
+        self.n_flow_events = 0
         self._windows: _Windows | None = None     # made once the probe has chosen its length
         self._pending: list = []                   # flow not yet in windows (the probe's)
         self._t_first = None                       # time of the first event with flow
@@ -483,6 +485,7 @@ class VoFrontend:
             ok = ok & self._lens_ok[events.y, events.x]
         if not ok.any():
             return
+        self.n_flow_events += int(ok.sum())
         xy = self.camera.normalize_events(events.x[ok], events.y[ok])
         if self._t_first is None:
             self._t_first = int(events.t[ok][0])   # keyframes start with the first flow event
