@@ -50,6 +50,10 @@ def with_calibration(seq, args):
     """``seq`` with the camera of ``--calib`` (checked against the sensor size) if given."""
     path = getattr(args, "calib", None)
     if not path:
+        source = (seq.extra or {}).get("camera_source", "")
+        if seq.camera is not None and str(source).startswith("nominal"):
+            # a recording without a calibration: say what the reader assumed
+            note(args, f"no calibration: the {source} (--calib FILE gives the real one)")
         return seq
     import dataclasses
 

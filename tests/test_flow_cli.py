@@ -97,8 +97,9 @@ def test_saved_configuration_is_reusable_as_is(shared_data, tmp_path):
 
 
 def test_calibration_from_the_command_line(shared_data, tmp_path):
-    """--calib gives a recording without one (AEDAT 4, DAVIS346) its camera: the flow file gets
-    normalized-coordinate flow; a calibration of another sensor size is refused in one line."""
+    """--calib gives a recording without one (AEDAT 4, DAVIS346) its camera, in place of the
+    nominal one of its chip: the flow file gets normalized-coordinate flow; a calibration of
+    another sensor size is refused in one line."""
     calib = tmp_path / "calib.txt"
     calib.write_text("280 280 173 130 -0.3 0.1 0 0 0\n")
     rec = shared_data / "aedat4" / "davis346.aedat4"
@@ -107,8 +108,13 @@ def test_calibration_from_the_command_line(shared_data, tmp_path):
     cols = read_flow_npz(tmp_path / "f.npz")
     ok = cols["valid"]
     assert ok.any() and np.all(np.isfinite(cols["vx_n"][ok]))
+    # without --calib: the nominal pinhole of the DAVIS346 DV names, said on the terminal
     res = pcaflow("flow", rec, "--out", tmp_path / "g.npz")
-    assert "vx_n" not in read_flow_npz(tmp_path / "g.npz")
+    assert "no calibration: the nominal DAVIS346 camera" in res.stderr
+    assert "vx_n" in read_flow_npz(tmp_path / "g.npz")
+    # a chip of unknown pixel pitch has no camera: pixel flow only
+    res = pcaflow("flow", shared_data / "aedat4" / "dvxplorer.aedat4", "--out", tmp_path / "h.npz")
+    assert "vx_n" not in read_flow_npz(tmp_path / "h.npz")
     cam = tmp_path / "camchain.yaml"
     cam.write_text("cam0:\n  camera_model: pinhole\n  intrinsics: [200, 200, 120, 90]\n"
                    "  distortion_model: radtan\n  distortion_coeffs: [0, 0, 0, 0]\n"

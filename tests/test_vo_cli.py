@@ -143,7 +143,9 @@ def test_vo_on_a_recording_with_almost_no_flow_says_how_little(shared_data, tmp_
     its 0.13 s, no window can be measured, and the one-line error says how many had flow."""
     out = tmp_path / "t.txt"
     res = pcaflow("vo", shared_data / "aedat4" / "davis346.aedat4", "--out", out, check=False)
-    assert res.returncode != 0 and res.stderr.count("\n") == 1, res.stderr
-    assert "davis346.aedat4: no window of" in res.stderr
-    assert "of 117,667 events have flow the ego-motion can use" in res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert res.returncode != 0 and len(lines) == 2, res.stderr
+    assert lines[0].startswith("no calibration: the nominal DAVIS346 camera")    # the note
+    assert lines[1].startswith("pcaflow: error: ") and "davis346.aedat4: no window of" in lines[1]
+    assert "of 117,667 events have flow the ego-motion can use" in lines[1]
     assert not out.exists()
