@@ -268,6 +268,26 @@ def _depth_kernel(R, c, xn, yn, frame, bounds, group_sphere, group_range, depth_
         surface_out[m] = hit
 
 
+@njit(inline="always")
+def _motion_field(xn, yn, s, v, w, n):
+    """Motion field (1/s, normalized coordinates; Longuet-Higgins & Prazdny) at ``(xn, yn)``
+    of a point at depth ``s``, for the twist ``v[n]`` (m/s), ``w[n]`` (rad/s), camera frame."""
+    ux = (-v[n, 0] + xn * v[n, 2]) / s + xn * yn * w[n, 0] - (1.0 + xn * xn) * w[n, 1] + yn * w[n, 2]
+    uy = (-v[n, 1] + yn * v[n, 2]) / s + (1.0 + yn * yn) * w[n, 0] - xn * yn * w[n, 1] - xn * w[n, 2]
+    return ux, uy
+
+
+@njit(inline="always")
+def _through_lens(J, Ji, ux, uy, gxn, gyn, flow_out, grad_out, n):
+    """Row ``n`` of ``flow_out`` (px/s) and ``grad_out`` (1/px) from a motion field ``(ux,
+    uy)`` and a gradient ``(gxn, gyn)`` in normalized coordinates: the flow by ``J`` =
+    d(pixel)/d(normalized), the gradient (a covector) by ``Ji^T``, ``Ji`` its inverse."""
+    flow_out[n, 0] = J[0, 0] * ux + J[0, 1] * uy
+    flow_out[n, 1] = J[1, 0] * ux + J[1, 1] * uy
+    grad_out[n, 0] = gxn * Ji[0, 0] + gyn * Ji[1, 0]
+    grad_out[n, 1] = gxn * Ji[0, 1] + gyn * Ji[1, 1]
+
+
 @njit
 def _groundtruth_kernel(x, y, rays, jac, jac_inv, pinhole, R, c, v, w, fx, fy, frame, bounds,
                         group_sphere, group_range, texture_index, texture_offset, textures,
@@ -302,8 +322,7 @@ def _groundtruth_kernel(x, y, rays, jac, jac_inv, pinhole, R, c, v, w, fx, fy, f
         depth_out[n] = s
         surface_out[n] = hit
         # motion field (Longuet-Higgins & Prazdny), depth Z = s
-        ux = (-v[n, 0] + xn * v[n, 2]) / s + xn * yn * w[n, 0] - (1.0 + xn * xn) * w[n, 1] + yn * w[n, 2]
-        uy = (-v[n, 1] + yn * v[n, 2]) / s + (1.0 + yn * yn) * w[n, 0] - xn * yn * w[n, 1] - xn * w[n, 2]
+        ux, uy = _motion_field(xn, yn, s, v, w, n)
         flow_n_out[n, 0] = ux
         flow_n_out[n, 1] = uy
         _, La, Lb = _texture_at(textures, texture_shape, inv_texel, texture_index,
@@ -328,12 +347,7 @@ def _groundtruth_kernel(x, y, rays, jac, jac_inv, pinhole, R, c, v, w, fx, fy, f
             grad_out[n, 0] = La * a_x + Lb * b_x
             grad_out[n, 1] = La * a_y + Lb * b_y
         else:
-            J = jac[yi, xi]
-            Ji = jac_inv[yi, xi]
-            flow_out[n, 0] = J[0, 0] * ux + J[0, 1] * uy
-            flow_out[n, 1] = J[1, 0] * ux + J[1, 1] * uy
-            grad_out[n, 0] = gxn * Ji[0, 0] + gyn * Ji[1, 0]
-            grad_out[n, 1] = gxn * Ji[0, 1] + gyn * Ji[1, 1]
+            _through_lens(jac[yi, xi], jac_inv[yi, xi], ux, uy, gxn, gyn, flow_out, grad_out, n)
     return 0
 
 
@@ -516,8 +530,7 @@ def _boundary_kernel(x, y, rays, jac, jac_inv, pinhole, R, c, v, w, fx, fy, fram
             continue
         owner_out[n] = owner
         # the motion of the edge point (image ex, ey; depth ez) nearest the pixel's ray
-        fux = (-v[n, 0] + ex * v[n, 2]) / ez + ex * ey * w[n, 0] - (1.0 + ex * ex) * w[n, 1] + ey * w[n, 2]
-        fuy = (-v[n, 1] + ey * v[n, 2]) / ez + (1.0 + ey * ey) * w[n, 0] - ex * ey * w[n, 1] - ex * w[n, 2]
+        fux, fuy = _motion_field(ex, ey, ez, v, w, n)
         gxn = -ty / tnorm
         gyn = tx / tnorm
         flow_n_out[n, 0] = fux
@@ -530,12 +543,7 @@ def _boundary_kernel(x, y, rays, jac, jac_inv, pinhole, R, c, v, w, fx, fy, fram
             grad_out[n, 0] = gxn / fx
             grad_out[n, 1] = gyn / fy
         else:
-            J = jac[yi, xi]
-            Ji = jac_inv[yi, xi]
-            flow_out[n, 0] = J[0, 0] * fux + J[0, 1] * fuy
-            flow_out[n, 1] = J[1, 0] * fux + J[1, 1] * fuy
-            grad_out[n, 0] = gxn * Ji[0, 0] + gyn * Ji[1, 0]
-            grad_out[n, 1] = gxn * Ji[0, 1] + gyn * Ji[1, 1]
+            _through_lens(jac[yi, xi], jac_inv[yi, xi], fux, fuy, gxn, gyn, flow_out, grad_out, n)
 
 
 @njit(inline="always")
@@ -699,6 +707,14 @@ class SceneRenderer:
         speed = np.hypot(u[:, 0], u[:, 1])
         return float(np.max(speed)) if np.all(np.isfinite(speed)) else math.inf
 
+    def _event_chunks(self, t_s: np.ndarray):
+        """``(slice, (R, c, v, w))`` per chunk of at most ``_GT_CHUNK`` events: the camera's
+        pose and twist at each event's time ``t_s`` (s)."""
+        n = len(t_s)
+        for i in range(0, n, _GT_CHUNK):
+            sl = slice(i, min(n, i + _GT_CHUNK))
+            yield sl, self.motion.state(t_s[sl])
+
     def groundtruth(self, x: np.ndarray, y: np.ndarray, t_s: np.ndarray):
         """Per-event ground truth at integer pixels ``x``, ``y`` and times ``t_s`` (s), a dict:
         ``flow_px_s``, ``grad_px`` (N, 2) in distorted pixels; ``flow_normalized_s``,
@@ -715,9 +731,7 @@ class SceneRenderer:
         xi = np.asarray(x, np.intp)
         yi = np.asarray(y, np.intp)
         a = self.arrays
-        for i in range(0, n, _GT_CHUNK):
-            sl = slice(i, min(n, i + _GT_CHUNK))
-            R, c, v, w = self.motion.state(t_s[sl])
+        for sl, (R, c, v, w) in self._event_chunks(t_s):
             status = _groundtruth_kernel(
                 xi[sl], yi[sl], self.rays, self.jac, self.jac_inv, self.pinhole, R, c, v, w,
                 self.fx, self.fy, a["frame"], a["bounds"], a["group_sphere"], a["group_range"],
@@ -746,9 +760,7 @@ class SceneRenderer:
         xi = np.asarray(x, np.intp)
         yi = np.asarray(y, np.intp)
         a = self.arrays
-        for i in range(0, n, _GT_CHUNK):
-            sl = slice(i, min(n, i + _GT_CHUNK))
-            R, c, _, _ = self.motion.state(t_s[sl])
+        for sl, (R, c, _, _) in self._event_chunks(t_s):
             _edge_distance_kernel(xi[sl], yi[sl], self.rays, self.jac_inv, self.pinhole,
                                   self.fx, self.fy, R, c, a["frame"], a["bounds"],
                                   a["group_sphere"], a["group_range"], float(search_px),
@@ -763,9 +775,7 @@ class SceneRenderer:
         xi = np.asarray(x, np.intp)
         yi = np.asarray(y, np.intp)
         a = self.arrays
-        for i in range(0, n, _GT_CHUNK):
-            sl = slice(i, min(n, i + _GT_CHUNK))
-            R, c, _, _ = self.motion.state(t_s[sl])
+        for sl, (R, c, _, _) in self._event_chunks(t_s):
             _surface_id_kernel(xi[sl], yi[sl], self.rays, R, c, a["frame"], a["bounds"],
                                a["group_sphere"], a["group_range"], out[sl])
         return out
@@ -796,9 +806,7 @@ class SceneRenderer:
         sub = {k: np.ascontiguousarray(gt[k][idx]) for k in cols}
         owner = np.empty(len(idx), np.int64)
         a = self.arrays
-        for i in range(0, len(idx), _GT_CHUNK):
-            sl = slice(i, min(len(idx), i + _GT_CHUNK))
-            R, c, v, w = self.motion.state(np.asarray(t_s)[idx[sl]])
+        for sl, (R, c, v, w) in self._event_chunks(np.asarray(t_s)[idx]):
             _boundary_kernel(xi[sl], yi[sl], self.rays, self.jac, self.jac_inv, self.pinhole,
                              R, c, v, w, self.fx, self.fy, a["frame"], a["bounds"],
                              s0[idx[sl]], s1[idx[sl]], sub["flow_px_s"][sl], sub["grad_px"][sl],
