@@ -73,6 +73,10 @@ def test_imu_triggers_frames_and_skipped_types(tmp_path):
     assert seq.extra["triggers"]["t_us"].tolist() == [210, 220]        # rising, falling edge
     assert seq.extra["frames_t_us"].tolist() == [260]                  # start of exposure
     assert seq.events.skipped["point2d"] == 1 and seq.events.skipped["special"] == 3
+    # no calibration: the nominal pinhole of the #Source chip (18.5 um, 4.5 mm lens)
+    assert seq.camera.fx == seq.camera.fy == pytest.approx(4500.0 / 18.5)
+    assert (seq.camera.cx, seq.camera.cy) == (172.5, 129.5)
+    assert seq.extra["camera_source"].startswith("nominal DAVIS346B camera")
 
 
 def test_timestamp_reset_is_repaired_and_counted(tmp_path):

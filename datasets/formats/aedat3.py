@@ -249,10 +249,15 @@ def open_sequence(path: str | os.PathLike, *, width: int | None = None, height: 
     IMU6 values are libcaer's (g, deg/s, deg C, axes as libcaer gives them, the AEDAT 4
     convention): converted to m/s^2 and rad/s, axes unchanged. ``extra``: ``triggers``
     (:data:`TRIGGER_DTYPE`, the special-event type as ``source``), ``frames_t_us``,
-    ``imu_temperature_c``.
+    ``imu_temperature_c``, ``camera_source``. The camera: ``calib.txt`` beside the file, else
+    the nominal pinhole of the ``#Source`` chip (:func:`pcaflow.calib.davis.recording_camera`),
+    as for AEDAT 2.0 and 4.
     """
+    from pcaflow.calib.davis import recording_camera
     source = open_events(path, width=width, height=height, sort=sort,
                          drop_off_sensor=drop_off_sensor, **options)
+    camera, camera_source = recording_camera(source.path, source.chip, source.width,
+                                             source.height)
     side: dict = {}
     for _ in source.walk(side):
         pass
@@ -277,6 +282,6 @@ def open_sequence(path: str | os.PathLike, *, width: int | None = None, height: 
         temperature = rec["temp"].astype(np.float64)
     triggers = np.concatenate(side["triggers"]) if side.get("triggers") else np.empty(0, TRIGGER_DTYPE)
     frames = np.concatenate(side["frames"]) if side.get("frames") else np.empty(0, np.int64)
-    return Sequence(path=source.path, events=source, imu=imu,
+    return Sequence(path=source.path, events=source, imu=imu, camera=camera,
                     extra={"triggers": triggers, "frames_t_us": frames,
-                           "imu_temperature_c": temperature})
+                           "imu_temperature_c": temperature, "camera_source": camera_source})
