@@ -63,13 +63,22 @@ class VoResult:
     scene_check: str = ""
 
 
-#: Ego-motion settings of the VO pipeline: fewer LMedS draws and IRLS iterations than the
-#: solver's defaults keep the pipeline near real time. Measured on the 6-DoF simulation (2 s,
-#: seeds 0 and 1): per-window angular-velocity error unchanged (9.3 % / 6.9 %), ATE within noise
-#: (2.38 % / 1.53 % against 2.38 % / 1.44 %), ego-motion time down by a third. IRLS tolerance
-#: 1e-4 instead of 1e-6: the same visual and visual-inertial ATE and rotation to 0.01 on six
-#: 6-DoF seeds, the pipeline ~5 % faster (1e-3 changes rotations by up to 0.02 deg).
-VO_EGOMOTION = EgoMotionOptions(lmeds_iterations=50, irls_max_iterations=10, irls_tolerance=1e-4)
+#: Ego-motion settings of the VO pipeline. The IRLS starts from the least-squares solution, not
+#: from LMedS (``robust_init = "none"``): a window's residuals are mostly the structured error of
+#: a constant twist over 20 ms, and on flow that clean LMedS picks a subset that fits part of
+#: the window, from which the Cauchy IRLS does not leave (the simulator's noiseless normal flow,
+#: checkerboard 6-DoF seed 1: visual ATE / rotation 4.33 % / 3.00 deg with LMedS, 0.19 % /
+#: 0.14 deg without; median per-window angular-velocity error 7.4 % / 1.3 %). On PCA flow the
+#: two agree (checkerboard 6-DoF seeds 0-5, ideal / DAVIS240C preset with 0.5 Hz background and
+#: 0.1 % hot pixels / the same without the lens: 0.562 / 0.904 / 0.588 % and 0.648 / 0.963 /
+#: 0.635 deg with LMedS, 0.565 / 0.905 / 0.589 % and 0.636 / 0.964 / 0.634 deg without; boxes
+#: 5.34 / 5.39 %, 3.80 / 3.85 deg), and so do the real recordings (the ECD mocap window 8.6 %
+#: either way, IMU_translBoxes 214 %); the VO is 7 % faster (1.19 -> 1.10 s for 2 s of 6-DoF,
+#: one core). ``lmeds_iterations`` applies where a configuration asks for LMedS. Fewer IRLS
+#: iterations than the solver's defaults, tolerance 1e-4 instead of 1e-6: the same visual and
+#: visual-inertial ATE and rotation to 0.01 on six 6-DoF seeds, the pipeline ~5 % faster.
+VO_EGOMOTION = EgoMotionOptions(robust_init="none", lmeds_iterations=50, irls_max_iterations=10,
+                                irls_tolerance=1e-4)
 
 
 def default_vo_options(flow_method: str = "pca") -> dict:
