@@ -472,6 +472,11 @@ def _boundary_kernel(x, y, rays, jac, jac_inv, pinhole, R, c, v, w, fx, fy, fram
     ``owner_out[n]``: the owner, or -1 where neither rectangle has a finite edge in front of
     the camera (the outputs of that event are left unchanged). Poses and twists per event as
     for :func:`_groundtruth_kernel`."""
+    # one rectangle's corners, projected: image x, y, depth, in front of the camera
+    ux = np.empty(4)
+    uy = np.empty(4)
+    uz = np.empty(4)
+    front = np.empty(4, np.bool_)
     for n in range(x.shape[0]):
         xi = x[n]
         yi = y[n]
@@ -493,10 +498,6 @@ def _boundary_kernel(x, y, rays, jac, jac_inv, pinhole, R, c, v, w, fx, fy, fram
                     and math.isfinite(b1)):
                 continue
             # the corners in order around the rectangle, projected
-            ux = np.empty(4)
-            uy = np.empty(4)
-            uz = np.empty(4)
-            front = np.empty(4, np.bool_)
             for m in range(4):
                 a = a0 if m == 0 or m == 3 else a1
                 b = b0 if m < 2 else b1
