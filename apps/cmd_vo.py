@@ -162,6 +162,7 @@ def run(args) -> int:
     note(args, f"wrote {out}: {len(result.trajectory)} keyframes from {result.n_events:,} events; "
           f"{sum(r.valid for r in result.windows)} of {len(result.windows)} windows measured "
           f"(models: " + ", ".join(f"{k} {v}" for k, v in sorted(models.items())) + "), "
-          f"{result.degenerate} with a constant-velocity translation"
+          f"{result.degenerate} with a stand-in translation (the previous one, scaled where "
+          f"the window slowed)"
           + (f"; rerun recording {args.rerun}" if args.rerun else ""))
     return 0

@@ -138,3 +138,65 @@ def test_unobservable_scale_on_pure_rotation_keeps_the_visual_result(tmp_path):
     res = run_vo(open_sequence(tmp_path / "rot"))
     assert res.imu is None and "scale is not observable" in res.imu_status
     np.testing.assert_array_equal(res.trajectory.p_w_b, res.visual.as_trajectory().p_w_b)
+
+
+def _paused(seq, t_pause_us: int, pause_us: int, seed: int = 0):
+    """``seq`` with the camera at rest for ``pause_us`` from ``t_pause_us`` on: the events and
+    poses after it shifted by the pause, the pause holding only background activity (0.5 Hz
+    per pixel), the pose held."""
+    from pcaflow.datasets.events import ArraySource, EventArray
+    from pcaflow.datasets.sequence import Sequence
+    from pcaflow.datasets.trajectory import Trajectory
+
+    ev = seq.events.read()
+    rng = np.random.default_rng(seed)
+    n = int(0.5 * ev.width * ev.height * pause_us * 1e-6)
+    tn = np.sort(rng.integers(t_pause_us, t_pause_us + pause_us, n))
+    before, after = ev.t < t_pause_us, ev.t >= t_pause_us
+    cat = lambda a, b, c: np.concatenate([a, b, c])      # noqa: E731
+    events = EventArray(cat(ev.t[before], tn, ev.t[after] + pause_us),
+                        cat(ev.x[before], rng.integers(0, ev.width, n).astype(np.uint16), ev.x[after]),
+                        cat(ev.y[before], rng.integers(0, ev.height, n).astype(np.uint16), ev.y[after]),
+                        cat(ev.p[before], rng.choice(np.array([-1, 1], np.int8), n), ev.p[after]),
+                        ev.width, ev.height)
+    gt = seq.groundtruth
+    held = gt.interpolate(np.array([t_pause_us]))
+    t_hold = np.arange(t_pause_us, t_pause_us + pause_us, 5000)
+    g0, g1 = gt.t_us < t_pause_us, gt.t_us >= t_pause_us
+    traj = Trajectory(cat(gt.t_us[g0], t_hold, gt.t_us[g1] + pause_us),
+                      np.concatenate([gt.p_w_b[g0], np.repeat(held.p_w_b, len(t_hold), 0), gt.p_w_b[g1]]),
+                      np.concatenate([gt.quat_xyzw[g0], np.repeat(held.quat_xyzw, len(t_hold), 0),
+                                      gt.quat_xyzw[g1]]))
+    return Sequence("<paused>", ArraySource(events), seq.camera, None, traj)
+
+
+def test_a_pause_without_flow_is_a_camera_at_rest(tmp_path):
+    """A rotating camera that stops for 0.4 s: its windows there have no flow and only
+    background activity, so they are ``slowed`` with about a zero twist; carrying the last twist through the
+    pause (``min_rate_share`` 0) turns the camera on by tens of degrees. Measured: anchored
+    rotation RMSE 1.38 deg, 23.8 deg with the last twist carried (ideal-sensor rotation, seed
+    3)."""
+    run_simulation(tmp_path / "rot", scene="checkerboard", motion="rotation", duration_s=1.0,
+                   seed=3)
+    seq = open_sequence(tmp_path / "rot")
+    t_pause, pause = int(seq.groundtruth.t_us[0]) + 500_000, 400_000
+    paused = _paused(seq, t_pause, pause)
+    cfg = default_vo_options()
+    res = run_vo(paused, cfg)
+    still = [w for w in res.windows if w.t_start_us >= t_pause + 60_000
+             and w.t_end_us <= t_pause + pause]
+    moving = [w for w in res.windows if w.t_end_us <= t_pause or w.t_start_us > t_pause + pause + 60_000]
+    assert sum(w.valid for w in moving) >= 0.95 * len(moving)
+    speed = np.median([np.linalg.norm(w.omega_rad_s) for w in moving])
+    # their share of the events: the background activity's, 1-2 % of a moving window's
+    assert len(still) >= 12
+    assert all(w.model == "slowed" and not w.valid and np.linalg.norm(w.omega_rad_s) < 0.05 * speed
+               for w in still)
+    rot = evaluate_trajectory(res.visual.as_trajectory(), paused.groundtruth, align="none")
+    assert rot.ate_rot_rmse_deg <= 2.0
+    cfg["vo"] = dataclasses.replace(cfg["vo"], min_rate_share=0.0)
+    carried = run_vo(_paused(seq, t_pause, pause), cfg)
+    assert not any(w.model == "slowed" for w in carried.windows)
+    rot_carried = evaluate_trajectory(carried.visual.as_trajectory(), paused.groundtruth,
+                                      align="none")
+    assert rot_carried.ate_rot_rmse_deg > 5 * rot.ate_rot_rmse_deg

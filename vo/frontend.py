@@ -32,6 +32,8 @@ from pcaflow.vo.motion_field import se3_exp
 
 #: ``VoOptions.solver`` values.
 SOLVERS = ("auto", "planar", "general", "rotation")
+#: Window models whose motion nothing measured (:class:`WindowRecord`).
+STAND_INS = ("constant-velocity", "slowed")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -133,6 +135,16 @@ class VoOptions:
     simulator's plane and box scenes and 0.02-0.52 on the real ECD and IMU_translBoxes
     recordings; the general solver 10-22 on the box scene and 18-55 on planes, covariances
     an IMU must not be weighed against.
+    ``min_rate_share``: an edge fires events in proportion to its image speed, so a window
+    with fewer events (all of them, by their own time) than this share of those of the window
+    the last measured twist came from has **slowed**: where its own events cannot be fitted it
+    is not merged with the windows before it (a bridge assumes their twist held) and its
+    stand-in twist is the last one times its share of their events (about 0 for a camera at
+    rest, whose windows hold only background activity; the previous twist would carry on
+    through the pause). Model ``slowed`` in the windows CSV. The count of all events, not of
+    those with flow: slow edges give few flow estimates (long lifetimes, little support), so
+    at the turnarounds of the simulator's motions the flow events of a window fall to 1-6 %
+    of the window before while its events fall to 30-75 %. 0 turns it off.
     ``plane_normal_gain``: planar solver, the tracker's ``normal_gain``: the smallest gain with
     which the tracked plane normal moves towards each window's own (a Kalman gain from the two
     normals' variances when larger); the k -> k+1 twist, the long baselines and the bridges are
@@ -167,6 +179,7 @@ class VoOptions:
     min_windows: int = 4
     min_window_us: int = 1_000
     max_chi2_ratio: float = 5.0
+    min_rate_share: float = 0.1
 
     def validate(self) -> "VoOptions":
         def bad(name, expected):
@@ -222,6 +235,8 @@ class VoOptions:
             bad("min_window_us", f"an integer in 100..window_us = {self.window_us} µs")
         if not (isinstance(self.max_chi2_ratio, (int, float)) and self.max_chi2_ratio > 0):
             bad("max_chi2_ratio", "a number > 0")
+        if not (isinstance(self.min_rate_share, (int, float)) and 0 <= self.min_rate_share <= 1):
+            bad("min_rate_share", "a share in [0, 1]")
         return self
 
 
@@ -238,10 +253,12 @@ class WindowRecord:
     and the rotation-only model measured omega; ``bridge`` where the window was estimated
     together with the windows before it; ``rotation-bridge`` where only the rotation-only
     model, on the window merged with the windows before it, measured omega (translation the
-    previous one); ``constant-velocity`` where nothing measured it. ``valid``: the window's
-    motion was measured (every model but ``constant-velocity``): from its own events, or, where
-    they could not be fitted alone, merged with its neighbours (``bridge``,
-    ``rotation-bridge``)."""
+    previous one); ``constant-velocity`` where nothing measured it (the previous twist);
+    ``slowed`` where nothing measured it and its events fell below ``VoOptions.min_rate_share``
+    of the previous measured window's (the previous twist scaled by that share). ``valid``:
+    the window's motion was measured (every model but ``constant-velocity`` and ``slowed``):
+    from its own events, or, where they could not be fitted alone, merged with its neighbours
+    (``bridge``, ``rotation-bridge``)."""
 
     k: int
     t_start_us: int
@@ -365,7 +382,8 @@ class VoFrontend:
     After :meth:`finish`: ``records`` (one :class:`WindowRecord` per window, from the first
     window), ``measurements`` (k -> k+1 of every window, bridges and long baselines, in keyframe
     indices from window 0), ``t0_us`` and ``window_us`` (keyframe k is at ``t0 + k w``),
-    ``degenerate`` (windows with a constant-velocity stand-in), ``bridged``, ``n_events``.
+    ``degenerate`` (windows whose translation is a stand-in: the previous one, or that scaled
+    for a ``slowed`` window), ``bridged``, ``n_events``.
     ``on_window(k, t_end_us, estimate)`` is called for each window as it is solved.
     """
 
@@ -396,6 +414,9 @@ class VoFrontend:
         self._t_first = None                       # time of the first event with flow
         self._t_last = None
         self._last_twist = (np.zeros(3), np.zeros(3))
+        self._twist_events = 0     # events of the window _last_twist was measured in
+        self._window_events = np.zeros(0, np.int64)   # events per window (all, by their time)
+        self._event_times: list = []   # event times before the windows exist (the probe's)
         # planar tracker: update index -> (index in measurements, index in records) of the
         # k -> k+1 measurement taken from it, so that a later branch decision revises it
         self._planar_taken: dict[int, tuple[int, int]] = {}
@@ -476,6 +497,10 @@ class VoFrontend:
         self.n_events += len(events)
         if len(events):
             self._t_last = int(events.t[-1])
+            if self._windows is not None:
+                self._count_events(events.t)
+            elif self._t_first is not None:
+                self._event_times.append(events.t)
         if f.vx_n is None:
             raise ConfigError("the VO front-end needs normalized flow (run_flow with a camera)")
         ok = f.valid
@@ -489,6 +514,7 @@ class VoFrontend:
         xy = self.camera.normalize_events(events.x[ok], events.y[ok])
         if self._t_first is None:
             self._t_first = int(events.t[ok][0])   # keyframes start with the first flow event
+            self._event_times.append(events.t)
         if f.t_ref_us is not None:   # PCA methods: the centroid time of each estimate's support
             t_flow = np.maximum(f.t_ref_us[ok], events.t[ok] - vo.max_flow_delay_us)
         else:                        # baselines: the geometric estimate of that delay
@@ -528,6 +554,9 @@ class VoFrontend:
         vo = self.vo
         self._windows = _Windows(w_us, vo.max_flow_delay_us if vo.flow_delay_lifetimes > 0 else 0)
         self._windows.t0 = self._t_first
+        for t in self._event_times:
+            self._count_events(t)
+        self._event_times = []
         self._dt = w_us * 1e-6
         self._big = np.diag([vo.degenerate_sigma ** 2 * self._dt * self._dt] * 6)
 
@@ -580,19 +609,25 @@ class VoFrontend:
                 cov = cov + np.diag([0, 0, 0] + [vo.degenerate_sigma ** 2 * dt * dt] * 3)
             omega, v = est.omega_rad_s, est.v if vo.solver != "rotation" else np.zeros(3)
             self._last_twist = (omega.copy(), v.copy())
+            self._twist_events = self._events_in(j)
         else:
+            share = self._slowed_share(j)   # None: not slowed
+            scale = 1.0 if share is None else share
             # the window's own events failed: estimate it together with the windows before it
-            # (the measurement j+1-b -> j+1 keeps its real covariance); the k -> k+1 stand-in
-            # below keeps the graph connected either way
-            bridge = _bridge(data, self.history, vo, self.ego_solver, tracker, dt)
+            # (the measurement j+1-b -> j+1 keeps its real covariance; not where it slowed:
+            # a bridge assumes one twist), the k -> k+1 stand-in below keeps the graph
+            # connected either way
+            bridge = (None if share is not None else
+                      _bridge(data, self.history, vo, self.ego_solver, tracker, dt))
             if bridge is not None:
                 self.bridged += 1
                 model = "bridge"
                 b, R_b, t_b, cov_b, self._last_twist = bridge
+                self._twist_events = self._events_in(j)
                 self.measurements.append(RelativePoseMeasurement(j + 1 - b, j + 1, R_b, t_b, cov_b))
             else:
                 self.degenerate += 1
-                model = "constant-velocity"
+                model = "constant-velocity" if share is None else "slowed"
             cov = big.copy()
             if rotation_chosen:
                 omega = est.omega_rad_s
@@ -608,7 +643,7 @@ class VoFrontend:
                                       self.rotation_solver)
                 if rot.valid:
                     model = "rotation"
-                else:
+                elif share is None:
                     # too few or too parallel events for that too: the rotation-only model on
                     # the window merged with the ones before it (the window's rotation is
                     # their mean, as a bridge's motion is)
@@ -619,12 +654,12 @@ class VoFrontend:
                     omega = rot.omega_rad_s
                     cov[:3, :3] = _rotation_cov(rot.covariance, dt, big[:3, :3])
                 else:
-                    omega = self._last_twist[0]
-            v = self._last_twist[1]
+                    omega = scale * self._last_twist[0]
+            v = scale * self._last_twist[1]
             R, tr = se3_exp(omega, v, dt)
         self.measurements.append(RelativePoseMeasurement(j, j + 1, R, tr, _graph_cov(cov)))
         self.records.append(WindowRecord(j, int(wins.t0 + j * wins.w), int(wins.t0 + (j + 1) * wins.w),
-                                         n_flow, model != "constant-velocity", est.reason.name,
+                                         n_flow, model not in STAND_INS, est.reason.name,
                                          tuple(float(a) for a in omega), tuple(float(a) for a in v),
                                          int(est.n_inliers), model))
         # longer baselines: one window over the last b windows, scaled like the tracker
@@ -640,6 +675,30 @@ class VoFrontend:
                 self.measurements.append(RelativePoseMeasurement(j + 1 - b, j + 1, R, tr, cov))
         if vo.solver == "planar":
             self._revise(tracker.take_revisions())
+
+    def _slowed_share(self, j: int) -> float | None:
+        """Window ``j``'s share of the events of the window the last twist was measured in,
+        where it is below ``vo.min_rate_share`` (else None)."""
+        if self._twist_events <= 0:
+            return None
+        share = self._events_in(j) / self._twist_events
+        return share if share < self.vo.min_rate_share else None
+
+    def _events_in(self, j: int) -> int:
+        """Events (all, by their own time) of window ``j``."""
+        return int(self._window_events[j]) if j < len(self._window_events) else 0
+
+    def _count_events(self, t: np.ndarray) -> None:
+        """Add events at times ``t`` to the per-window counts (windows must exist)."""
+        wins = self._windows
+        k = (t[t >= wins.t0] - wins.t0) // wins.w
+        if len(k):
+            counts = np.bincount(k)
+            if len(counts) > len(self._window_events):
+                grown = np.zeros(len(counts), np.int64)
+                grown[:len(self._window_events)] = self._window_events
+                self._window_events = grown
+            self._window_events[:len(counts)] += counts
 
 
 def _window_length(n_flow: int, span_us: int, vo: VoOptions, whole: bool = False) -> int:

@@ -72,7 +72,7 @@ from pcaflow.flow.chunk import FlowChunk
 from pcaflow.flow.result import FlowResult
 from pcaflow.flow.run import run_flow
 from pcaflow.flow.state import SHARDABLE_METHODS, state_digest
-from pcaflow.vo.frontend import VoFrontend, VoOptions, WindowRecord
+from pcaflow.vo.frontend import STAND_INS, VoFrontend, VoOptions, WindowRecord
 from pcaflow.vo.fusion import RelativePoseMeasurement
 from pcaflow.vo.pipeline import (NO_CALIBRATION, VoResult, check_scene_model, default_vo_options,
                                  fuse_keyframes)
@@ -392,7 +392,7 @@ def join_vo_shards(seq: Sequence, config: dict | None, plan: VoShardPlan,
     fused = fuse_keyframes(seq, vo, records, measurements, plan.t0_us, plan.window_us,
                            source="pose graph (joined shards)")
     result = VoResult(fused.trajectory, fused.visual, fused.imu, records,
-                      sum(r.model == "constant-velocity" for r in records), fused.measurements,
+                      sum(r.model in STAND_INS for r in records), fused.measurements,
                       fused.times, sum(s.n_events for s in shards),
                       {"vo": vo, "egomotion": ego, **flow_options}, fused.imu_note or "fused",
                       sum(r.model == "bridge" for r in records), plan.solver, plan.scene_model,
