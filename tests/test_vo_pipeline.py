@@ -140,62 +140,66 @@ def test_unobservable_scale_on_pure_rotation_keeps_the_visual_result(tmp_path):
     np.testing.assert_array_equal(res.trajectory.p_w_b, res.visual.as_trajectory().p_w_b)
 
 
-def _paused(seq, t_pause_us: int, pause_us: int, seed: int = 0):
+def _paused(seq, t_pause_us: int, pause_us: int, noise_hz: float = 0.5, seed: int = 0):
     """``seq`` with the camera at rest for ``pause_us`` from ``t_pause_us`` on: the events and
-    poses after it shifted by the pause, the pause holding only background activity (0.5 Hz
-    per pixel), the pose held."""
+    poses after it shifted by the pause, the pose held, and background activity of
+    ``noise_hz`` per pixel over the whole recording (all that the pause holds)."""
     from pcaflow.datasets.events import ArraySource, EventArray
     from pcaflow.datasets.sequence import Sequence
     from pcaflow.datasets.trajectory import Trajectory
 
     ev = seq.events.read()
+    later = ev.t >= t_pause_us
+    t = np.where(later, ev.t + pause_us, ev.t)
     rng = np.random.default_rng(seed)
-    n = int(0.5 * ev.width * ev.height * pause_us * 1e-6)
-    tn = np.sort(rng.integers(t_pause_us, t_pause_us + pause_us, n))
-    before, after = ev.t < t_pause_us, ev.t >= t_pause_us
-    cat = lambda a, b, c: np.concatenate([a, b, c])      # noqa: E731
-    events = EventArray(cat(ev.t[before], tn, ev.t[after] + pause_us),
-                        cat(ev.x[before], rng.integers(0, ev.width, n).astype(np.uint16), ev.x[after]),
-                        cat(ev.y[before], rng.integers(0, ev.height, n).astype(np.uint16), ev.y[after]),
-                        cat(ev.p[before], rng.choice(np.array([-1, 1], np.int8), n), ev.p[after]),
+    t0, t1 = int(ev.t[0]), int(ev.t[-1]) + pause_us
+    n = int(noise_hz * ev.width * ev.height * (t1 - t0) * 1e-6)
+    t = np.concatenate([t, rng.integers(t0, t1, n)])
+    order = np.argsort(t, kind="stable")
+    events = EventArray(t[order],
+                        np.concatenate([ev.x, rng.integers(0, ev.width, n).astype(np.uint16)])[order],
+                        np.concatenate([ev.y, rng.integers(0, ev.height, n).astype(np.uint16)])[order],
+                        np.concatenate([ev.p, rng.choice(np.array([-1, 1], np.int8), n)])[order],
                         ev.width, ev.height)
     gt = seq.groundtruth
     held = gt.interpolate(np.array([t_pause_us]))
     t_hold = np.arange(t_pause_us, t_pause_us + pause_us, 5000)
     g0, g1 = gt.t_us < t_pause_us, gt.t_us >= t_pause_us
+    cat = lambda a, b, c: np.concatenate([a, b, c])      # noqa: E731
     traj = Trajectory(cat(gt.t_us[g0], t_hold, gt.t_us[g1] + pause_us),
-                      np.concatenate([gt.p_w_b[g0], np.repeat(held.p_w_b, len(t_hold), 0), gt.p_w_b[g1]]),
-                      np.concatenate([gt.quat_xyzw[g0], np.repeat(held.quat_xyzw, len(t_hold), 0),
-                                      gt.quat_xyzw[g1]]))
+                      cat(gt.p_w_b[g0], np.repeat(held.p_w_b, len(t_hold), 0), gt.p_w_b[g1]),
+                      cat(gt.quat_xyzw[g0], np.repeat(held.quat_xyzw, len(t_hold), 0),
+                          gt.quat_xyzw[g1]))
     return Sequence("<paused>", ArraySource(events), seq.camera, None, traj)
 
 
 def test_a_pause_without_flow_is_a_camera_at_rest(tmp_path):
-    """A rotating camera that stops for 0.4 s: its windows there have no flow and only
-    background activity, so they are ``slowed`` with about a zero twist; carrying the last twist through the
-    pause (``min_rate_share`` 0) turns the camera on by tens of degrees. Measured: anchored
-    rotation RMSE 1.38 deg, 23.8 deg with the last twist carried (ideal-sensor rotation, seed
-    3)."""
+    """A rotating camera that stops for 0.4 s, on a noisy sensor (5 Hz of background activity
+    per pixel, 4,300 events per 20 ms window, an eighth of a moving window's): its windows
+    there have no flow and few events the flow's noise filters keep, so they are ``slowed``
+    with about a zero twist; carrying the last twist through the pause (``min_rate_share`` 0)
+    turns the camera by tens of degrees. Measured: anchored rotation RMSE 1.64 deg, 23.8 deg
+    with the last twist carried (ideal-sensor rotation, seed 3)."""
     run_simulation(tmp_path / "rot", scene="checkerboard", motion="rotation", duration_s=1.0,
                    seed=3)
     seq = open_sequence(tmp_path / "rot")
     t_pause, pause = int(seq.groundtruth.t_us[0]) + 500_000, 400_000
-    paused = _paused(seq, t_pause, pause)
+    paused = _paused(seq, t_pause, pause, noise_hz=5.0)
     cfg = default_vo_options()
     res = run_vo(paused, cfg)
     still = [w for w in res.windows if w.t_start_us >= t_pause + 60_000
              and w.t_end_us <= t_pause + pause]
-    moving = [w for w in res.windows if w.t_end_us <= t_pause or w.t_start_us > t_pause + pause + 60_000]
+    moving = [w for w in res.windows
+              if w.t_end_us <= t_pause or w.t_start_us > t_pause + pause + 60_000]
     assert sum(w.valid for w in moving) >= 0.95 * len(moving)
     speed = np.median([np.linalg.norm(w.omega_rad_s) for w in moving])
-    # their share of the events: the background activity's, 1-2 % of a moving window's
     assert len(still) >= 12
-    assert all(w.model == "slowed" and not w.valid and np.linalg.norm(w.omega_rad_s) < 0.05 * speed
-               for w in still)
+    assert all(w.model == "slowed" and not w.valid
+               and np.linalg.norm(w.omega_rad_s) < 0.1 * speed for w in still)
     rot = evaluate_trajectory(res.visual.as_trajectory(), paused.groundtruth, align="none")
-    assert rot.ate_rot_rmse_deg <= 2.0
+    assert rot.ate_rot_rmse_deg <= 2.5
     cfg["vo"] = dataclasses.replace(cfg["vo"], min_rate_share=0.0)
-    carried = run_vo(_paused(seq, t_pause, pause), cfg)
+    carried = run_vo(_paused(seq, t_pause, pause, noise_hz=5.0), cfg)
     assert not any(w.model == "slowed" for w in carried.windows)
     rot_carried = evaluate_trajectory(carried.visual.as_trajectory(), paused.groundtruth,
                                       align="none")

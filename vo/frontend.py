@@ -24,6 +24,7 @@ import numpy as np
 from pcaflow.errors import ConfigError
 from pcaflow.flow.chunk import FlowChunk
 from pcaflow.flow.estimator import METHODS
+from pcaflow.flow.result import Reason
 from pcaflow.vo.egomotion import (DepthScaleTracker, EgoMotionEstimate, EgoMotionOptions,
                                   PlanarTracker, estimate_window, grid_cell_keys, relative_pose)
 from pcaflow.vo.fusion import RelativePoseMeasurement
@@ -136,15 +137,18 @@ class VoOptions:
     recordings; the general solver 10-22 on the box scene and 18-55 on planes, covariances
     an IMU must not be weighed against.
     ``min_rate_share``: an edge fires events in proportion to its image speed, so a window
-    with fewer events (all of them, by their own time) than this share of those of the window
-    the last measured twist came from has **slowed**: where its own events cannot be fitted it
-    is not merged with the windows before it (a bridge assumes their twist held) and its
-    stand-in twist is the last one times its share of their events (about 0 for a camera at
-    rest, whose windows hold only background activity; the previous twist would carry on
-    through the pause). Model ``slowed`` in the windows CSV. The count of all events, not of
-    those with flow: slow edges give few flow estimates (long lifetimes, little support), so
-    at the turnarounds of the simulator's motions the flow events of a window fall to 1-6 %
-    of the window before while its events fall to 30-75 %. 0 turns it off.
+    with fewer events than this share of those of the window (or the mean of the windows) the
+    last measured twist came from has **slowed**: where its own events cannot be fitted it is not merged with the
+    windows before it (a bridge assumes their twist held) and its stand-in twist is the last
+    one times its share of their events (about 0 for a camera at rest; the previous twist
+    would carry on through the pause). Model ``slowed`` in the windows CSV. The events
+    counted are those the flow's refractory and activity filters keep, by their own time: not
+    the background activity and hot pixels, which a camera at rest still records, and not only
+    those with flow, since slow edges give few flow estimates (long lifetimes, little
+    support): at the turnarounds of the simulator's motions the flow events of a window fall
+    to 1-6 % of the window before while all its events fall to 30-75 %. Measured:
+    ``docs/algorithms.md`` (a 0.4 s pause turned a rotating camera by 23.8 deg; 1.24 deg with
+    it). 0 turns it off.
     ``plane_normal_gain``: planar solver, the tracker's ``normal_gain``: the smallest gain with
     which the tracked plane normal moves towards each window's own (a Kalman gain from the two
     normals' variances when larger); the k -> k+1 twist, the long baselines and the bridges are
@@ -414,9 +418,9 @@ class VoFrontend:
         self._t_first = None                       # time of the first event with flow
         self._t_last = None
         self._last_twist = (np.zeros(3), np.zeros(3))
-        self._twist_events = 0     # events of the window _last_twist was measured in
-        self._window_events = np.zeros(0, np.int64)   # events per window (all, by their time)
-        self._event_times: list = []   # event times before the windows exist (the probe's)
+        self._twist_events = 0.0   # events of the window(s) _last_twist was measured in
+        self._window_events = np.zeros(0, np.int64)   # filtered events per window, by their time
+        self._event_times: list = []   # their times before the windows exist (the probe's)
         # planar tracker: update index -> (index in measurements, index in records) of the
         # k -> k+1 measurement taken from it, so that a later branch decision revises it
         self._planar_taken: dict[int, tuple[int, int]] = {}
@@ -497,10 +501,13 @@ class VoFrontend:
         self.n_events += len(events)
         if len(events):
             self._t_last = int(events.t[-1])
+            # the events the flow's noise filters kept (background activity and hot pixels out)
+            kept = events.t[(f.reason != Reason.FILTERED_REFRACTORY)
+                            & (f.reason != Reason.FILTERED_ACTIVITY)]
             if self._windows is not None:
-                self._count_events(events.t)
+                self._count_events(kept)
             elif self._t_first is not None:
-                self._event_times.append(events.t)
+                self._event_times.append(kept)
         if f.vx_n is None:
             raise ConfigError("the VO front-end needs normalized flow (run_flow with a camera)")
         ok = f.valid
@@ -514,7 +521,7 @@ class VoFrontend:
         xy = self.camera.normalize_events(events.x[ok], events.y[ok])
         if self._t_first is None:
             self._t_first = int(events.t[ok][0])   # keyframes start with the first flow event
-            self._event_times.append(events.t)
+            self._event_times.append(kept)
         if f.t_ref_us is not None:   # PCA methods: the centroid time of each estimate's support
             t_flow = np.maximum(f.t_ref_us[ok], events.t[ok] - vo.max_flow_delay_us)
         else:                        # baselines: the geometric estimate of that delay
@@ -623,7 +630,8 @@ class VoFrontend:
                 self.bridged += 1
                 model = "bridge"
                 b, R_b, t_b, cov_b, self._last_twist = bridge
-                self._twist_events = self._events_in(j)
+                # the twist of the merged windows: their mean count is its reference
+                self._twist_events = np.mean([self._events_in(k) for k in range(j + 1 - b, j + 1)])
                 self.measurements.append(RelativePoseMeasurement(j + 1 - b, j + 1, R_b, t_b, cov_b))
             else:
                 self.degenerate += 1
@@ -685,7 +693,7 @@ class VoFrontend:
         return share if share < self.vo.min_rate_share else None
 
     def _events_in(self, j: int) -> int:
-        """Events (all, by their own time) of window ``j``."""
+        """Events of window ``j`` (by their own time) that the flow's noise filters kept."""
         return int(self._window_events[j]) if j < len(self._window_events) else 0
 
     def _count_events(self, t: np.ndarray) -> None:
