@@ -159,6 +159,11 @@ def run(args) -> int:
     models: dict = {}
     for r in result.windows:
         models[r.model] = models.get(r.model, 0) + 1
+    if models.get("slowed"):
+        note(args, f"{models['slowed']} windows slowed: fewer than "
+                   f"{cfg['vo'].min_rate_share:.0%} of the events of the window before them "
+                   f"that was measured, so their motion is its motion scaled down (about zero: "
+                   f"the camera at rest; vo.min_rate_share sets the share)")
     note(args, f"wrote {out}: {len(result.trajectory)} keyframes from {result.n_events:,} events; "
           f"{sum(r.valid for r in result.windows)} of {len(result.windows)} windows measured "
           f"(models: " + ", ".join(f"{k} {v}" for k, v in sorted(models.items())) + "), "

@@ -204,3 +204,25 @@ def test_a_pause_without_flow_is_a_camera_at_rest(tmp_path):
     rot_carried = evaluate_trajectory(carried.visual.as_trajectory(), paused.groundtruth,
                                       align="none")
     assert rot_carried.ate_rot_rmse_deg > 5 * rot.ate_rot_rmse_deg
+
+
+def test_a_gap_in_the_data_keeps_the_constant_velocity_stand_in(tmp_path):
+    """60 ms of a moving recording lost (no event at all, as when packets are dropped): not a
+    camera at rest, which records its background activity, so the windows of the gap carry
+    the last twist (a bridge or ``constant-velocity``), not a zero one."""
+    from pcaflow.datasets.events import ArraySource
+    from pcaflow.datasets.sequence import Sequence
+
+    run_simulation(tmp_path / "rot", scene="checkerboard", motion="rotation", duration_s=1.0,
+                   seed=3)
+    seq = open_sequence(tmp_path / "rot")
+    ev = seq.events.read()
+    t_gap, gap = int(ev.t[0]) + 500_000, 60_000
+    lost = (ev.t >= t_gap) & (ev.t < t_gap + gap)
+    gapped = Sequence("<gap>", ArraySource(ev[~lost]), seq.camera, None, seq.groundtruth)
+    res = run_vo(gapped)
+    empty = [w for w in res.windows if w.t_start_us >= t_gap and w.t_end_us <= t_gap + gap]
+    assert empty and all(w.model != "slowed" for w in res.windows)
+    before = [w for w in res.windows if w.t_end_us <= t_gap and w.model == "planar"][-1]
+    assert all(np.linalg.norm(w.omega_rad_s) > 0.5 * np.linalg.norm(before.omega_rad_s)
+               for w in empty)

@@ -146,7 +146,10 @@ class VoOptions:
     the background activity and hot pixels, which a camera at rest still records, and not only
     those with flow, since slow edges give few flow estimates (long lifetimes, little
     support): at the turnarounds of the simulator's motions the flow events of a window fall
-    to 1-6 % of the window before while all its events fall to 30-75 %. Measured:
+    to 1-6 % of the window before while all its events fall to 30-75 %. A window more than
+    half of which passed without any event is a gap in the data (dropped packets), not a
+    camera at rest, which records its background activity: it keeps the constant-velocity
+    stand-in. Measured:
     ``docs/algorithms.md`` (a 0.4 s pause turned a rotating camera by 23.8 deg; 1.24 deg with
     it). 0 turns it off.
     ``plane_normal_gain``: planar solver, the tracker's ``normal_gain``: the smallest gain with
@@ -419,8 +422,11 @@ class VoFrontend:
         self._t_last = None
         self._last_twist = (np.zeros(3), np.zeros(3))
         self._twist_events = 0.0   # events of the window(s) _last_twist was measured in
-        self._window_events = np.zeros(0, np.int64)   # filtered events per window, by their time
-        self._event_times: list = []   # their times before the windows exist (the probe's)
+        # per window, by the events' own time: those the noise filters kept
+        self._window_events = np.zeros(0, np.int64)
+        self._event_times: list = []   # (times, kept) before the windows exist (the probe's)
+        self._silences: list = []      # (t_a, t_b): no event at all for over half a window
+        self._t_event = None           # the last event's time
         # planar tracker: update index -> (index in measurements, index in records) of the
         # k -> k+1 measurement taken from it, so that a later branch decision revises it
         self._planar_taken: dict[int, tuple[int, int]] = {}
@@ -502,12 +508,11 @@ class VoFrontend:
         if len(events):
             self._t_last = int(events.t[-1])
             # the events the flow's noise filters kept (background activity and hot pixels out)
-            kept = events.t[(f.reason != Reason.FILTERED_REFRACTORY)
-                            & (f.reason != Reason.FILTERED_ACTIVITY)]
+            kept = (f.reason != Reason.FILTERED_REFRACTORY) & (f.reason != Reason.FILTERED_ACTIVITY)
             if self._windows is not None:
-                self._count_events(kept)
+                self._count_events(events.t, kept)
             elif self._t_first is not None:
-                self._event_times.append(kept)
+                self._event_times.append((events.t, kept))
         if f.vx_n is None:
             raise ConfigError("the VO front-end needs normalized flow (run_flow with a camera)")
         ok = f.valid
@@ -521,7 +526,7 @@ class VoFrontend:
         xy = self.camera.normalize_events(events.x[ok], events.y[ok])
         if self._t_first is None:
             self._t_first = int(events.t[ok][0])   # keyframes start with the first flow event
-            self._event_times.append(kept)
+            self._event_times.append((events.t, kept))
         if f.t_ref_us is not None:   # PCA methods: the centroid time of each estimate's support
             t_flow = np.maximum(f.t_ref_us[ok], events.t[ok] - vo.max_flow_delay_us)
         else:                        # baselines: the geometric estimate of that delay
@@ -561,8 +566,8 @@ class VoFrontend:
         vo = self.vo
         self._windows = _Windows(w_us, vo.max_flow_delay_us if vo.flow_delay_lifetimes > 0 else 0)
         self._windows.t0 = self._t_first
-        for t in self._event_times:
-            self._count_events(t)
+        for t, kept in self._event_times:
+            self._count_events(t, kept)
         self._event_times = []
         self._dt = w_us * 1e-6
         self._big = np.diag([vo.degenerate_sigma ** 2 * self._dt * self._dt] * 6)
@@ -685,28 +690,45 @@ class VoFrontend:
             self._revise(tracker.take_revisions())
 
     def _slowed_share(self, j: int) -> float | None:
-        """Window ``j``'s share of the events of the window the last twist was measured in,
-        where it is below ``vo.min_rate_share`` (else None)."""
-        if self._twist_events <= 0:
+        """Window ``j``'s share of the events of the window(s) the last twist was measured in,
+        where it is below ``vo.min_rate_share`` (else None). A window more than half of which
+        passed without any event is a gap in the recording (a sensor at rest still records its
+        background activity), not a slowed one."""
+        if self._twist_events <= 0 or self._silent_us(j) > self._windows.w / 2:
             return None
         share = self._events_in(j) / self._twist_events
         return share if share < self.vo.min_rate_share else None
 
     def _events_in(self, j: int) -> int:
         """Events of window ``j`` (by their own time) that the flow's noise filters kept."""
-        return int(self._window_events[j]) if j < len(self._window_events) else 0
+        counts = self._window_events
+        return int(counts[j]) if j < len(counts) else 0
 
-    def _count_events(self, t: np.ndarray) -> None:
-        """Add events at times ``t`` to the per-window counts (windows must exist)."""
+    def _silent_us(self, j: int) -> int:
+        """How long window ``j`` went without any event, in silences over half a window."""
+        a = self._windows.t0 + j * self._windows.w
+        b = a + self._windows.w
+        return sum(max(0, min(b, tb) - max(a, ta)) for ta, tb in self._silences)
+
+    def _count_events(self, t: np.ndarray, kept: np.ndarray) -> None:
+        """Add events at times ``t`` (``kept``: by the noise filters) to the per-window counts
+        and their silences to ``_silences`` (the windows must exist)."""
         wins = self._windows
-        k = (t[t >= wins.t0] - wins.t0) // wins.w
+        if len(t):
+            prev = t[0] if self._t_event is None else self._t_event
+            d = np.diff(np.concatenate([[prev], t]))
+            for i in np.flatnonzero(d > wins.w // 2):
+                self._silences.append((int(t[i] - d[i]), int(t[i])))
+            self._t_event = int(t[-1])
+        sel = kept & (t >= wins.t0)
+        k = (t[sel] - wins.t0) // wins.w
         if len(k):
-            counts = np.bincount(k)
-            if len(counts) > len(self._window_events):
-                grown = np.zeros(len(counts), np.int64)
+            n = int(k.max()) + 1
+            if n > len(self._window_events):
+                grown = np.zeros(n, np.int64)
                 grown[:len(self._window_events)] = self._window_events
                 self._window_events = grown
-            self._window_events[:len(counts)] += counts
+            self._window_events[:n] += np.bincount(k, minlength=n)
 
 
 def _window_length(n_flow: int, span_us: int, vo: VoOptions, whole: bool = False) -> int:
