@@ -138,20 +138,19 @@ class VoOptions:
     an IMU must not be weighed against.
     ``min_rate_share``: an edge fires events in proportion to its image speed, so a window
     with fewer events than this share of those of the window (or the mean of the windows) the
-    last measured twist came from has **slowed**: where its own events cannot be fitted it is not merged with the
-    windows before it (a bridge assumes their twist held) and its stand-in twist is the last
-    one times its share of their events (about 0 for a camera at rest; the previous twist
-    would carry on through the pause). Model ``slowed`` in the windows CSV. The events
-    counted are those the flow's refractory and activity filters keep, by their own time: not
-    the background activity and hot pixels, which a camera at rest still records, and not only
-    those with flow, since slow edges give few flow estimates (long lifetimes, little
-    support): at the turnarounds of the simulator's motions the flow events of a window fall
+    last measured twist came from has **slowed**: where its own events cannot be fitted it is
+    not merged with the windows before it (a bridge assumes their twist held) and its
+    stand-in twist is the last one times its share of their events (about 0 for a camera at
+    rest; the previous twist would carry on through the pause). Model ``slowed`` in the
+    windows CSV. The events counted are those the flow's refractory and activity filters
+    keep, by their own time: not the background activity and hot pixels, which a camera at
+    rest still records, and not only those with flow, since slow edges give few flow
+    estimates (long lifetimes, little support): at the turnarounds of the simulator's motions the flow events of a window fall
     to 1-6 % of the window before while all its events fall to 30-75 %. A window more than
     half of which passed without any event is a gap in the data (dropped packets), not a
     camera at rest, which records its background activity: it keeps the constant-velocity
-    stand-in. Measured:
-    ``docs/algorithms.md`` (a 0.4 s pause turned a rotating camera by 23.8 deg; 1.24 deg with
-    it). 0 turns it off.
+    stand-in. Measured in ``docs/algorithms.md`` (a 0.4 s pause turned a rotating camera by
+    23.8 deg; 1.24 deg with the rule). 0 turns it off.
     ``plane_normal_gain``: planar solver, the tracker's ``normal_gain``: the smallest gain with
     which the tracked plane normal moves towards each window's own (a Kalman gain from the two
     normals' variances when larger); the k -> k+1 twist, the long baselines and the bridges are
@@ -720,6 +719,9 @@ class VoFrontend:
             for i in np.flatnonzero(d > wins.w // 2):
                 self._silences.append((int(t[i] - d[i]), int(t[i])))
             self._t_event = int(t[-1])
+            if len(self._silences) > 64:   # those before the next window to solve are done
+                start = wins.t0 + len(self.records) * wins.w
+                self._silences = [q for q in self._silences if q[1] > start]
         sel = kept & (t >= wins.t0)
         k = (t[sel] - wins.t0) // wins.w
         if len(k):
