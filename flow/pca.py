@@ -559,12 +559,16 @@ def _pca_flow_chunk(t, x, y, p, state, fp, surface, fire, r, prm, window,
     refresh = np.int64(prm.surface_refresh_us)
     # The filter/surface prologue below is repeated in the kernels of flow/regularize.py on
     # purpose: moving it into a shared device function made pca 60 % slower (measured).
+    last_t, rate_a, clock_a = state
+    rate = rate_a[0]
+    clock = clock_a[0]
     for i in range(t.shape[0]):
         pi = 0 if p[i] > 0 else 1
         xi = np.int64(x[i])
         yi = np.int64(y[i])
         ti = t[i]
-        code = filter_event(state, fp, xi, yi, pi, ti)
+        code, rate = filter_event(last_t, rate, clock, fp, xi, yi, pi, ti)
+        clock = ti
         if code != _OK:
             reason[i] = code
             vx[i] = nan
@@ -592,3 +596,5 @@ def _pca_flow_chunk(t, x, y, p, state, fp, surface, fire, r, prm, window,
         vy[i] = fy
         life[i] = lt
         t_ref[i] = ref_time(ti, age_sum / nf) if code == _OK else ti
+    rate_a[0] = rate
+    clock_a[0] = clock

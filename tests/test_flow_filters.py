@@ -142,6 +142,31 @@ def test_kernel_matches_reference(refractory, activity):
     assert len(set(got.tolist())) >= 2       # the stream exercises the filter
 
 
+def test_rate_estimate_matches_reference_across_the_decay_table():
+    # consecutive gaps below, at and beyond the table of exp(-dt / tau) (DECAY_TABLE_US) and
+    # equal timestamps: the kernel's smoothed rate is the reference's
+    from naive_flow import NaiveFilter
+    from pcaflow.flow.filters import DECAY_TABLE_US
+    gaps = np.array([0, 1, 2, 3, 7, DECAY_TABLE_US - 1, DECAY_TABLE_US, DECAY_TABLE_US + 1,
+                     5_000, 0, 40_000, 12] * 30)
+    t = 1_000 + np.cumsum(gaps)
+    rng = np.random.default_rng(4)
+    ev = EventArray.from_arrays(t, rng.integers(0, 16, len(t)), rng.integers(0, 16, len(t)),
+                                rng.choice([-1, 1], len(t)), 16, 16)
+    for tau in (10_000, 700):
+        act = ActivityOptions(rate_tau_us=tau)
+        f = EventFilter(16, 16, RefractoryOptions(), act)
+        naive = NaiveFilter(16, 16, RefractoryOptions(), act)
+        for k in range(len(ev)):
+            f.apply(ev[k:k + 1])
+            naive(int(ev.x[k]), int(ev.y[k]), int(ev.p[k]), int(ev.t[k]))
+            assert f.rate[0] == pytest.approx(naive.rate, rel=1e-12, abs=0)
+        table = f.params.decay
+        assert len(table) == DECAY_TABLE_US
+        assert np.allclose(table, [math.exp(-k / tau) for k in range(DECAY_TABLE_US)],
+                           rtol=1e-15, atol=0)
+
+
 def test_chunking_does_not_change_the_result():
     ev = _test_stream(seed=5)
     whole = EventFilter(40, 30).apply(ev)
