@@ -412,11 +412,25 @@ class KeyframeSnapshots:
         event before ``t_end_us`` must have been added."""
         self._t_seen = max(self._t_seen, int(t_end_us) - 1)
         if k % self.stride == 0 and self._chunks:
-            from pcaflow.flow.result import FlowResult
-            ev = EventArray.concatenate([c.events for c in self._chunks])
-            f = FlowResult.concatenate([c.flow for c in self._chunks])
-            self.images[k] = event_image(ev, f.vx, f.vy, f.lifetime_s, f.valid,
-                                         int(t_end_us) - 1, self.options)
+            # only the events an image at t_q can draw (those event_images selects: t_q - span
+            # <= t <= t_q), not whole held chunks: concatenating and checking them cost a
+            # fifth of a VO run (2 s of simulated 6-DoF, 19 images)
+            t_q = int(t_end_us) - 1
+            span = int(math.ceil(self.options.span_us)) + 1
+            ev, vx, vy, life, valid = [], [], [], [], []
+            for c in self._chunks:
+                lo = int(np.searchsorted(c.events.t, t_q - span, side="left"))
+                hi = int(np.searchsorted(c.events.t, t_q, side="right"))
+                if hi > lo or not ev:
+                    f = c.flow
+                    ev.append(c.events[lo:hi])
+                    vx.append(f.vx[lo:hi])
+                    vy.append(f.vy[lo:hi])
+                    life.append(f.lifetime_s[lo:hi])
+                    valid.append(f.valid[lo:hi])
+            self.images[k] = event_image(EventArray.concatenate(ev), np.concatenate(vx),
+                                         np.concatenate(vy), np.concatenate(life),
+                                         np.concatenate(valid), t_q, self.options)
             while len(self.images) > self.max_images:
                 self.stride *= 2
                 self.images = {j: im for j, im in self.images.items() if j % self.stride == 0}
