@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import inspect
 import re
 import types
@@ -71,13 +72,38 @@ def _docstring_help(doc: str, fields: set[str]) -> dict[str, str]:
     return out
 
 
+@functools.lru_cache(maxsize=None)
+def _module_lines(path: str) -> tuple[str, ...]:
+    try:
+        with open(path, encoding="utf-8") as f:
+            return tuple(f.read().splitlines())
+    except (OSError, UnicodeDecodeError):
+        return ()
+
+
+def _class_source(cls) -> str:
+    """The source of a top-level class: its ``class`` line to the next top-level statement of
+    its module ("" where that cannot be read). Not ``inspect.getsource``, which parses the
+    whole module with ``ast`` for a class: 0.15 s of every ``pcaflow vo`` run."""
+    try:
+        path = inspect.getsourcefile(cls)
+    except TypeError:
+        return ""
+    lines = _module_lines(path) if path else ()
+    head = re.compile(rf"class {re.escape(cls.__name__)}\b")
+    for i, line in enumerate(lines):
+        if head.match(line):
+            j = i + 1
+            while j < len(lines) and (not lines[j] or lines[j][0] in " \t#)"):
+                j += 1
+            return "\n".join(lines[i:j])
+    return ""
+
+
 def _field_help(cls) -> dict[str, str]:
     """Help of each field: its description in the class docstring and its ``#:`` comment
     (often the unit and the paper's value), joined."""
-    try:
-        src = inspect.getsource(cls)
-    except (OSError, TypeError):
-        src = ""
+    src = _class_source(cls)
     fields = {f.name for f in dataclasses.fields(cls)} if dataclasses.is_dataclass(cls) else set()
     comments = _comment_help(src)
     docs = _docstring_help(inspect.getdoc(cls) or "", fields)
