@@ -1,8 +1,10 @@
 """``pcaflow bench vo``: the whole VO pipeline against real time.
 
 A simulated 6-DoF checkerboard sequence (about 1.2 M events/s at 240x180) is written as an ECD
-directory; :func:`pcaflow.vo.pipeline.run_vo` is timed end to end on it (read the text file,
-filter, flow, ego-motion, pose-graph fusion), ``repeats`` times after a warm-up, with the
+directory; the ``pcaflow vo`` command is timed end to end on it, in this process
+(:func:`pcaflow.apps.cli.main`: read the text file, filter, flow, ego-motion, pose-graph fusion,
+the keyframe images and the output files, what a user waits for beyond a process's fixed
+start-up), ``repeats`` times after a warm-up run that compiles or loads the kernels, with the
 process pinned to one CPU (``os.sched_setaffinity``, where the OS has it): numba kernels run on
 one thread anyway, and the pin keeps BLAS and GTSAM threads on that core too.
 """
@@ -18,7 +20,6 @@ from pathlib import Path
 from pcaflow.apps.bench_io import environment_line
 from pcaflow.datasets.registry import open_sequence
 from pcaflow.datasets.sim.simulator import run_simulation
-from pcaflow.vo.pipeline import default_vo_options, run_vo
 
 
 def bench_vo(duration_s: float = 2.0, repeats: int = 3, workdir: str | None = None, log=print,
@@ -37,6 +38,8 @@ def bench_vo(duration_s: float = 2.0, repeats: int = 3, workdir: str | None = No
 
 
 def _bench(out, duration_s, repeats, workdir, log, progress, cpu_note) -> dict:
+    from pcaflow.apps.cli import main
+
     with tempfile.TemporaryDirectory(dir=workdir) as d:
         seq_dir = Path(d) / "seq"
         run_simulation(seq_dir, scene="checkerboard", motion="6dof", duration_s=duration_s, seed=0)
@@ -45,20 +48,23 @@ def _bench(out, duration_s, repeats, workdir, log, progress, cpu_note) -> dict:
         for k, use_imu in enumerate((False, True)):
             if progress is not None:
                 progress(k, 2, "visual-inertial" if use_imu else "visual")
-            cfg = default_vo_options()
-            import dataclasses
-            cfg["vo"] = dataclasses.replace(cfg["vo"], use_imu=use_imu)
-            run_vo(open_sequence(seq_dir), cfg)  # warm-up: compile kernels
+            args = ["vo", str(seq_dir), "--out", str(Path(d) / "vo.txt"), "--quiet",
+                    "--vo-use-imu" if use_imu else "--no-vo-use-imu"]
+            if main(args) != 0:      # warm-up: compile or load the kernels
+                raise RuntimeError(f"pcaflow {' '.join(args)} failed")
             times = []
             for _ in range(repeats):
                 t0 = time.perf_counter()
-                res = run_vo(open_sequence(seq_dir), cfg)
+                main(args)
                 times.append(time.perf_counter() - t0)
             med = statistics.median(times)
             key = "vo_imu" if use_imu else "vo"
-            out[key] = {"median_s": med, "real_time_factor": duration_s / med}
-            log(f"{'visual-inertial' if use_imu else 'visual'} VO on {duration_s} s of simulated "
-                f"6-DoF checkerboard ({n:,} events, {rate / 1e6:.2f} M events/s, ECD text): median "
-                f"of {repeats} {med:.2f} s = {duration_s / med:.2f}x real time "
-                f"({len(res.windows)} windows, IMU: {res.imu_status.split(':')[0]}; {cpu_note})")
+            out[key] = {"median_s": med, "real_time_factor": duration_s / med,
+                        "runs_s": times}
+            windows = sum(1 for _ in open(Path(d) / "vo.txt.windows.csv")) - 1
+            runs = ", ".join(f"{t:.2f}" for t in times)
+            log(f"{'visual-inertial' if use_imu else 'visual'} `pcaflow vo` on {duration_s} s of "
+                f"simulated 6-DoF checkerboard ({n:,} events, {rate / 1e6:.2f} M events/s, ECD "
+                f"text), in process after a warm-up: median of {repeats} {med:.2f} s (runs "
+                f"{runs}) = {duration_s / med:.2f}x real time ({windows} windows; {cpu_note})")
     return out
