@@ -118,13 +118,20 @@ def natural_texture(rng: np.random.Generator, size: int = 1024, texel_m: float =
     return PlaneTexture(_log_of_unit(s), texel_m, "natural")
 
 
-def shapes_texture(rng: np.random.Generator, size: int = 1024, texel_m: float = 0.004,
+def shapes_texture(rng: np.random.Generator, size: int = 4096, texel_m: float = 0.001,
                    n_shapes: int = 200, edge_m: float = 0.005) -> PlaneTexture:
     """Random circles, rectangles and triangles (painter's order) on a light background.
 
     Sizes (circumscribed diameters) 0.12-0.5 m, grey levels uniform in [0, 1] of the intensity
     range, edges anti-aliased with a ``tanh(signed distance / edge_m)`` profile. Shapes wrap
-    around the period.
+    around the period (4.096 m).
+
+    The texel is a fifth of the edge width, so that the bilinear interpolant's gradient, the
+    ground truth's normal direction, follows an edge at any angle. With 4 mm texels (an edge
+    1.25 texels wide, 0.4 px at 2 m through fx = 200) the interpolant's steps turned the true
+    normal by 3.0 deg on average between an event and its 3 x 3 neighbours (1.8 deg at 2 mm,
+    1.2 deg at 1 mm, what the shapes' own curvature leaves; the checkerboard's axis-aligned
+    edges 0.04 deg), a variation below the pixel scale that no sensor samples.
     """
     period = size * texel_m
     s = np.full((size, size), 0.85)
