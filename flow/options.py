@@ -138,9 +138,9 @@ class PcaFlowOptions:
       sharp ECD scenes ``k q`` stays below the floor ``max_eigen_ratio`` (0.02) nearly always.
       With the refresh and the refit below, on sequences not used to choose them (1 s, pca,
       mean AAE against the normal flow, the paper's Algorithm 1 -> the defaults):
-      checkerboard rotation seed 11 5.41 -> 1.06 deg, shapes 6-DoF seed 12 5.91 -> 3.82,
+      checkerboard rotation seed 11 5.41 -> 1.06 deg, shapes 6-DoF seed 12 4.61 -> 2.42,
       DAVIS240C-preset cards translation seed 13 9.48 -> 1.67, DAVIS240C-preset boxes 6-DoF
-      seed 14 7.50 -> 1.82; the real ECD shapes_rotation window against the mocap's motion
+      seed 14 7.44 -> 1.75; the real ECD shapes_rotation window against the mocap's motion
       field, median relative speed error 0.104 -> 0.073 at coverage 0.177 -> 0.125
       (docs/algorithms.md). ``max_eigen_ratio = 1`` turns the test off,
       ``eigen_ratio_factor = 0`` fixes the limit.
