@@ -105,7 +105,8 @@ class EgoMotionOptions:
     ``cell_size_n``: side of the general solver's depth cells (normalized units; 0.1 is about
     20 px at 200 px focal length). Each cell's free depth also absorbs part of the flow's
     errors and, with them, of the rotation (the bas-relief ambiguity), so finer cells cost
-    accuracy: simulator's boxes scene, 6-DoF, seeds 0-5, PCA flow, ``--vo-solver general``,
+    accuracy: simulator's boxes scene (its box tops then with 4 mm shapes texels), 6-DoF,
+    seeds 0-5, PCA flow, ``--vo-solver general``,
     visual ATE % / rotation deg: 0.05 -> 5.71 / 5.85, 0.1 -> 2.88 / 2.35, 0.15 -> 3.70 / 2.60,
     0.2 -> 3.69 / 2.13; DAVIS240C preset 0.05 -> 6.66 / 6.27, 0.1 -> 4.49 / 2.86.
     ``omega_rate``: the general solver also fits the angular velocity's rate of change over the

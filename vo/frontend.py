@@ -58,8 +58,8 @@ class VoOptions:
     general model's dense cells), 1.08-2.36 on the simulator's boxes scene; fewer than three
     probe windows with enough events keep ``planar``. The choice is right about the scene but
     not yet about the result: on the boxes scene (seeds 0-5) the general solver
-    (``--vo-solver general``) gives visual ATE 2.88 % / rotation 2.35 deg on average (planar
-    5.34 % / 3.80 deg), but its windows disagree 10-22x beyond their covariances (planar 0.6x),
+    (``--vo-solver general``) gives visual ATE 3.15 % / rotation 2.60 deg on average (planar
+    5.39 % / 3.85 deg), but its windows disagree 10-22x beyond their covariances (planar 0.6x),
     as they do on planes (18-55x on checkerboard seeds 0-2, where it gives 3.9-6.2 % /
     2.6-5.0 deg against the planar 0.5-0.7 % / 0.5-0.7 deg), so
     :func:`pcaflow.vo.pipeline.run_vo` checks a
