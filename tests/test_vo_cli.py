@@ -148,4 +148,6 @@ def test_vo_on_a_recording_with_almost_no_flow_says_how_little(shared_data, tmp_
     assert lines[0].startswith("no calibration: the nominal DAVIS346 camera")    # the note
     assert lines[1].startswith("pcaflow: error: ") and "davis346.aedat4: no window of" in lines[1]
     assert "of 117,667 events have flow the ego-motion can use" in lines[1]
+    # and why the others have none, with the flow's reasons and their shares
+    assert "without flow: filtered " in lines[1] and " %" in lines[1]
     assert not out.exists()

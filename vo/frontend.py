@@ -415,6 +415,8 @@ class VoFrontend:
         self.n_events = 0
         #: events whose flow the ego-motion can use (valid, fast enough, within the lens limit)
         self.n_flow_events = 0
+        #: events per flow :class:`~pcaflow.flow.result.Reason` code
+        self.reason_counts = np.zeros(len(Reason), np.int64)
         self._windows: _Windows | None = None     # made once the probe has chosen its length
         self._pending: list = []                   # flow not yet in windows (the probe's)
         self._t_first = None                       # time of the first event with flow
@@ -499,11 +501,23 @@ class VoFrontend:
     def window_us(self) -> int | None:
         return None if self._windows is None else self._windows.w
 
+    def flow_reasons(self, top: int = 3) -> str:
+        """Why the events so far have no flow, the ``top`` most common reasons with their
+        shares of all events (e.g. ``"filtered activity 61 %, too few neighbours 19 %"``)."""
+        n = int(self.reason_counts.sum())
+        if n == 0:
+            return "no events"
+        order = [k for k in np.argsort(-self.reason_counts, kind="stable")
+                 if k != Reason.OK and self.reason_counts[k] > 0][:top]
+        return ", ".join(f"{Reason(int(k)).name.lower().replace('_', ' ')} "
+                         f"{100 * self.reason_counts[k] / n:.0f} %" for k in order) or "none"
+
     # ------------------------------------------------------------------ stream
     def add(self, chunk: FlowChunk) -> None:
         """Add one chunk of flow; solves the windows it completes."""
         vo, events, f = self.vo, chunk.events, chunk.flow
         self.n_events += len(events)
+        self.reason_counts += np.bincount(f.reason, minlength=len(Reason))[:len(Reason)]
         if len(events):
             self._t_last = int(events.t[-1])
             # the events the flow's noise filters kept (background activity and hot pixels out)

@@ -176,8 +176,10 @@ def _vo_pass(seq: Sequence, vo: VoOptions, ego: EgoMotionOptions, flow_options: 
     if len(measurements) == 0:
         raise ConfigError(f"{seq.path}: no window of {front.window_us or vo.window_us} µs with "
                           f"valid flow ({front.n_flow_events:,} of {front.n_events:,} events "
-                          f"have flow the ego-motion can use): the sequence is too short or has "
-                          f"too few events for visual odometry")
+                          f"have flow the ego-motion can use; without flow: "
+                          f"{front.flow_reasons()}): the sequence is too short or has too few "
+                          f"events for visual odometry (`pcaflow flow` gives each event's "
+                          f"reason)")
     fused = fuse_keyframes(seq, vo, records, measurements, front.t0_us, front.window_us)
     config_used = {"vo": vo, "egomotion": ego, **flow_options}
     return VoResult(fused.trajectory, fused.visual, fused.imu, records, front.degenerate,
