@@ -48,9 +48,10 @@ from pcaflow.datasets.sim.surfaces import plane_scene
 
 
 @njit(inline="always")
-def _bilinear_stack(textures, t, rows, cols, ua, vb):
+def _bilinear_stack(textures, start, rows, cols, ua, vb):
     """Value and derivatives (per texel) of the periodic bilinear interpolant at texel coords
-    of texture ``t`` of the stack ``textures`` (T, R, C), which holds it in ``[:rows, :cols]``."""
+    of the texture that the flat array ``textures`` holds row by row from index ``start``
+    (``rows`` x ``cols``)."""
     fa = math.floor(ua)
     fb = math.floor(vb)
     wa = ua - fa
@@ -59,10 +60,12 @@ def _bilinear_stack(textures, t, rows, cols, ua, vb):
     j0 = int(fb) % rows
     i1 = (i0 + 1) % cols
     j1 = (j0 + 1) % rows
-    v00 = np.float64(textures[t, j0, i0])
-    v01 = np.float64(textures[t, j0, i1])
-    v10 = np.float64(textures[t, j1, i0])
-    v11 = np.float64(textures[t, j1, i1])
+    r0 = start + j0 * cols
+    r1 = start + j1 * cols
+    v00 = np.float64(textures[r0 + i0])
+    v01 = np.float64(textures[r0 + i1])
+    v10 = np.float64(textures[r1 + i0])
+    v11 = np.float64(textures[r1 + i1])
     top = v00 + wa * (v01 - v00)
     bot = v10 + wa * (v11 - v10)
     value = top + wb * (bot - top)
@@ -75,7 +78,7 @@ def _bilinear_stack(textures, t, rows, cols, ua, vb):
 def _bilinear_periodic(tex, ua, vb):
     """:func:`_bilinear_stack` of one C-contiguous texture (rows, cols)."""
     rows, cols = tex.shape
-    return _bilinear_stack(tex.reshape((1, rows, cols)), 0, rows, cols, ua, vb)
+    return _bilinear_stack(tex.reshape(rows * cols), 0, rows, cols, ua, vb)
 
 
 #: Lens models of the kernels: ``lens`` argument values.
@@ -184,7 +187,7 @@ def _texture_at(textures, texture_shape, inv_texel, texture_index, texture_offse
     t = texture_index[k]
     inv = inv_texel[t]
     value, d_ua, d_vb = _bilinear_stack(
-        textures, t, texture_shape[t, 0], texture_shape[t, 1],
+        textures, texture_shape[t, 2], texture_shape[t, 0], texture_shape[t, 1],
         (a + texture_offset[k, 0]) * inv, (b + texture_offset[k, 1]) * inv)
     return value, d_ua * inv, d_vb * inv
 

@@ -148,25 +148,27 @@ class SurfaceScene:
     def kernel_arrays(self) -> dict[str, np.ndarray]:
         """The arrays the render kernels take (:mod:`pcaflow.datasets.sim.render`):
         ``frame`` (K, 4, 3) rows ``o, e_a, e_b, n``; ``bounds`` (K, 4); ``texture_index`` (K,);
-        ``texture_offset`` (K, 2) m; ``textures`` (T, rows, cols) float32 (padded to the
-        largest); ``texture_shape`` (T, 2) rows, cols; ``inv_texel`` (T,) 1/m; groups of
+        ``texture_offset`` (K, 2) m; ``textures`` float32, the textures' rows one after the
+        other (no padding: a 4096 x 4096 texture beside 200 x 200 ones costs its own 67 MB,
+        not three times that); ``texture_shape`` (T, 3) rows, cols and the index of the
+        texture's first texel in ``textures``; ``inv_texel`` (T,) 1/m; groups of
         rectangles a ray can skip together: ``group_range`` (G, 2) rectangle index ranges
         ``[start, stop)``, ``group_sphere`` (G, 4) bounding-sphere centre (m) and radius (m,
         inf for the background)."""
         rects = self.rectangles
-        rows = max(t.log_intensity.shape[0] for t in self.textures)
-        cols = max(t.log_intensity.shape[1] for t in self.textures)
-        stack = np.zeros((len(self.textures), rows, cols), np.float32)
-        for i, t in enumerate(self.textures):
-            r, c = t.log_intensity.shape
-            stack[i, :r, :c] = t.log_intensity
+        sizes = [t.log_intensity.size for t in self.textures]
+        starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+        flat = np.concatenate([np.ravel(t.log_intensity).astype(np.float32)
+                               for t in self.textures])
+        shape = np.array([(*t.log_intensity.shape, s) for t, s in zip(self.textures, starts)],
+                         np.int64)
         return dict(
             frame=np.array([[r.origin_m, r.axis_a, r.axis_b, r.normal] for r in rects], np.float64),
             bounds=np.array([r.bounds_m for r in rects], np.float64),
             texture_index=np.array([r.texture for r in rects], np.int64),
             texture_offset=np.array([r.texture_offset_m for r in rects], np.float64),
-            textures=stack,
-            texture_shape=np.array([t.log_intensity.shape for t in self.textures], np.int64),
+            textures=flat,
+            texture_shape=shape,
             inv_texel=np.array([1.0 / float(t.texel_m) for t in self.textures], np.float64),
             **self._groups())
 
