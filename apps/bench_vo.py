@@ -61,7 +61,8 @@ def _bench(out, duration_s, repeats, workdir, log, progress, cpu_note) -> dict:
             key = "vo_imu" if use_imu else "vo"
             out[key] = {"median_s": med, "real_time_factor": duration_s / med,
                         "runs_s": times}
-            windows = sum(1 for _ in open(Path(d) / "vo.txt.windows.csv")) - 1
+            with open(Path(d) / "vo.txt.windows.csv") as f:
+                windows = sum(1 for _ in f) - 1
             runs = ", ".join(f"{t:.2f}" for t in times)
             log(f"{'visual-inertial' if use_imu else 'visual'} `pcaflow vo` on {duration_s} s of "
                 f"simulated 6-DoF checkerboard ({n:,} events, {rate / 1e6:.2f} M events/s, ECD "
