@@ -584,8 +584,8 @@ EDGE_HELD_OUT = tuple(h for h in HELD_OUT if h[0] != "natural")
 def test_defaults_on_held_out_scenes(spec):
     """The default pca on the scenes and seeds no default was chosen on (Table 2b of
     docs/results/flow.md), 1 s each: over every signal event with an estimate relative AEPE
-    <= 0.15 and AAE <= 4 deg (measured 0.070-0.115, 1.06-3.82 deg), off the occlusion
-    boundaries at the estimate's reference time <= 0.12 (0.029-0.090), and the speed along the
+    <= 0.15 and AAE <= 4 deg (measured 0.070-0.107, 1.06-2.42 deg), off the occlusion
+    boundaries at the estimate's reference time <= 0.12 (0.029-0.062), and the speed along the
     estimate's own direction within 10 % of the true motion in the median, off and near the
     boundaries (measured 4.7-7.5 %; the truth of an event made by an edge between two surfaces
     is that edge's motion)."""
