@@ -232,6 +232,41 @@ def test_bad_events_raise_our_errors_with_the_stream_position():
         EventFilter(16, 16).apply(events([(0, 1, 1, 1), (2 ** 62, 1, 1, 1)]))
 
 
+def test_block_scan_finds_the_first_bad_event_of_the_plain_scan():
+    # corruptions of every kind at random positions, also at and beside the scan's block
+    # boundaries: the blocked scan gives the event-by-event scan's index and kind
+    from pcaflow.flow.filters import _CHECK_BLOCK, _first_bad_event, _first_bad_in
+    rng = np.random.default_rng(7)
+    n = 3 * _CHECK_BLOCK + 17
+    base_t = np.sort(rng.integers(0, 10**6, n)).astype(np.int64)
+    positions = [0, 1, _CHECK_BLOCK - 1, _CHECK_BLOCK, _CHECK_BLOCK + 1, n - 1,
+                 *rng.integers(0, n, 20)]
+    for pos in positions:
+        for kind in ("back", "x", "y", "p0", "p2", "t_big", "two"):
+            t, x, y = base_t.copy(), rng.integers(0, 40, n).astype(np.uint16), \
+                rng.integers(0, 30, n).astype(np.uint16)
+            p = rng.choice(np.array([-1, 1], np.int8), n)
+            if kind == "back":
+                t[pos] = t[pos - 1] - 1 if pos > 0 else -5
+            elif kind == "x":
+                x[pos] = 40
+            elif kind == "y":
+                y[pos] = 65535
+            elif kind in ("p0", "p2"):
+                p[pos] = 0 if kind == "p0" else 2
+            elif kind == "t_big":
+                t[pos:] = 2 ** 61 + 1
+            else:   # two bad events: the first one counts
+                x[pos] = 41
+                p[min(n - 1, pos + 3)] = 0
+            want = _first_bad_in(t, x, y, p, 40, 30, np.int64(-1), 0, n)
+            assert want[0] >= 0
+            assert _first_bad_event(t, x, y, p, 40, 30, np.int64(-1)) == want, (pos, kind)
+    ok = (base_t, np.zeros(n, np.uint16), np.zeros(n, np.uint16), np.ones(n, np.int8))
+    assert _first_bad_event(*ok, 40, 30, np.int64(-1)) == (-1, 0)
+    assert _first_bad_event(*ok, 40, 30, np.int64(base_t[0] + 1))[1] == 1   # behind the previous chunk
+
+
 @pytest.mark.parametrize("refractory, activity", [
     (RefractoryOptions(same_polarity_us=-1), None),
     (RefractoryOptions(opposite_polarity_us=1.5), None),
