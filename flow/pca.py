@@ -480,7 +480,9 @@ def fit_plane(sums, flat, centre, wp, t, r, max_age_us, prm, max_ratio):
     if inl[0] < (1.0 - eps) * max(n, 0.5 * n_pixels):
         return _REJECTED, nan, nan, nan, 0.0, 0.0, tested
     fit = sums
-    if prm.refit_inliers:
+    # every event an inlier: the inliers' sums are the fit's own (exact integer sums of the
+    # same events), so the refit would return the same plane
+    if prm.refit_inliers and inl[0] < n:
         fit = inl
         ok, a, b, c, ratio = _plane(inl, prm.time_scale_px_s)
         ab2 = a * a + b * b
