@@ -14,7 +14,7 @@ from naive_ecd import format_line, parse_lines
 from pcaflow.datasets import open_events, open_sequence, read_events
 from pcaflow.datasets.formats.ecd import format_events_txt, write_events_txt
 from pcaflow.datasets.events import EventArray
-from pcaflow.errors import CalibrationError, EventFileError
+from pcaflow.errors import CalibrationError, ConfigError, EventFileError
 
 ECD_SEQS = ["boxes_rotation", "boxes_translation", "dynamic_rotation", "dynamic_translation",
             "poster_rotation", "poster_translation", "shapes_translation"]
@@ -270,6 +270,30 @@ def test_a_simulated_fisheye_folder_opens_with_its_camchain(tmp_path):
                           capture_output=True, text=True, check=True).stdout
     assert "(from camchain.yaml)" in text and "not loaded by the reader" not in text
     assert "346x260 (from camchain.yaml resolution)" in text
+
+
+def test_a_simulated_radtan_folder_opens_at_its_simulated_size(tmp_path):
+    """A simulated 640x480 sequence through a radtan lens (calib.txt, no camchain.yaml) opens
+    at the size its simulation.toml states, not the ECD's 240x180 default (whose calibration
+    check then refused its principal point); a size given that contradicts it is refused."""
+    from pcaflow.datasets.info import sequence_info
+
+    out = tmp_path / "vga"
+    subprocess.run([sys.executable, "-m", "pcaflow.apps.cli", "simulate", str(out), "--preset",
+                    "gen3_vga", "--duration", "0.005", "--quiet"], check=True)
+    assert (out / "calib.txt").is_file() and not (out / "camchain.yaml").exists()
+    seq = open_sequence(out)
+    assert (seq.events.width, seq.events.height) == (seq.camera.width, seq.camera.height) == (640, 480)
+    ev = seq.events.read()
+    assert ev.x.max() > 239 and ev.y.max() > 179
+    assert sequence_info(seq)["sensor_source"] == "simulation.toml [simulator] width, height"
+    assert open_sequence(out, width=640, height=480).events.width == 640
+    with pytest.raises(ConfigError, match=r"sensor 240x180 given, but .*simulation.toml "
+                                          r"simulated 640x480"):
+        open_sequence(out, width=240, height=180)
+    text = subprocess.run([sys.executable, "-m", "pcaflow.apps.cli", "flow", str(out), "--out",
+                           str(tmp_path / "f.npz"), "--quiet"], capture_output=True, text=True)
+    assert text.returncode == 0, text.stderr
 
 
 def test_calib_txt_and_camchain_must_agree(tmp_path):

@@ -3,7 +3,8 @@
 A sequence directory holds ``events.txt`` (or ``events.zip`` containing it), ``calib.txt`` (or
 a Kalibr ``camchain.yaml``), ``groundtruth.txt``, ``imu.txt`` and ``images.txt``; any of them but the events may be missing.
 The format carries no sensor size: the default is the DAVIS240C's 240x180 (or the resolution of
-a ``camchain.yaml`` beside the events); give ``width`` and ``height`` for other sensors. See ``docs/formats.md``.
+a ``camchain.yaml`` beside the events, or the size a ``simulation.toml`` of ``pcaflow simulate``
+states); give ``width`` and ``height`` for other sensors. See ``docs/formats.md``.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from pcaflow.atomic import atomic_path
 from pcaflow.datasets.formats import ecd_kernels
 from pcaflow.datasets.events import DEFAULT_CHUNK_EVENTS, EventArray, EventSource
 from pcaflow.datasets.sequence import Sequence
-from pcaflow.errors import EventFileError, relayed
+from pcaflow.errors import ConfigError, EventFileError, relayed
 
 DEFAULT_WIDTH, DEFAULT_HEIGHT = 240, 180
 _BLOCK_BYTES = 8 << 20
@@ -176,12 +177,22 @@ def open_sequence(path, *, width=None, height=None, sort=False, drop_off_sensor=
     p = Path(path)
     folder = p if p.is_dir() else p.parent
     chain = _folder_camchain(folder, width, height)
-    from_chain = chain is not None and (width is None or height is None)
+    given = width is not None and height is not None
+    source = ""
     if chain is not None:   # load_calibration checked the size given against the file's
         width, height = chain.width, chain.height
+        source = "" if given else "camchain.yaml resolution"
+    simulated = _simulated_size(folder)
+    if simulated is not None:
+        if given and (width, height) != simulated:
+            raise ConfigError(f"sensor {width}x{height} given, but {folder / 'simulation.toml'} "
+                              f"simulated {simulated[0]}x{simulated[1]}")
+        if not given and chain is None:
+            width, height = simulated
+            source = "simulation.toml [simulator] width, height"
     events = open_events(p, width=width, height=height, sort=sort, drop_off_sensor=drop_off_sensor)
-    if from_chain:
-        events.sensor_source = "camchain.yaml resolution"
+    if source:
+        events.sensor_source = source
     seq = Sequence(path=os.fspath(p), events=events)
     seq.camera = folder_camera(folder, events.width, events.height, chain)
     if (folder / "imu.txt").is_file():
@@ -197,6 +208,21 @@ def open_sequence(path, *, width=None, height=None, sort=False, drop_off_sensor=
     if (folder / "groundtruth_flow.npz").is_file():
         seq.extra["groundtruth_flow"] = os.fspath(folder / "groundtruth_flow.npz")
     return seq
+
+
+def _simulated_size(folder: Path) -> tuple[int, int] | None:
+    """``(width, height)`` of a ``pcaflow simulate`` folder (its ``simulation.toml``), or None.
+    The ECD layout carries no sensor size; the simulator's options do."""
+    path = folder / "simulation.toml"
+    if not path.is_file():
+        return None
+    from pcaflow.config import load_toml
+    sim = load_toml(path).get("simulator", {})
+    w, h = (sim.get(k) if isinstance(sim, dict) else None for k in ("width", "height"))
+    if not (isinstance(w, int) and isinstance(h, int) and w > 0 and h > 0):
+        raise ConfigError(f"{path}: [simulator] width and height must be positive integers "
+                          f"(got {w!r}, {h!r})")
+    return w, h
 
 
 def _folder_camchain(folder: Path, width=None, height=None):
