@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 
 import naive_prophesee as N
 from pcaflow.datasets import registry
+from pcaflow.datasets.events import ArraySource, EventArray
 from pcaflow.datasets.formats.prophesee import (PropheseeDatSource, PropheseeRawSource, open_events,
                                         open_sequence, read_header)
 from pcaflow.datasets.sequence import Sequence
@@ -216,6 +217,41 @@ def test_evt3_encoder_uses_vectors_and_tiny_blocks_agree(tmp_path):
         assert max(len(ev) for ev, _ in src.decode_chunks()) <= 48    # bounded output
         got = kernel_decode(src)[0]
         assert all(np.array_equal(a, b) for a, b in zip(got, whole)), block
+
+
+@pytest.mark.parametrize("chunk_events", [1, 37, 100_000])
+def test_write_evt3_round_trip_with_wraps(tmp_path, chunk_events):
+    """write_evt3 -> our reader and the plain decoder: the same events, whatever the chunks
+    the writer encodes, with the 24-bit time wrapping twice and gaps up to the largest."""
+    from pcaflow.datasets.formats.prophesee import EVT3_MAX_GAP_US, write_evt3
+    rng = np.random.default_rng(3)
+    t, x, y, p = N.random_events(rng, 4000, 1280, 720, MAX_GAP["evt3"], t0=2**24 - 10**6)
+    t[2000:] += EVT3_MAX_GAP_US - (t[2000] - t[1999])      # the largest step it encodes
+    assert t[-1] > 2 * RANGE["evt3"] and np.all(np.diff(t) >= 0)
+    ev = EventArray(t, x.astype(np.uint16), y.astype(np.uint16), p.astype(np.int8), 1280, 720)
+    path = tmp_path / "w.raw"
+    assert write_evt3(path, ArraySource(ev, path="<test>"), chunk_events=chunk_events) == 4000
+    got = open_events(path).read()
+    assert (got.width, got.height) == (1280, 720)
+    assert all(np.array_equal(a, b) for a, b in zip((got.t, got.x, got.y, got.p), (t, x, y, p)))
+    data = path.read_bytes()
+    body = data[data.index(b"% end\n") + 6:]
+    ref = N.decode_evt3(body)
+    assert ref.error is None and np.array_equal(ref.t, t) and np.array_equal(ref.x, x)
+    kinds = np.frombuffer(body, "<u2") >> 12
+    assert (kinds == 0x2).sum() == 4000 and set(np.unique(kinds)) == {0x0, 0x2, 0x6, 0x8}
+
+
+def test_write_evt3_refuses_what_it_cannot_encode(tmp_path):
+    from pcaflow.datasets.formats.prophesee import EVT3_MAX_GAP_US, write_evt3
+    one = np.zeros(3, np.uint16)
+    ev = EventArray(np.array([5, 10, 10 + EVT3_MAX_GAP_US + 1]), one, one,
+                    np.ones(3, np.int8), 64, 64)
+    with pytest.raises(ConfigError, match=r"event 2: 8384513 us after"):
+        write_evt3(tmp_path / "gap.raw", ev)
+    with pytest.raises(ConfigError, match="11-bit coordinates"):
+        write_evt3(tmp_path / "big.raw", EventArray(ev.t[:1], one[:1], one[:1], ev.p[:1], 4096, 64))
+    assert not list(tmp_path.iterdir())       # nothing written, no temporary left
 
 
 def test_evt3_vector_expansion_order(tmp_path):

@@ -447,3 +447,78 @@ def open_sequence(path: str | os.PathLike, *, width: int | None = None, height: 
     source = open_events(path, width=width, height=height, sort=sort,
                          drop_off_sensor=drop_off_sensor)
     return Sequence(path=os.fspath(path), events=source, extra={"metadata": source.metadata()})
+
+
+#: Largest step between consecutive events :func:`write_evt3` encodes: the decoder takes a
+#: TIME_HIGH that falls back by more than half its 12-bit range (2048 steps of 4096 us) as a
+#: wrap-around, and a step of at most 2^23 - 4096 us moves TIME_HIGH by at most 2047.
+EVT3_MAX_GAP_US = (1 << 23) - 4096
+
+
+def write_evt3(path: str | os.PathLike, source: EventSource | EventArray, *,
+               chunk_events: int = DEFAULT_CHUNK_EVENTS) -> int:
+    """Write events as a Prophesee RAW file in EVT 3.0 (``% evt 3.0``, ``% format EVT3;...``,
+    ``% geometry WxH`` header); returns the event count.
+
+    One EVT_ADDR_X word per event (polarity in bit 11), preceded by EVT_TIME_HIGH and
+    EVT_TIME_LOW where the time's upper or lower 12 bits change and by EVT_ADDR_Y where the
+    row changes; no vector words (a camera packs bursts along a row into VECT_12 / VECT_8,
+    which :class:`PropheseeRawSource` also reads). The 24-bit time wraps every 2^24 us, as a
+    camera's does; the reader unwraps it, so times must be >= 0, time-ordered (checked, as the
+    source checks them) and no two consecutive events more than :data:`EVT3_MAX_GAP_US` apart
+    (ConfigError naming the event). Written chunk by chunk (bounded memory); the file appears
+    only when complete (:func:`pcaflow.atomic.atomic_path`)."""
+    from pcaflow.atomic import atomic_path
+    from pcaflow.datasets.events import ArraySource
+
+    if isinstance(source, EventArray):
+        source = ArraySource(source, path="<EventArray given to write_evt3>")
+    if not (0 < source.width <= 2048 and 0 < source.height <= 2048):
+        raise ConfigError(f"EVT 3.0 holds 11-bit coordinates: sensor {source.width}x"
+                          f"{source.height} does not fit")
+    header = (f"% evt 3.0\n% format EVT3;height={source.height};width={source.width}\n"
+              f"% geometry {source.width}x{source.height}\n% end\n").encode("ascii")
+    count = 0
+    last = (-1, -1, -1, -1)    # time, time >> 12, time & 0xFFF, row of the previous event
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            f.write(header)
+            for ev in source.chunks(chunk_events):
+                if len(ev) == 0:
+                    continue
+                words, last = _evt3_words(ev, last, count)
+                f.write(words.astype("<u2").tobytes())
+                count += len(ev)
+    return count
+
+
+def _evt3_words(ev: EventArray, last: tuple[int, int, int, int], first_index: int):
+    """The EVT 3.0 words of one chunk after an event ``last`` = (time, its high and low 12
+    bits, row; -1 before the first event), and the new ``last``."""
+    t = ev.t.astype(np.int64)
+    if t[0] < 0:
+        raise ConfigError(f"event {first_index}: time {int(t[0])} us < 0; EVT 3.0 holds times "
+                          "from 0")
+    gaps = np.diff(t, prepend=t[0] if last[0] < 0 else last[0])
+    big = np.flatnonzero(gaps > EVT3_MAX_GAP_US)
+    if big.size:
+        i = int(big[0])
+        raise ConfigError(f"event {first_index + i}: {int(gaps[i])} us after the one before it; "
+                          f"EVT 3.0 as written here encodes steps up to {EVT3_MAX_GAP_US} us")
+    high = t >> 12
+    low = t & 0xFFF
+    y = ev.y.astype(np.int64)
+    need_high = high != np.concatenate(([last[1]], high[:-1]))
+    need_low = need_high | (low != np.concatenate(([last[2]], low[:-1])))
+    need_y = y != np.concatenate(([last[3]], y[:-1]))
+    size = 1 + need_high.astype(np.int64) + need_low + need_y
+    start = np.cumsum(size) - size
+    words = np.empty(int(size.sum()), np.uint16)
+    words[start[need_high]] = 0x8000 | (high[need_high] & 0xFFF)
+    at = start + need_high
+    words[at[need_low]] = 0x6000 | low[need_low]
+    at = at + need_low
+    words[at[need_y]] = y[need_y]
+    at = at + need_y
+    words[at] = 0x2000 | (ev.p > 0).astype(np.int64) << 11 | ev.x.astype(np.int64)
+    return words, (int(t[-1]), int(high[-1]), int(low[-1]), int(y[-1]))
