@@ -5,9 +5,11 @@ each ``repeats`` times after a warm-up; medians and ratios to PCA are reported. 
 streams a long file (the simulated sequence tiled in time, written as HDF5) through
 ``pcaflow flow`` in a fresh process and reads its peak resident set; after it,
 :func:`bench_flow_output` times ``pcaflow flow`` writing ``.npz`` against ``.h5`` and gives
-their bytes per event, and :func:`bench_flow_end_to_end` gives ``pcaflow flow``'s events per
-second from text and from HDF5, pinned to one core. :func:`profile_cli` says where the time
-of one command goes.
+their bytes per event, :func:`bench_flow_end_to_end` gives ``pcaflow flow``'s events per
+second from text and from HDF5, pinned to one core, on that sequence and on it tiled ten times
+(a large file), and :func:`bench_flow_hd` the same on a 1280x720 sensor from HDF5 and from
+Prophesee RAW EVT 3.0 (simulated, and the real sample of ``../shared/data`` when present).
+:func:`profile_cli` says where the time of one command goes.
 """
 
 from __future__ import annotations
@@ -46,8 +48,9 @@ def bench_flow(duration_s: float = 1.0, repeats: int = 5, methods=ALL_METHODS,
                memory_events: int = 50_000_000, workdir: str | None = None, log=print,
                progress=None, output_repeats: int = 3) -> dict:
     """Every flow method's µs per event (medians of ``repeats``), then, when
-    ``memory_events`` > 0, the memory run, :func:`bench_flow_output` and
-    :func:`bench_flow_end_to_end` (``output_repeats`` runs of each; 0 skips both)."""
+    ``memory_events`` > 0, the memory run, :func:`bench_flow_output`,
+    :func:`bench_flow_end_to_end` and :func:`bench_flow_hd` (``output_repeats`` runs of each;
+    0 skips them)."""
     import numba
 
     out = {"environment": environment_line()}
@@ -58,7 +61,7 @@ def bench_flow(duration_s: float = 1.0, repeats: int = 5, methods=ALL_METHODS,
         f"{ev.width}x{ev.height}; {repeats} runs per method after a warm-up; one thread "
         f"(numba {numba.__version__}, threading layer unused)")
     times = {}
-    n_steps = len(methods) + bool(memory_events) + 2 * bool(memory_events and output_repeats)
+    n_steps = len(methods) + bool(memory_events) + 3 * bool(memory_events and output_repeats)
     for k, m in enumerate(methods):
         if progress is not None:
             progress(k, n_steps, m)
@@ -86,6 +89,13 @@ def bench_flow(duration_s: float = 1.0, repeats: int = 5, methods=ALL_METHODS,
             out.update({k: v for k, v in bench_flow_end_to_end(output_repeats, workdir=workdir,
                                                                log=log).items()
                         if k != "environment"})
+            if progress is not None:
+                progress(len(methods) + 3, n_steps, "end to end, 1280x720")
+            from pcaflow.apps.cmd_real_eval import DEFAULT_DATA
+            out.update({k: v for k, v in bench_flow_hd(
+                output_repeats, workdir=workdir, log=log,
+                sample=DEFAULT_DATA / "prophesee" / "evt3_sample.raw").items()
+                if k != "environment"})
     return out
 
 
@@ -167,26 +177,113 @@ def _pinned_cli(args, cpu: int) -> tuple[float, float]:
     """Wall and CPU seconds (user + system, from the child's rusage) of ``pcaflow ARGS`` in a
     fresh process pinned to ``cpu``. CPU time is the steadier number on a shared machine: it
     leaves out the waits for a core another job holds."""
-    before = resource.getrusage(resource.RUSAGE_CHILDREN)
-    t0 = time.perf_counter()
-    res = subprocess.run([sys.executable, "-m", "pcaflow.apps.cli", *map(str, args)],
-                         capture_output=True, text=True,
-                         preexec_fn=lambda: os.sched_setaffinity(0, {cpu}))
-    wall = time.perf_counter() - t0
-    after = resource.getrusage(resource.RUSAGE_CHILDREN)
-    if res.returncode != 0:
-        raise RuntimeError(f"pcaflow {' '.join(map(str, args))} failed: {res.stderr[-2000:]}")
-    return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return _pinned_run(args, cpu)[:2]
+
+
+def _pinned_run(args, cpu: int) -> tuple[float, float, float]:
+    """:func:`_pinned_cli` and the child's own peak resident set, MB (its rusage, from
+    ``os.wait4``: not the largest of all children so far)."""
+    with tempfile.TemporaryFile() as err:
+        t0 = time.perf_counter()
+        proc = subprocess.Popen([sys.executable, "-m", "pcaflow.apps.cli", *map(str, args)],
+                                stdout=subprocess.DEVNULL, stderr=err,
+                                preexec_fn=lambda: os.sched_setaffinity(0, {cpu}))
+        _, status, use = os.wait4(proc.pid, 0)
+        wall = time.perf_counter() - t0
+        proc.returncode = os.waitstatus_to_exitcode(status)
+        if proc.returncode != 0:
+            err.seek(0)
+            raise RuntimeError(f"pcaflow {' '.join(map(str, args))} failed: "
+                               f"{err.read().decode(errors='replace')[-2000:]}")
+    return wall, use.ru_utime + use.ru_stime, use.ru_maxrss / 1024
+
+
+def estimator_state_mb(method: str, width: int, height: int) -> float:
+    """MB of the numpy arrays a flow estimator keeps for a ``width`` x ``height`` sensor (its
+    filters' and its own streaming state: what grows with the sensor)."""
+    from pcaflow.flow.estimator import make_estimator
+
+    def arrays(obj, depth=0):
+        total = 0
+        for v in vars(obj).values():
+            items = v if isinstance(v, tuple) else (v,)
+            for a in items:
+                if isinstance(a, np.ndarray):
+                    total += a.nbytes
+                elif depth < 2 and hasattr(a, "__dict__") and not isinstance(a, type):
+                    total += arrays(a, depth + 1)
+        return total
+
+    return arrays(make_estimator(method, width, height)) / 1e6
+
+
+def bench_flow_hd(repeats: int = 3, duration_s: float = 0.1, tiles: int = 5,
+                  workdir: str | None = None, log=print, sample: Path | None = None) -> dict:
+    """``pcaflow flow --method pca --out F.h5`` on a 1280x720 sensor, each run a fresh process
+    pinned to one core (the last): the simulated IMX636 preset (6-DoF checkerboard,
+    ``duration_s`` seconds, the sequence tiled ``tiles`` times in time) from HDF5 and from a
+    Prophesee RAW EVT 3.0 file (:func:`~pcaflow.datasets.formats.prophesee.write_evt3`), and,
+    when ``sample`` exists, that real EVT 3.0 recording; medians of ``repeats`` of wall and
+    CPU time in M events/s, the runs' peak resident set, and the estimator's state for the
+    sensor. The issue's target: >= 5 M events/s end to end, state < 300 MB."""
+    import statistics
+
+    from pcaflow.datasets.formats.hdf5 import write_h5
+    from pcaflow.datasets.formats.prophesee import write_evt3
+    from pcaflow.datasets.registry import open_sequence
+
+    out = {"environment": environment_line()}
+    cpu = max(os.sched_getaffinity(0))
+    state = estimator_state_mb("pca", 1280, 720)
+    log(f"HD: the pca estimator's state for 1280x720: {state:.0f} MB")
+    with tempfile.TemporaryDirectory(dir=workdir) as d:
+        d = Path(d)
+        seq = d / "sim"
+        _cli("simulate", seq, "--preset", "imx636", "--motion", "6dof", "--duration",
+             str(duration_s), "--seed", "0")
+        events = open_sequence(seq).events.read()
+        n = tiles * len(events)
+        write_h5(d / "hd.h5", _TiledSource(events, tiles))
+        write_evt3(d / "hd.raw", _TiledSource(events, tiles))
+        label = f"simulated imx636 6-DoF {duration_s} s tiled {tiles}x"
+        cases = [(f"HDF5, {label}", d / "hd.h5", n), (f"EVT 3.0 RAW, {label}", d / "hd.raw", n)]
+        if sample is not None and Path(sample).is_file():
+            from pcaflow.datasets.formats.prophesee import open_events
+            cases.append((f"EVT 3.0 RAW, real {Path(sample).name}", Path(sample),
+                          len(open_events(sample).read())))
+        elif sample is not None:
+            log(f"HD: {sample} is absent: the real EVT 3.0 sample is not measured")
+        runs: dict[int, list[tuple[float, float, float]]] = {k: [] for k in range(len(cases))}
+        for _ in range(repeats):
+            for k, (_, src, _) in enumerate(cases):
+                runs[k].append(_pinned_run(["flow", src, "--method", "pca", "--out",
+                                            d / f"hd{k}.h5", "-q"], cpu))
+    results = []
+    for k, (label, _, count) in enumerate(cases):
+        wall = statistics.median(r[0] for r in runs[k])
+        cpu_s = statistics.median(r[1] for r in runs[k])
+        rss = max(r[2] for r in runs[k])
+        results.append({"input": label, "events": count, "wall_s": wall, "cpu_s": cpu_s,
+                        "peak_rss_mb": rss})
+        log(f"HD: `pcaflow flow --method pca` {label} ({count:,} events) -> .h5, pinned to CPU "
+            f"{cpu}, median of {repeats}: wall {wall:.2f} s (runs "
+            f"{', '.join(f'{r[0]:.2f}' for r in runs[k])}) = {count / wall / 1e6:.2f} M events/s; "
+            f"CPU {cpu_s:.2f} s = {count / cpu_s / 1e6:.2f} M events/s; peak RSS {rss:.0f} MB")
+    out["hd"] = results
+    out["hd_state_mb"] = state
+    return out
 
 
 def bench_flow_end_to_end(repeats: int = 3, duration_s: float = 2.0,
-                          workdir: str | None = None, log=print) -> dict:
+                          workdir: str | None = None, log=print, large_tiles: int = 10) -> dict:
     """``pcaflow flow --method pca`` end to end, each run a fresh process pinned to one core
     (the last): from ECD text (with its calibration: 13 columns) and from HDF5 events (no
     calibration: 11 columns), to ``.npz`` and ``.h5``, on the simulated 6-DoF checkerboard of
-    ``duration_s`` seconds; medians of ``repeats`` of wall and CPU time, in M events/s. A
-    1,000-event prefix of the same text gives the fixed cost of a run (start-up, numba's
-    first calls). The issue's targets: >= 3 M events/s from text, >= 5 M from HDF5."""
+    ``duration_s`` seconds and, when ``large_tiles`` > 1, on that sequence tiled
+    ``large_tiles`` times in time (a large file, where the fixed cost of a process is a small
+    share); medians of ``repeats`` of wall and CPU time, in M events/s. A 1,000-event prefix
+    of the same text gives the fixed cost of a run (start-up, numba's first calls). The
+    issue's targets: >= 3 M events/s from text, >= 5 M from HDF5."""
     import statistics
 
     out = {"environment": environment_line()}
@@ -204,8 +301,24 @@ def bench_flow_end_to_end(repeats: int = 3, duration_s: float = 2.0,
         with open(seq / "events.txt", "rb") as f:
             n = sum(1 for _ in f)
         cases = [("ECD text", seq, ".npz", n), ("ECD text", seq, ".h5", n),
-                 ("HDF5 events", d / "sim.h5", ".npz", n), ("HDF5 events", d / "sim.h5", ".h5", n),
-                 ("ECD text, first 1,000 events", tiny, ".npz", 1000)]
+                 ("HDF5 events", d / "sim.h5", ".npz", n), ("HDF5 events", d / "sim.h5", ".h5", n)]
+        if large_tiles > 1:
+            from pcaflow.datasets.formats.ecd import write_events_txt
+            from pcaflow.datasets.formats.hdf5 import write_h5
+            from pcaflow.datasets.registry import open_sequence
+            events = open_sequence(seq).events.read()
+            tiled = d / "tiled"
+            tiled.mkdir()
+            write_events_txt(tiled / "events.txt", _TiledSource(events, large_tiles))
+            (tiled / "calib.txt").write_text((seq / "calib.txt").read_text())
+            write_h5(d / "tiled.h5", _TiledSource(events, large_tiles))
+            label = f"tiled {large_tiles}x"
+            m = large_tiles * n
+            cases += [(f"ECD text, {label}", tiled, ".npz", m),
+                      (f"ECD text, {label}", tiled, ".h5", m),
+                      (f"HDF5 events, {label}", d / "tiled.h5", ".npz", m),
+                      (f"HDF5 events, {label}", d / "tiled.h5", ".h5", m)]
+        cases.append(("ECD text, first 1,000 events", tiny, ".npz", 1000))
         runs: dict[int, list[tuple[float, float]]] = {k: [] for k in range(len(cases))}
         for _ in range(repeats):
             for k, (_, src, suffix, _) in enumerate(cases):

@@ -15,8 +15,10 @@ BENCHES = {
     "io": ("pcaflow.apps.bench_io", "bench_text_parse",
            "ECD text parse rate, and peak RSS while streaming a large events.txt"),
     "flow": ("pcaflow.apps.bench_flow", "bench_flow",
-             "us/event of every flow method in one process (medians, ratios to PCA), and peak "
-             "RSS of `pcaflow flow` on a 50 M-event file"),
+             "us/event of every flow method in one process (medians, ratios to PCA), peak "
+             "RSS of `pcaflow flow` on a 50 M-event file, and `pcaflow flow` end to end "
+             "(events/s, pinned to one core) from ECD text and HDF5, small and large, and at "
+             "1280x720 from HDF5 and Prophesee RAW EVT 3.0"),
     "vo": ("pcaflow.apps.bench_vo", "bench_vo",
            "the whole VO pipeline (read, filter, flow, ego-motion, fusion) against real time"),
     "batch": ("pcaflow.apps.bench_batch", "bench_batch",

@@ -27,10 +27,30 @@ def test_end_to_end_bench_runs_every_case(tmp_path):
     from pcaflow.apps.bench_flow import bench_flow_end_to_end
 
     lines = []
-    r = bench_flow_end_to_end(repeats=1, duration_s=0.1, workdir=tmp_path, log=lines.append)
+    r = bench_flow_end_to_end(repeats=1, duration_s=0.1, workdir=tmp_path, log=lines.append,
+                              large_tiles=2)
     cases = [(c["input"], c["output"]) for c in r["end_to_end"]]
     assert cases == [("ECD text", ".npz"), ("ECD text", ".h5"), ("HDF5 events", ".npz"),
-                     ("HDF5 events", ".h5"), ("ECD text, first 1,000 events", ".npz")]
-    assert r["end_to_end"][-1]["events"] == 1000 < r["end_to_end"][0]["events"]
+                     ("HDF5 events", ".h5"), ("ECD text, tiled 2x", ".npz"),
+                     ("ECD text, tiled 2x", ".h5"), ("HDF5 events, tiled 2x", ".npz"),
+                     ("HDF5 events, tiled 2x", ".h5"), ("ECD text, first 1,000 events", ".npz")]
+    counts = [c["events"] for c in r["end_to_end"]]
+    assert counts[-1] == 1000 < counts[0] and counts[4:8] == [2 * counts[0]] * 4
     assert all(c["wall_s"] > 0 and c["cpu_s"] > 0 for c in r["end_to_end"])
     assert sum("M events/s" in line for line in lines) >= 5
+
+
+@pytest.mark.slow
+def test_hd_bench_runs_every_case(tmp_path):
+    """The 1280x720 benchmark: HDF5 and EVT 3.0 RAW of one simulated sequence give the same
+    event count, a missing real sample is said, not an error; the state is the sensor's."""
+    from pcaflow.apps.bench_flow import bench_flow_hd
+
+    lines = []
+    r = bench_flow_hd(repeats=1, duration_s=0.002, tiles=2, workdir=tmp_path, log=lines.append,
+                      sample=tmp_path / "absent.raw")
+    assert [c["input"].split(",")[0] for c in r["hd"]] == ["HDF5", "EVT 3.0 RAW"]
+    assert r["hd"][0]["events"] == r["hd"][1]["events"] > 0
+    assert all(c["wall_s"] > 0 and c["peak_rss_mb"] > 0 for c in r["hd"])
+    assert 40 < r["hd_state_mb"] < 300          # 2 polarities x 1280 x 720 x (3 int64 maps)
+    assert any("absent.raw is absent" in line for line in lines)
