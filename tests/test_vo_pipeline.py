@@ -226,3 +226,20 @@ def test_a_gap_in_the_data_keeps_the_constant_velocity_stand_in(tmp_path):
     before = [w for w in res.windows if w.t_end_us <= t_gap and w.model == "planar"][-1]
     assert all(np.linalg.norm(w.omega_rad_s) > 0.5 * np.linalg.norm(before.omega_rad_s)
                for w in empty)
+
+
+def test_imu_axes_the_images_contradict_are_not_fused(vi_run):
+    """The demo's IMU with its gyro's x and z negated (as a reader with the wrong axis
+    convention would give it): the visual rotation supports that mapping and the run keeps
+    the visual result, saying which mapping; the IMU as simulated is fused (test above)."""
+    seq, res = vi_run
+    flipped = dataclasses.replace(seq, imu=dataclasses.replace(
+        seq.imu, gyro_rad_s=seq.imu.gyro_rad_s * np.array([-1.0, 1.0, -1.0])))
+    bad = run_vo(flipped)
+    assert bad.imu is None and "(-x, +y, -z)" in bad.imu_status
+    assert "vo.check_imu_axes" in bad.imu_status
+    np.testing.assert_array_equal(bad.visual.as_trajectory().p_w_b,
+                                  res.visual.as_trajectory().p_w_b)
+    cfg = default_vo_options()
+    cfg["vo"] = dataclasses.replace(cfg["vo"], check_imu_axes=False)
+    assert run_vo(flipped, cfg).imu is not None     # off: fused as given

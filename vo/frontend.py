@@ -136,6 +136,12 @@ class VoOptions:
     simulator's plane and box scenes and 0.02-0.52 on the real ECD and IMU_translBoxes
     recordings; the general solver 10-22 on the box scene and 18-55 on planes, covariances
     an IMU must not be weighed against.
+    ``check_imu_axes``: before fusing, compare the gyroscope with the windows' visual rotation
+    (:func:`pcaflow.vo.imu_check.check_imu_axes`) and do not fuse (``vo`` warns, naming the
+    axis mapping the rotation supports) where another mapping of the IMU's axes explains it
+    far better than the one given: a reader's axis convention that does not hold for the
+    camera, or an IMU mounted turned. A recording that turns too little to tell (the real
+    IMU_translBoxes) is fused as given.
     ``min_rate_share``: an edge fires events in proportion to its image speed, so a window
     with fewer events than this share of those of the window (or the mean of the windows) the
     last measured twist came from has **slowed**: where its own events cannot be fitted it is
@@ -185,6 +191,7 @@ class VoOptions:
     min_windows: int = 4
     min_window_us: int = 1_000
     max_chi2_ratio: float = 5.0
+    check_imu_axes: bool = True
     min_rate_share: float = 0.1
 
     def validate(self) -> "VoOptions":
@@ -241,6 +248,8 @@ class VoOptions:
             bad("min_window_us", f"an integer in 100..window_us = {self.window_us} µs")
         if not (isinstance(self.max_chi2_ratio, (int, float)) and self.max_chi2_ratio > 0):
             bad("max_chi2_ratio", "a number > 0")
+        if not isinstance(self.check_imu_axes, bool):
+            bad("check_imu_axes", "true or false")
         if not (isinstance(self.min_rate_share, (int, float)) and 0 <= self.min_rate_share <= 1):
             bad("min_rate_share", "a share in [0, 1]")
         return self

@@ -241,6 +241,11 @@ def fuse_keyframes(seq: Sequence, vo: VoOptions, records: list,
     if imu_note is None and (len(times) < 3 or seq.imu.t_us[0] > times[0] or seq.imu.t_us[-1] < times[-1]):
         imu_note = (f"IMU samples [{seq.imu.t_us[0]}, {seq.imu.t_us[-1]}] us do not cover the "
                     f"keyframes [{times[0]}, {times[-1]}] us (or fewer than 3 keyframes)")
+    if imu_note is None and vo.check_imu_axes:
+        from pcaflow.vo.imu_check import check_imu_axes
+        axes = check_imu_axes(records, seq.imu)
+        if axes is not None and axes.contradicted:
+            imu_note = f"{axes.describe()} (vo.check_imu_axes)"
     if imu_note is None:
         from pcaflow.vo.imu_fusion import fuse_with_imu
         try:
