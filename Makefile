@@ -5,7 +5,7 @@
 #   make fuzz   the measured reliability campaign: FUZZ_MUTANTS mutants per input kind, each read in
 #               its own forked process (kills, hangs, peak RSS counted), then FUZZ_KILLS SIGKILLs
 #               of each writing command (one to two hours on 2 cores)
-#   make docs   regenerate docs/results/{flow,vo,real}.md and their figures (minutes)
+#   make docs   regenerate docs/results/{flow,vo,vo_heldout,real}.md and their figures (minutes)
 PYTHON ?= python3
 VENV   ?= .venv
 BIN    := $(VENV)/bin
@@ -47,6 +47,7 @@ fuzz: venv-test
 docs: venv
 	$(BIN)/pcaflow flow-eval --out docs/results/flow.md
 	$(BIN)/pcaflow vo-eval --out docs/results/vo.md
+	$(BIN)/pcaflow vo-eval --seeds 6 7 8 9 10 11 --scenes checkerboard --out docs/results/vo_heldout.md
 	$(BIN)/pcaflow real-eval --out docs/results/real.md
 
 clean:
