@@ -90,11 +90,14 @@ class VoOptions:
     recovered a tenth of it, a longer flow-delay cap nothing, and a pinhole with the same
     field of view loses nothing from its outer events. DAVIS240C preset (0.5 Hz/px background
     activity, 0.1 % hot pixels), ATE % / rotation deg, every event -> 0.15 / 0.18: seeds 0-5
-    0.90 / 0.97 -> 0.73 / 0.68 / 0.70 / 0.74; held-out seeds 6-8 0.49 / 0.58 -> 0.54 / 0.51
-    / 0.61 / 0.46. On the real ECD windows: shapes_rotation against the mocap 8.6 -> 6.4 %
-    (0.15), but the fast boxes_rotation, against its 2 ms rotation-only estimate, 0.1 ->
-    13.7 % (0.15; its first window's translation then passes the F-test) and poster_rotation
-    1.0 -> 3.7 % (0.18: 0.3 % and 1.3 %). Where the cost lies (same preset, seeds 0-5): the
+    0.90 / 0.97 -> 0.73 / 0.68 / 0.70 / 0.74; held-out seeds 6-11 0.73 / 0.93 -> 0.78 / 0.76
+    / 0.71 / 0.64 (the ideal pinhole there 0.71 / 0.85). On the real ECD windows:
+    shapes_rotation against the mocap 8.6 -> 6.4 % (0.15 and 0.18), but the fast
+    boxes_rotation, against its 2 ms rotation-only estimate, 0.0 -> 16.5 % (0.15; its first
+    window's translation then passes the F-test) and poster_rotation 0.9 -> 8.1 % (0.18: 0.3 %
+    and 1.4 %). Through the DAVIS346 preset's equidistant fisheye 0.18 keeps only the inner
+    ~40 deg and took seeds 0-2 from 0.49 / 0.34 to 1.47 / 2.16: a share does not carry over
+    from one lens model to another. Where the cost lies (same preset, seeds 0-5): the
     simulator's normal flow with independent 3 % speed and 1.5 deg direction noise at PCA's
     events gives the lens and the pinhole the same result (0.23 / 0.25 and 0.23 / 0.23), so
     the VO's geometry is exact; that flow in place of PCA's at the outer events alone
