@@ -12,6 +12,7 @@ import gtsam
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
+from gtsam.symbol_shorthand import X
 from scipy.stats import chi2
 
 from pcaflow.errors import ConfigError, TrajectoryError
@@ -387,3 +388,58 @@ def test_consistency_is_near_its_degrees_of_freedom_and_scales_with_understated_
                                   small)
     assert c10 / c == pytest.approx(10.0, rel=1e-5)
     assert np.isnan(chi2_ratio(fuse_relative_poses(t, ms, prior_pose=T[0]), []))
+
+
+def _custom_between(m: RelativePoseMeasurement, noise) -> gtsam.CustomFactor:
+    """A between factor as a Python ``CustomFactor`` (as the visual-inertial fusion's scaled
+    factors are), error ``Z.localCoordinates(X_i^-1 X_j)``."""
+    Z = gtsam.Pose3(m.T_i_j())
+    i, j = X(m.i), X(m.j)
+
+    def error(this, values, H):
+        Xi, Xj = values.atPose3(i), values.atPose3(j)
+        if H is None:
+            return Z.localCoordinates(Xi.between(Xj))
+        Hi, Hj = np.zeros((6, 6), order="F"), np.zeros((6, 6), order="F")
+        P = Xi.between(Xj, Hi, Hj)
+        Hz, Hp = np.zeros((6, 6), order="F"), np.zeros((6, 6), order="F")
+        e = Z.localCoordinates(P, Hz, Hp)
+        H[0], H[1] = Hp @ Hi, Hp @ Hj
+        return e
+
+    return gtsam.CustomFactor(noise, [i, j], error)
+
+
+@pytest.mark.parametrize("custom", [False, True])
+def test_levenberg_marquardt_from_python_is_gtsams(custom):
+    """The iterations driven from Python (for graphs of Python factors) take GTSAM's own
+    steps: the same iterations and the same poses (to rounding: measured bit for bit with the
+    Python factors, 1e-16 apart with GTSAM's own), from a start far enough off that steps are
+    refused and lambda grows, with Huber factors on 10 % outliers."""
+    from pcaflow.vo.fusion import PoseGraphOptions, _levenberg_marquardt_from_python, robust_noise
+    rng = np.random.default_rng(4)
+    T = poses_at(keyframe_times())
+    ms, _ = with_outliers(measurements(T, (1, 2), covariance(), rng), 0.1, rng)
+    graph = gtsam.NonlinearFactorGraph()
+    graph.add(gtsam.PriorFactorPose3(X(0), gtsam.Pose3(T[0]),
+                                     gtsam.noiseModel.Isotropic.Sigma(6, 1e-3)))
+    for m in ms:
+        noise = robust_noise(m.covariance, "huber", None)
+        graph.add(_custom_between(m, noise) if custom else
+                  gtsam.BetweenFactorPose3(X(m.i), X(m.j), gtsam.Pose3(m.T_i_j()), noise))
+    start = gtsam.Values()
+    for k in range(len(T)):        # every pose 0.3 rad and 0.3 m off
+        start.insert(X(k), gtsam.Pose3(T[k]).compose(gtsam.Pose3.Expmap(rng.normal(0, 0.3, 6))))
+    opts = PoseGraphOptions()
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(opts.max_iterations)
+    params.setRelativeErrorTol(opts.relative_error_tol)
+    params.setAbsoluteErrorTol(opts.absolute_error_tol)
+    ref = gtsam.LevenbergMarquardtOptimizer(graph, start, params)
+    want = ref.optimize()
+    got, iterations = _levenberg_marquardt_from_python(graph, start, opts)
+    assert iterations == ref.iterations() > 5
+    assert ref.lambda_() > 1e-5 * 10 ** -ref.iterations()     # some steps were refused
+    for k in range(len(T)):
+        np.testing.assert_allclose(got.atPose3(X(k)).matrix(), want.atPose3(X(k)).matrix(),
+                                   rtol=0, atol=1e-12)

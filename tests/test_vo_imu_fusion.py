@@ -133,8 +133,8 @@ def test_joint_scale_is_the_minimum_of_the_profile(monkeypatch):
 
     solve = F.levenberg_marquardt
 
-    def recording_solve(graph, initial, options):
-        values, n = solve(graph, initial, options)
+    def recording_solve(graph, initial, options, python_factors=False):
+        values, n = solve(graph, initial, options, python_factors)
         seen["values"], seen["options"] = values, options
         return values, n
 

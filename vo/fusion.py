@@ -279,9 +279,18 @@ def chain_initial_poses(n_keyframes: int, measurements: Sequence[RelativePoseMea
 
 
 def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values,
-                        options) -> tuple[gtsam.Values, int]:
+                        options, python_factors: bool = False) -> tuple[gtsam.Values, int]:
     """Levenberg-Marquardt with ``options.max_iterations``, ``relative_error_tol`` and
-    ``absolute_error_tol``; returns the solution and the number of iterations."""
+    ``absolute_error_tol``; returns the solution and the number of iterations.
+
+    ``python_factors``: the graph holds ``gtsam.CustomFactor`` s (Python callbacks). Inside
+    GTSAM's optimizer every callback receives a copy of the optimizer's whole ``Values``, so
+    one linearization costs O(variables) per such factor and the solve O(keyframes^2)
+    (docs/benchmarks.md: 999 keyframes, 8 iterations, 7.95 s); the iterations are then
+    driven from Python (:func:`_levenberg_marquardt_from_python`), where the callbacks see the
+    caller's own ``Values``, with the same steps and the same result."""
+    if python_factors:
+        return _levenberg_marquardt_from_python(graph, initial, options)
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(options.max_iterations)
     params.setRelativeErrorTol(options.relative_error_tol)
@@ -289,6 +298,70 @@ def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values
     optimizer = gtsam.LevenbergMarquardtOptimizer(graph, initial, params)
     values = optimizer.optimize()
     return values, int(optimizer.iterations())
+
+
+#: GTSAM's ``LevenbergMarquardtParams`` defaults, which :func:`_levenberg_marquardt_from_python`
+#: follows: initial lambda, its fixed factor, its bounds, the least model fidelity of a step.
+LM_LAMBDA_INITIAL, LM_LAMBDA_FACTOR, LM_LAMBDA_UPPER, LM_LAMBDA_LOWER = 1e-5, 10.0, 1e5, 0.0
+LM_MIN_MODEL_FIDELITY = 1e-3
+
+
+def _levenberg_marquardt_from_python(graph, initial, options) -> tuple[gtsam.Values, int]:
+    """GTSAM's Levenberg-Marquardt (isotropic damping ``lambda I`` per variable, a fixed lambda
+    factor, COLAMD ordering, multifrontal Cholesky; ``NonlinearOptimizer::defaultOptimize`` and
+    ``LevenbergMarquardtOptimizer::tryLambda``) with its iterations driven from Python: each
+    linearization and error evaluation runs on a ``Values`` Python holds. Same steps, same
+    result bit for bit (``tests/test_vo_fusion.py``)."""
+    ordering = gtsam.Ordering.ColamdNonlinearFactorGraph(graph)
+    values = gtsam.Values(initial)
+    zero = values.zeroVectors()
+    keys = list(values.keys())
+    dims = [zero.at(k).shape[0] for k in keys]
+    lam, iterations = LM_LAMBDA_INITIAL, 0
+    error = graph.error(values)
+    if options.max_iterations <= 0:
+        return values, 0
+    while True:
+        before = error
+        linear = graph.linearize(values)
+        while True:                                   # tryLambda until a step is taken
+            damped = linear.clone()
+            sigma = 1.0 / np.sqrt(lam)
+            for k, d in zip(keys, dims):
+                damped.add(gtsam.JacobianFactor(k, np.eye(d), np.zeros(d),
+                                                gtsam.noiseModel.Isotropic.Sigma(d, sigma)))
+            success = stop = False
+            try:
+                delta = damped.optimize(ordering)
+            except RuntimeError:                      # an indeterminant system: more damping
+                delta = None
+            if delta is not None:
+                old_linear = linear.error(zero)
+                linear_change = old_linear - linear.error(delta)
+                if linear_change >= 0:
+                    candidate = values.retract(delta)
+                    candidate_error = graph.error(candidate)
+                    change = error - candidate_error
+                    if linear_change > np.finfo(float).eps * old_linear:
+                        success = change / linear_change > LM_MIN_MODEL_FIDELITY
+                    else:
+                        success = True
+                    stop = abs(change) < options.relative_error_tol * error
+            if success:
+                values, error = candidate, candidate_error
+                lam = max(LM_LAMBDA_LOWER, lam / LM_LAMBDA_FACTOR)
+                iterations += 1
+                break
+            if stop:
+                break
+            lam *= LM_LAMBDA_FACTOR
+            if lam >= LM_LAMBDA_UPPER:
+                break
+        decrease = before - error
+        if (iterations >= options.max_iterations or error <= 0.0 or not np.isfinite(before)
+                or decrease / before <= options.relative_error_tol
+                or decrease <= options.absolute_error_tol):
+            return values, iterations
 
 
 def _prior_noise(options: PoseGraphOptions):

@@ -493,7 +493,7 @@ def fuse_with_imu(times_us, measurements: Iterable[RelativePoseMeasurement], imu
         initial.insert(SCALE_KEY, np.array([float(np.log(s0))]))
     else:
         graph = model.graph(float(scale))
-    values, iterations = levenberg_marquardt(graph, initial, o)
+    values, iterations = levenberg_marquardt(graph, initial, o, python_factors=scale is None)
     error = float(graph.error(values))
     marginals = gtsam.Marginals(graph, values) if (covariances or scale is None) else None
     if scale is None:
