@@ -19,7 +19,8 @@ pose ``X(k) = T_g_b`` in a gravity-aligned world g (gravity ``(0, 0, -G)``), vel
 Scale ``s`` (metres per visual translation unit): ``u = log s`` is a variable of the graph
 (key :data:`SCALE_KEY`); each visual factor is a ``CustomFactor`` with analytic Jacobians
 (:func:`_scaled_between`), and one Levenberg-Marquardt solve estimates poses, velocities,
-biases and ``u`` together. Its minimiser is that of the profile ``min over the rest`` of the
+biases and ``u`` together (its iterations driven from Python, where the callbacks see the
+caller's ``Values`` instead of a copy per call: :func:`pcaflow.vo.fusion.levenberg_marquardt`). Its minimiser is that of the profile ``min over the rest`` of the
 fixed-``s`` graph (:meth:`_ScaledGraph.graph`, also used for a known scale; the tests check
 that the joint optimum is the profile's minimum and its marginal the profile's curvature).
 Before, a Brent search solved the fixed-``s`` graph about 11 times: on the 6-DoF simulation the
