@@ -310,8 +310,9 @@ def _levenberg_marquardt_from_python(graph, initial, options) -> tuple[gtsam.Val
     """GTSAM's Levenberg-Marquardt (isotropic damping ``lambda I`` per variable, a fixed lambda
     factor, COLAMD ordering, multifrontal Cholesky; ``NonlinearOptimizer::defaultOptimize`` and
     ``LevenbergMarquardtOptimizer::tryLambda``) with its iterations driven from Python: each
-    linearization and error evaluation runs on a ``Values`` Python holds. Same steps, same
-    result bit for bit (``tests/test_vo_fusion.py``)."""
+    linearization and error evaluation runs on a ``Values`` Python holds. The same steps and,
+    to rounding, the same result (``tests/test_vo_fusion.py``; bit for bit on the fusion's
+    graphs, whose ``pcaflow vo`` outputs are identical byte for byte)."""
     ordering = gtsam.Ordering.ColamdNonlinearFactorGraph(graph)
     values = gtsam.Values(initial)
     zero = values.zeroVectors()
