@@ -698,6 +698,55 @@ def test_irls_kernel_matches_reference(loss, p, hetero, iterations, tol):
         assert np.linalg.norm(got - theta_true) < 0.05 * np.linalg.norm(theta_true)
 
 
+def _cell_problem_inputs(q, seed):
+    """A general-scene problem: 1,200 events in 40 depth cells (one with no weight, one
+    behind the camera), normal-flow rows of a random twist, noise and outliers."""
+    rng = np.random.default_rng(seed)
+    n, n_cells = 1200, 40
+    x, y = rng.uniform(-0.6, 0.6, n), rng.uniform(-0.45, 0.45, n)
+    ang = rng.uniform(0, 2 * np.pi, n)
+    c, b = mf.normal_flow_rows(x, y, np.cos(ang), np.sin(ang))
+    cell = rng.integers(0, n_cells, n)
+    rho = rng.uniform(0.2, 1.0, n_cells)
+    rho[3] = -0.5
+    omega, v = rng.normal(size=3), rng.normal(size=3)
+    m = rho[cell] * (c @ v) + b @ omega + 0.05 * rng.standard_normal(n)
+    out = rng.random(n) < 0.1
+    m[out] += rng.normal(scale=3.0, size=int(out.sum()))
+    if q == 6:
+        tau = rng.uniform(-0.01, 0.01, n)
+        b = np.concatenate([b, tau[:, None] * b], axis=1)
+    w = rng.uniform(0.2, 1.0, n)
+    w[cell == 7] = 0.0
+    T = np.concatenate([rng.normal(size=(60, 3)), v[None], -v[None]])
+    T /= np.linalg.norm(T, axis=1, keepdims=True)
+    return c, b, m, w, cell, n_cells, T
+
+
+@pytest.mark.parametrize("q", [3, 6])
+@pytest.mark.parametrize("rounds", [1, 2, 6])
+def test_cell_problem_kernels_match_reference(q, rounds):
+    """The compiled per-cell sums and direction evaluation of the general solver agree with
+    their numpy references (tests/naive_cells.py) to rounding, active sets included."""
+    from naive_cells import naive_cell_evaluate, naive_cell_sums
+    c, b, m, w, cell, n_cells, T = _cell_problem_inputs(q, 10 * q + rounds)
+    ref_sums = naive_cell_sums(c, b, m, w, cell, n_cells)
+    prob = S.CellProblem(c, b, m, w, cell, n_cells)
+    for got, ref in zip((prob.Ccc, prob.Ccb, prob.Ccm), ref_sums):
+        np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-12)
+    ref = naive_cell_evaluate(T, *ref_sums, prob.Bbb, prob.ridge, prob.Bbm, prob.mm, prob.eps,
+                              rounds)
+    got = prob.evaluate(T, rounds)
+    np.testing.assert_allclose(got[0], ref[0], rtol=1e-9, atol=1e-9 * abs(prob.mm))
+    np.testing.assert_allclose(got[1], ref[1], rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(got[2], ref[2], rtol=1e-8, atol=1e-10)
+    np.testing.assert_array_equal(got[3], ref[3])
+    assert not got[3][:, 7].any()              # the cell without weight carries no depth
+    assert 0 < got[3].sum() < got[3].size      # the active set is exercised
+    if rounds > 1:                             # at the true direction most cells are in front
+        assert got[3][60].sum() > 0.75 * n_cells
+
+
 def _resolved_tracker(omega, v, n_windows=8, gain=0.1, seed=10):
     windows = list(_plane_sequence(np.random.default_rng(seed), n_windows, 0.05, omega, v))
     tracker = PlanarTracker(normal_gain=gain)

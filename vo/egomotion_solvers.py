@@ -535,16 +535,10 @@ class CellProblem:
 
     def __init__(self, c, b, m, w, cell, n_cells):
         self.n_cells = n_cells
-        F = np.concatenate([
-            (w[:, None, None] * c[:, :, None] * c[:, None, :]).reshape(-1, 9),
-            (w[:, None, None] * c[:, :, None] * b[:, None, :]).reshape(-1, 3 * b.shape[1]),
-            (w * m)[:, None] * c], axis=1)
-        S = np.stack([np.bincount(cell, weights=F[:, q], minlength=n_cells)
-                      for q in range(F.shape[1])], axis=1)
-        q = b.shape[1]
-        self.Ccc = S[:, :9].reshape(-1, 3, 3)
-        self.Ccb = S[:, 9:9 + 3 * q].reshape(-1, 3, q)
-        self.Ccm = S[:, 9 + 3 * q:]
+        c, b = np.ascontiguousarray(c, float), np.ascontiguousarray(b, float)
+        m, w = np.ascontiguousarray(m, float), np.ascontiguousarray(w, float)
+        self.Ccc, self.Ccb, self.Ccm = _cell_sums(c, b, m, w, np.ascontiguousarray(cell, np.int64),
+                                                  n_cells)
         self.Bbb = b.T @ (w[:, None] * b)
         self.Bbm = b.T @ (w * m)
         self.mm = float(w @ (m * m))
@@ -554,46 +548,132 @@ class CellProblem:
     def evaluate(self, T: np.ndarray, rounds: int = 6):
         """Cost (K,), omega (K, q), sigma (K, J) and active cells (K, J) for directions T (K, 3);
         ``q`` the columns of ``b``: 3 (omega), or 6 (omega and its rate, ``solve_general``'s
-        ``tau``)."""
-        K, J = len(T), self.n_cells
-        saa = (T[:, :, None] * T[:, None, :]).reshape(K, 9) @ self.Ccc.reshape(J, 9).T
-        q = self.Ccb.shape[2]
-        g = (T @ self.Ccb.transpose(1, 0, 2).reshape(3, q * J)).reshape(K, J, q)
-        s = T @ self.Ccm.T
-        ok = saa > self.eps
-        safe = np.where(ok, saa, 1.0)
-        gg = (g[..., :, None] * g[..., None, :]).reshape(K, J, q * q)
-        gs = g * s[..., None]
-        act = ok
-        for _ in range(rounds):
-            inv = np.where(act, 1.0 / safe, 0.0)
-            N = self.Bbb + self.ridge - np.einsum("kj,kjq->kq", inv, gg).reshape(K, q, q)
-            rhs = self.Bbm - np.einsum("kj,kjx->kx", inv, gs)
-            omega = np.linalg.solve(N, rhs[..., None])[..., 0]
-            gw = (g @ omega[..., None])[..., 0]
-            sigma = np.where(ok, (s - gw) / safe, 0.0)
-            new = ok & (sigma > 0)
-            if np.array_equal(new, act):
+        ``tau``). Compiled (:func:`_cell_evaluate`); the test suite has the numpy reference."""
+        return _cell_evaluate(np.ascontiguousarray(T, float), self.Ccc, self.Ccb, self.Ccm,
+                              self.Bbb, self.ridge, self.Bbm, self.mm, self.eps, int(rounds))
+
+
+@njit
+def _cell_sums(c, b, m, w, cell, n_cells):
+    """Per-cell weighted sums of :class:`CellProblem`: ``sum w c c^T`` (J, 3, 3), ``sum w c b^T``
+    (J, 3, q) and ``sum w m c`` (J, 3), in event order."""
+    q = b.shape[1]
+    Ccc = np.zeros((n_cells, 3, 3))
+    Ccb = np.zeros((n_cells, 3, q))
+    Ccm = np.zeros((n_cells, 3))
+    for i in range(c.shape[0]):
+        j = cell[i]
+        wi = w[i]
+        for a in range(3):
+            wc = wi * c[i, a]
+            for e in range(3):
+                Ccc[j, a, e] += wc * c[i, e]
+            for e in range(q):
+                Ccb[j, a, e] += wc * b[i, e]
+            Ccm[j, a] += wc * m[i]
+    return Ccc, Ccb, Ccm
+
+
+@njit
+def _cell_evaluate(T, Ccc, Ccb, Ccm, Bbb, ridge, Bbm, mm, eps, rounds):
+    """:meth:`CellProblem.evaluate` for each direction of ``T`` (K, 3): for fixed ``t`` the
+    per-cell quadratics ``saa = t^T Ccc t``, ``g = t^T Ccb``, ``s = t . Ccm``; cells with
+    ``saa <= eps`` carry no depth; the omega normal equations with the free cells' ``sigma``
+    eliminated, solved for the active set ``sigma > 0`` (at most ``rounds`` rounds, stopping
+    when the set repeats); then the clamped ``sigma`` and the cost ``sum w r^2``."""
+    K = T.shape[0]
+    J = Ccc.shape[0]
+    q = Ccb.shape[2]
+    cost = np.empty(K)
+    omega_out = np.empty((K, q))
+    sigma_out = np.zeros((K, J))
+    act_out = np.zeros((K, J), np.bool_)
+    saa = np.empty(J)
+    s = np.empty(J)
+    g = np.empty((J, q))
+    gw = np.empty(J)
+    sig = np.empty(J)
+    ok = np.empty(J, np.bool_)
+    act = np.empty(J, np.bool_)
+    new = np.empty(J, np.bool_)
+    N = np.empty((q, q))
+    rhs = np.empty(q)
+    for k in range(K):
+        t0, t1, t2 = T[k, 0], T[k, 1], T[k, 2]
+        for j in range(J):
+            a = 0.0
+            for u in range(3):
+                a += T[k, u] * (Ccc[j, u, 0] * t0 + Ccc[j, u, 1] * t1 + Ccc[j, u, 2] * t2)
+            saa[j] = a
+            s[j] = t0 * Ccm[j, 0] + t1 * Ccm[j, 1] + t2 * Ccm[j, 2]
+            for e in range(q):
+                g[j, e] = t0 * Ccb[j, 0, e] + t1 * Ccb[j, 1, e] + t2 * Ccb[j, 2, e]
+            ok[j] = a > eps[j]
+            act[j] = ok[j]
+        omega = np.zeros(q)
+        for _round in range(rounds):
+            for u in range(q):
+                rhs[u] = Bbm[u]
+                for e in range(q):
+                    N[u, e] = Bbb[u, e] + ridge[u, e]
+            for j in range(J):
+                if act[j]:
+                    inv = 1.0 / saa[j]
+                    for u in range(q):
+                        gu = inv * g[j, u]
+                        rhs[u] -= gu * s[j]
+                        for e in range(q):
+                            N[u, e] -= gu * g[j, e]
+            omega = np.linalg.solve(N, rhs)
+            changed = False
+            for j in range(J):
+                a = 0.0
+                for u in range(q):
+                    a += g[j, u] * omega[u]
+                gw[j] = a
+                sig[j] = (s[j] - a) / saa[j] if ok[j] else 0.0
+                new[j] = ok[j] and sig[j] > 0
+                changed = changed or new[j] != act[j]
+            if not changed:
                 break
-            act = new
-        sigma = np.where(act, np.maximum(sigma, 0.0), 0.0)
-        cost = (self.mm - 2.0 * omega @ self.Bbm + np.einsum("kx,xy,ky->k", omega, self.Bbb, omega)
-                + np.sum(sigma * sigma * saa + 2.0 * sigma * (gw - s), axis=1))
-        return cost, omega, sigma, act
+            act[:] = new
+        c = mm
+        for u in range(q):
+            c -= 2.0 * omega[u] * Bbm[u]
+            for e in range(q):
+                c += omega[u] * Bbb[u, e] * omega[e]
+        for j in range(J):
+            sj = max(sig[j], 0.0) if act[j] else 0.0
+            sigma_out[k, j] = sj
+            act_out[k, j] = act[j]
+            c += sj * sj * saa[j] + 2.0 * sj * (gw[j] - s[j])
+        cost[k] = c
+        for u in range(q):
+            omega_out[k, u] = omega[u]
+    return cost, omega_out, sigma_out, act_out
 
 
 def _normalize(T: np.ndarray) -> np.ndarray:
     return T / np.linalg.norm(T, axis=-1, keepdims=True)
 
 
+def _pattern():
+    grid = np.arange(-2, 3, dtype=float)
+    D = np.stack(np.meshgrid(grid, grid, indexing="ij"), axis=-1).reshape(-1, 2)
+    X = np.stack([np.ones(25), D[:, 0], D[:, 1], D[:, 0] ** 2, D[:, 0] * D[:, 1], D[:, 1] ** 2], 1)
+    return D, np.linalg.pinv(X)
+
+
+#: :func:`refine_direction`'s 5x5 tangent grid (25, 2) and the pseudo-inverse of its quadratic
+#: design (6, 25).
+_PATTERN, _PATTERN_PINV = _pattern()
+
+
 def refine_direction(problem: CellProblem, t: np.ndarray, step: float, levels: int) -> np.ndarray:
     """Pattern search on the sphere: 5x5 tangent grid around ``t`` plus the minimum of a
     quadratic fitted to it; the step (rad) shrinks by 3 per level unless the best point is on
     the border."""
-    grid = np.arange(-2, 3, dtype=float)
-    D = np.stack(np.meshgrid(grid, grid, indexing="ij"), axis=-1).reshape(-1, 2)
-    X = np.stack([np.ones(25), D[:, 0], D[:, 1], D[:, 0] ** 2, D[:, 0] * D[:, 1], D[:, 1] ** 2], 1)
-    pinv = np.linalg.pinv(X)
+    D, pinv = _PATTERN, _PATTERN_PINV
     for _ in range(levels):
         E = tangent_basis(t)
         cost = problem.evaluate(_normalize(t + step * D @ E.T))[0]
