@@ -575,6 +575,33 @@ def _cell_sums(c, b, m, w, cell, n_cells):
 
 
 @njit
+def _solve_small(A, b, x):
+    """``x = A^-1 b`` for a small square ``A`` by Gaussian elimination with partial pivoting
+    (``A`` and ``b`` are overwritten); a zero pivot gives non-finite ``x``, as a singular
+    normal matrix should."""
+    n = b.shape[0]
+    for col in range(n):
+        piv = col
+        for r in range(col + 1, n):
+            if abs(A[r, col]) > abs(A[piv, col]):
+                piv = r
+        if piv != col:
+            for e in range(n):
+                A[col, e], A[piv, e] = A[piv, e], A[col, e]
+            b[col], b[piv] = b[piv], b[col]
+        for r in range(col + 1, n):
+            f = A[r, col] / A[col, col]
+            for e in range(col, n):
+                A[r, e] -= f * A[col, e]
+            b[r] -= f * b[col]
+    for r in range(n - 1, -1, -1):
+        acc = b[r]
+        for e in range(r + 1, n):
+            acc -= A[r, e] * x[e]
+        x[r] = acc / A[r, r]
+
+
+@njit
 def _cell_evaluate(T, Ccc, Ccb, Ccm, Bbb, ridge, Bbm, mm, eps, rounds):
     """:meth:`CellProblem.evaluate` for each direction of ``T`` (K, 3): for fixed ``t`` the
     per-cell quadratics ``saa = t^T Ccc t``, ``g = t^T Ccb``, ``s = t . Ccm``; cells with
@@ -624,7 +651,7 @@ def _cell_evaluate(T, Ccc, Ccb, Ccm, Bbb, ridge, Bbm, mm, eps, rounds):
                         rhs[u] -= gu * s[j]
                         for e in range(q):
                             N[u, e] -= gu * g[j, e]
-            omega = np.linalg.solve(N, rhs)
+            _solve_small(N, rhs, omega)
             changed = False
             for j in range(J):
                 a = 0.0
