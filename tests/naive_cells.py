@@ -54,3 +54,38 @@ def naive_cell_evaluate(T, Ccc, Ccb, Ccm, Bbb, ridge, Bbm, mm, eps, rounds):
                    + np.sum(sigma * sigma * saa + 2.0 * sigma * (gw - s)))
         omegas[k], sigmas[k], acts[k] = omega, sigma, act
     return cost, omegas, sigmas, acts
+
+
+def naive_refine_direction(sums, Bbb, ridge, Bbm, mm, eps, t, step, levels):
+    """Pattern search on the sphere from ``t``: per level the 5x5 grid ``t + step E d``
+    (``E`` = ``pcaflow.geometry.tangent_basis(t)``, ``d`` in {-2..2}^2), normalized, and the
+    minimum of the quadratic least-squares fit to its costs when that quadratic is convex and
+    its minimum within the grid; move to the cheaper; shrink the step by 3 unless the move
+    reached the grid's border."""
+    from pcaflow.geometry import tangent_basis
+
+    grid = np.arange(-2, 3, dtype=float)
+    D = np.stack(np.meshgrid(grid, grid, indexing="ij"), axis=-1).reshape(-1, 2)
+    X = np.stack([np.ones(25), D[:, 0], D[:, 1], D[:, 0] ** 2, D[:, 0] * D[:, 1], D[:, 1] ** 2], 1)
+
+    def cost(P):
+        P = P / np.linalg.norm(P, axis=-1, keepdims=True)
+        return naive_cell_evaluate(P, *sums, Bbb, ridge, Bbm, mm, eps, 6)[0]
+
+    for _ in range(levels):
+        E = tangent_basis(t)
+        c = cost(t + step * D @ E.T)
+        a = np.linalg.lstsq(X, c, rcond=None)[0]
+        Hq = np.array([[2 * a[3], a[4]], [a[4], 2 * a[5]]])
+        cands, ccost = [D[int(np.argmin(c))]], [float(c.min())]
+        if np.all(np.linalg.eigvalsh(Hq) > 0):
+            d = -np.linalg.solve(Hq, a[1:3])
+            if np.all(np.abs(d) <= 2.0):
+                cands.append(d)
+                ccost.append(float(cost((t + step * E @ d)[None])[0]))
+        best = cands[int(np.argmin(ccost))]
+        t = t + step * E @ best
+        t = t / np.linalg.norm(t)
+        if np.max(np.abs(best)) < 1.5:
+            step /= 3.0
+    return t

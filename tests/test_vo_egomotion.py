@@ -747,6 +747,27 @@ def test_cell_problem_kernels_match_reference(q, rounds):
         assert got[3][60].sum() > 0.75 * n_cells
 
 
+@pytest.mark.parametrize("q", [3, 6])
+def test_refine_direction_matches_reference(q):
+    """The compiled pattern search of the general solver follows its numpy reference
+    (tests/naive_cells.py) from a start 10 deg off the true direction, to a direction no
+    costlier than the true one."""
+    from pcaflow.geometry import tangent_basis
+    from naive_cells import naive_cell_sums, naive_refine_direction
+    c, b, m, w, cell, n_cells, T = _cell_problem_inputs(q, 7 + q)
+    prob = S.CellProblem(c, b, m, w, cell, n_cells)
+    v = T[60]
+    t0 = v + np.tan(np.radians(10.0)) * tangent_basis(v)[:, 0]
+    t0 /= np.linalg.norm(t0)
+    ref = naive_refine_direction(naive_cell_sums(c, b, m, w, cell, n_cells), prob.Bbb,
+                                 prob.ridge, prob.Bbm, prob.mm, prob.eps, t0, 0.05, 6)
+    got = S.refine_direction(prob, t0, 0.05, 6)
+    np.testing.assert_allclose(got, ref, atol=1e-8)
+    cost = prob.evaluate(np.stack([got, t0, v]))[0]
+    assert cost[0] < cost[1] and cost[0] <= cost[2]
+    np.testing.assert_allclose(S._tangent_basis(v), tangent_basis(v), atol=1e-15)
+
+
 def _resolved_tracker(omega, v, n_windows=8, gain=0.1, seed=10):
     windows = list(_plane_sequence(np.random.default_rng(seed), n_windows, 0.05, omega, v))
     tracker = PlanarTracker(normal_gain=gain)

@@ -697,24 +697,62 @@ _PATTERN, _PATTERN_PINV = _pattern()
 
 
 def refine_direction(problem: CellProblem, t: np.ndarray, step: float, levels: int) -> np.ndarray:
-    """Pattern search on the sphere: 5x5 tangent grid around ``t`` plus the minimum of a
-    quadratic fitted to it; the step (rad) shrinks by 3 per level unless the best point is on
-    the border."""
-    D, pinv = _PATTERN, _PATTERN_PINV
+    """Pattern search on the sphere: 5x5 tangent grid around ``t`` (:func:`tangent_basis`)
+    plus the minimum of a quadratic fitted to it; the step (rad) shrinks by 3 per level unless
+    the best point is on the border. Compiled (:func:`_refine_kernel`); the test suite has the
+    numpy reference."""
+    return _refine_kernel(problem.Ccc, problem.Ccb, problem.Ccm, problem.Bbb, problem.ridge,
+                          problem.Bbm, problem.mm, problem.eps, np.asarray(t, float),
+                          float(step), int(levels), _PATTERN, _PATTERN_PINV)
+
+
+@njit
+def _tangent_basis(n):
+    """:func:`pcaflow.geometry.tangent_basis` (3, 2) of a unit 3-vector, compiled."""
+    a = 0
+    for k in (1, 2):
+        if abs(n[k]) < abs(n[a]):
+            a = k
+    e = np.zeros(3)
+    e[a] = 1.0
+    t1 = np.cross(n, e)
+    t1 = t1 / np.sqrt(np.sum(t1 * t1))
+    E = np.empty((3, 2))
+    E[:, 0] = t1
+    E[:, 1] = np.cross(n, t1)
+    return E
+
+
+@njit
+def _unit(v):
+    return v / np.sqrt(np.sum(v * v))
+
+
+@njit
+def _refine_kernel(Ccc, Ccb, Ccm, Bbb, ridge, Bbm, mm, eps, t, step, levels, D, pinv):
+    """:func:`refine_direction`'s loop."""
+    P = np.empty((D.shape[0], 3))
+    one = np.empty((1, 3))
     for _ in range(levels):
-        E = tangent_basis(t)
-        cost = problem.evaluate(_normalize(t + step * D @ E.T))[0]
+        E = _tangent_basis(t)
+        for i in range(D.shape[0]):
+            P[i] = _unit(t + step * (E[:, 0] * D[i, 0] + E[:, 1] * D[i, 1]))
+        cost = _cell_evaluate(P, Ccc, Ccb, Ccm, Bbb, ridge, Bbm, mm, eps, 6)[0]
         a = pinv @ cost
-        Hq = np.array([[2 * a[3], a[4]], [a[4], 2 * a[5]]])
-        cands, ccost = [D[int(np.argmin(cost))]], [float(cost.min())]
-        if np.all(np.linalg.eigvalsh(Hq) > 0):
-            d = -np.linalg.solve(Hq, a[1:3])
-            if np.all(np.abs(d) <= 2.0):
-                cands.append(d)
-                ccost.append(float(problem.evaluate(_normalize(t + step * E @ d)[None])[0][0]))
-        best = cands[int(np.argmin(ccost))]
-        t = _normalize(t + step * E @ best)
-        if np.max(np.abs(best)) < 1.5:
+        i_min = int(np.argmin(cost))
+        best0, best1, best_cost = D[i_min, 0], D[i_min, 1], cost[i_min]
+        h00, h01, h11 = 2.0 * a[3], a[4], 2.0 * a[5]
+        det = h00 * h11 - h01 * h01
+        if h00 + h11 > 0 and det > 0:      # both eigenvalues of the 2x2 Hessian positive
+            d0 = -(h11 * a[1] - h01 * a[2]) / det
+            d1 = -(h00 * a[2] - h01 * a[1]) / det
+            if abs(d0) <= 2.0 and abs(d1) <= 2.0:
+                one[0] = _unit(t + step * (E[:, 0] * d0 + E[:, 1] * d1))
+                c = _cell_evaluate(one, Ccc, Ccb, Ccm, Bbb, ridge, Bbm, mm, eps, 6)[0][0]
+                if c < best_cost:
+                    best0, best1 = d0, d1
+        t = _unit(t + step * (E[:, 0] * best0 + E[:, 1] * best1))
+        if max(abs(best0), abs(best1)) < 1.5:
             step /= 3.0
     return t
 
