@@ -471,7 +471,7 @@ class VoFrontend:
         n_full = max(1, span // w_us)
         planar = dataclasses.replace(self.ego, solver="planar")
         # a residual scale needs no fine direction search: a third of the sphere grid and of
-        # the IRLS rounds (the probe then costs ~0.15 s per window instead of ~0.45 s); both
+        # the IRLS rounds (a probe fit of 4,000 events then takes ~7 ms instead of ~13 ms); both
         # scene models with a constant twist, so that the ratio compares the scenes only
         general = dataclasses.replace(self.ego, solver="general",
                                       sphere_directions=max(20, self.ego.sphere_directions // 3),
