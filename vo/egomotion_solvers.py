@@ -680,10 +680,6 @@ def _cell_evaluate(T, Ccc, Ccb, Ccm, Bbb, ridge, Bbm, mm, eps, rounds):
     return cost, omega_out, sigma_out, act_out
 
 
-def _normalize(T: np.ndarray) -> np.ndarray:
-    return T / np.linalg.norm(T, axis=-1, keepdims=True)
-
-
 def _pattern():
     grid = np.arange(-2, 3, dtype=float)
     D = np.stack(np.meshgrid(grid, grid, indexing="ij"), axis=-1).reshape(-1, 2)
