@@ -20,7 +20,8 @@ BENCHES = {
              "(events/s, pinned to one core) from ECD text and HDF5, small and large, and at "
              "1280x720 from HDF5 and Prophesee RAW EVT 3.0"),
     "vo": ("pcaflow.apps.bench_vo", "bench_vo",
-           "the whole VO pipeline (read, filter, flow, ego-motion, fusion) against real time"),
+           "the whole VO pipeline (read, filter, flow, ego-motion, fusion) against real time: "
+           "visual and visual-inertial, and the general scene model on the boxes scene"),
     "batch": ("pcaflow.apps.bench_batch", "bench_batch",
               "pcaflow batch with 2 workers against 1 on 6 sequences x 2 configurations "
               "(sequences of 2 s and of 6 s) "

@@ -123,6 +123,8 @@ def test_bench_quick_runs_and_records(tmp_path, which):
     text = rec.read_text()
     assert f"pcaflow bench {which}" in text and "Machine:" in text and "cores" in text
     assert res.stdout.count("\n") >= 2
+    if which == "vo":
+        assert "visual-inertial" in text and "general scene model" in text and "boxes" in text
 
 
 def test_progress_shows_total_percent_eta_and_rate(capsys):
