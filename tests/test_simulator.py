@@ -93,7 +93,7 @@ def test_render_kernel_matches_reference(scene):
     texture = sim_scene.make_texture(scene, np.random.default_rng(2))
     motion = sim_motion.preset_motion("6dof", np.random.default_rng(3))
     W, H, cam = 12, 9, (10.0, 10.0, 5.5, 4.0)
-    ren = sim_render.PlaneRenderer(motion, texture, CameraModel(W, H, *cam))
+    ren = sim_render.PlaneRenderer(motion, texture, CameraModel(W, H, *cam), grid_step=1)
     L = np.empty((H, W))
     assert ren.render(0.2, L) == 0.0
     ren.commit()

@@ -70,7 +70,7 @@ def test_render_kernel_matches_the_naive_ray_caster():
     motion = sim_motion.preset_motion("6dof", np.random.default_rng(5))
     cam = CameraModel(24, 18, 10.0, 10.0, 11.5, 8.5)   # 2.4 x 1.8 m of the plane at 2 m
     rays = cam.undistortion_lut()
-    ren = sim_render.SceneRenderer(motion, scene, cam)
+    ren = sim_render.SceneRenderer(motion, scene, cam, grid_step=1)
     L = np.empty((18, 24))
     assert ren.render(0.3, L) == 0.0
     ren.commit()

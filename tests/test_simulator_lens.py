@@ -70,7 +70,7 @@ def test_render_kernel_matches_opencv_reference(lens):
     np.testing.assert_allclose(cam.undistortion_lut(), rays, atol=1e-9)
     texture = sim_scene.make_texture("natural", np.random.default_rng(2))
     motion = sim_motion.preset_motion("6dof", np.random.default_rng(3))
-    ren = sim_render.PlaneRenderer(motion, texture, cam)
+    ren = sim_render.PlaneRenderer(motion, texture, cam, grid_step=1)
     L = np.empty((H, W))
     assert ren.render(0.2, L) == 0.0
     ren.commit()

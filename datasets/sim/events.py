@@ -41,11 +41,8 @@ def _crossings_upper_bound(L_new, drift, t_new_s, ref, c_pos, c_neg):
     total = 0
     for y in range(H):
         for x in range(W):
-            d = L_new[y, x] + drift[y, x] * t_new_s - ref[y, x]
-            if d >= c_pos[y, x]:
-                total += int(d / c_pos[y, x]) + 1
-            elif -d >= c_neg[y, x]:
-                total += int(-d / c_neg[y, x]) + 1
+            total += crossing_count_bound(L_new[y, x] + drift[y, x] * t_new_s, ref[y, x],
+                                          c_pos[y, x], c_neg[y, x])
     return total
 
 
@@ -69,29 +66,50 @@ def _events_kernel(L_prev, L_new, drift, t_prev_s, t_new_s, ref, c_pos, c_neg, l
         for x in range(W):
             l0 = L_prev[y, x] + drift[y, x] * t_prev_s
             l1 = L_new[y, x] + drift[y, x] * t_new_s
-            r = ref[y, x]
-            if l1 - r >= c_pos[y, x]:
-                step = c_pos[y, x]
-                pol = 1
-            elif r - l1 >= c_neg[y, x]:
-                step = -c_neg[y, x]
-                pol = -1
-            else:
-                continue
-            dl = l1 - l0
-            while (l1 - r) * pol >= step * pol:
-                r += step
-                t_s = t_prev_s + (r - l0) / dl * span
-                t_us = t0_us + int(math.floor(t_s * 1e6 + 0.5))
-                if t_us - last_us[y, x] >= refractory_us:
-                    out_t[n] = t_us
-                    out_x[n] = x
-                    out_y[n] = y
-                    out_p[n] = pol
-                    last_us[y, x] = t_us
-                    n += 1
-            ref[y, x] = r
+            n, ref[y, x], last_us[y, x] = pixel_crossings(
+                l0, l1, ref[y, x], c_pos[y, x], c_neg[y, x], last_us[y, x], t_prev_s, span,
+                refractory_us, t0_us, x, y, out_t, out_x, out_y, out_p, n)
     return n
+
+
+@njit
+def crossing_count_bound(l1, r, cp, cn):
+    """More than the number of crossings :func:`pixel_crossings` can produce at ``l1``."""
+    d = l1 - r
+    if d >= cp:
+        return int(d / cp) + 1
+    if -d >= cn:
+        return int(-d / cn) + 1
+    return 0
+
+
+@njit
+def pixel_crossings(l0, l1, r, cp, cn, last, t_prev_s, span, refractory_us, t0_us, x, y,
+                    out_t, out_x, out_y, out_p, n):
+    """The threshold crossings of one pixel between two samples (log intensities ``l0``,
+    ``l1`` with the drift added, ``span`` = ``t_new_s - t_prev_s``): events written from index
+    ``n``. Returns ``(n, ref, last_us)`` after them."""
+    if l1 - r >= cp:
+        step = cp
+        pol = 1
+    elif r - l1 >= cn:
+        step = -cn
+        pol = -1
+    else:
+        return n, r, last
+    dl = l1 - l0
+    while (l1 - r) * pol >= step * pol:
+        r += step
+        t_s = t_prev_s + (r - l0) / dl * span
+        t_us = t0_us + int(math.floor(t_s * 1e6 + 0.5))
+        if t_us - last >= refractory_us:
+            out_t[n] = t_us
+            out_x[n] = x
+            out_y[n] = y
+            out_p[n] = pol
+            last = t_us
+            n += 1
+    return n, r, last
 
 
 def threshold_crossings(L_prev, L_new, drift, t_prev_s, t_new_s, ref, c_pos, c_neg, last_us,

@@ -16,6 +16,29 @@ computed with the same floating-point operations. Through a lens the image is th
 distorted pixels: every sensor pixel sees the scene along its own ray. The faces of a box are
 tested only for rays through the box's bounding sphere.
 
+Samples and skips (:class:`SceneRenderer`, :func:`_fire_kernel`). The displacement between
+two samples is measured on a grid (:func:`displacement_grid`: every border pixel and every
+16th pixel inside): the scene points seen there at the first are projected into the second.
+The largest displacement is at the border on a plane through a pinhole; through a lens it
+can be inside, but the grid's maximum stays close to the maximum over every pixel (6-DoF
+checkerboard, 12 sample pairs: within 0.07 % through the DAVIS240C lens, 0.001 % through the
+IMX636 preset's). The same grid gives the scale, texels per pixel. A pixel is rendered at a sample only if
+it may fire there: on a scene of one plane (the only surface a pixel can see), a pixel whose
+texture point moves at most ``m`` texels per sample cannot cross a threshold for ``k``
+samples if the texture over the square of half-side ``k m`` around its point stays between
+its thresholds; the bilinear texture stays within the range of its texels, so a pyramid of
+texel ranges over blocks of 2, 4, 8, ... texels (:func:`texture_range_pyramid`) bounds it
+with four lookups per level (:func:`_skip_horizon`). The pixel then sleeps until the last of
+those samples, where it is rendered again: a crossing after it is interpolated between the
+same two rendered values as with every sample rendered, so the events are identical. ``m`` is
+the grid's largest scale times its largest displacement over the batch of samples a skip can
+span, with 21 % margin for the pixels between the grid's; at the end of each skip the kernel
+checks that the texture point moved less than the skip allowed and counts it if not (never,
+in the tests; the run then warns). Skips pay where the texture is fine per pixel and flat
+between edges (the HD checkerboard: ~15 % of the pixel-samples rendered); on the 240x180
+checkerboard most pixels stay rendered, so :func:`~pcaflow.datasets.sim.simulator.
+_fire_scene` renders densely where a batch rendered more than 35 %.
+
 Occlusion boundaries (:meth:`SceneRenderer.edge_distance_px`): from an event's pixel, rays at
 offsets along 12 directions are cast; a change of the surface seen is located by bisection and
 is a boundary when the depth jumps across it (a crease between two faces of a box in view is
@@ -44,6 +67,7 @@ import math
 import numpy as np
 
 from pcaflow._jit import njit
+from pcaflow.datasets.sim.events import crossing_count_bound, pixel_crossings
 from pcaflow.datasets.sim.surfaces import plane_scene
 
 
@@ -58,8 +82,8 @@ def _bilinear_stack(textures, start, rows, cols, ua, vb):
     wb = vb - fb
     i0 = int(fa) % cols
     j0 = int(fb) % rows
-    i1 = (i0 + 1) % cols
-    j1 = (j0 + 1) % rows
+    i1 = i0 + 1 if i0 + 1 < cols else 0
+    j1 = j0 + 1 if j0 + 1 < rows else 0
     r0 = start + j0 * cols
     r1 = start + j1 * cols
     v00 = np.float64(textures[r0 + i0])
@@ -193,25 +217,17 @@ def _texture_at(textures, texture_shape, inv_texel, texture_index, texture_offse
 
 
 @njit
-def _render_kernel(R, c, rays, lens, k, fx, fy, cx, cy, frame, bounds, group_sphere,
-                   group_range, texture_index, texture_offset, textures, texture_shape, inv_texel,
-                   prev_points, check_prev, L_out, points_out):
-    """Render log intensity ``L_out`` (H, W) and the scene point seen ``points_out`` (H, W, 3)
-    (plane frame, m) of the rectangles ``frame``, ``bounds``, ... (:meth:`SurfaceScene.
-    kernel_arrays`) from the camera ``R`` = ``R_P_c``, ``c`` = centre in the plane frame.
-
-    ``rays`` (H, W, 2): undistorted normalized coordinates of every pixel centre. If
-    ``check_prev``, also project the scene points ``prev_points`` (seen at the previous
-    sample) into this pose, through the lens (``lens``, ``k``, see :func:`_distort`), and
-    return the largest image displacement over all pixels (px); otherwise return 0. Returns -1
-    if a pixel's ray meets no surface in front of the camera.
-    """
+def _render_all_kernel(R, c, rays, frame, bounds, group_sphere, group_range, texture_index,
+                       texture_offset, textures, texture_shape, inv_texel, L_out):
+    """Log intensity ``L_out`` (H, W) of every pixel from the camera ``R`` = ``R_P_c``, ``c`` =
+    its centre in the plane frame, for the rectangles ``frame``, ``bounds``, ...
+    (:meth:`SurfaceScene.kernel_arrays`); ``rays`` (H, W, 2): undistorted normalized
+    coordinates of every pixel centre. Returns False if a ray meets no surface in front of the
+    camera."""
     H, W = L_out.shape
-    c0, c1, c2 = c[0], c[1], c[2]
     consts = np.empty((frame.shape[0], 3))
     group_consts = np.empty((group_sphere.shape[0], 4))
-    _surface_constants(frame, group_sphere, c0, c1, c2, consts, group_consts)
-    max_disp = 0.0
+    _surface_constants(frame, group_sphere, c[0], c[1], c[2], consts, group_consts)
     for y in range(H):
         for x in range(W):
             xn = rays[y, x, 0]
@@ -222,35 +238,364 @@ def _render_kernel(R, c, rays, lens, k, fx, fy, cx, cy, frame, bounds, group_sph
             hit, s, a, b = _nearest_hit(frame, bounds, group_sphere, group_range, consts,
                                         group_consts, dx, dy, dz)
             if hit < 0:
-                return -1.0
+                return False
             value, _, _ = _texture_at(textures, texture_shape, inv_texel, texture_index,
                                       texture_offset, hit, a, b)
             L_out[y, x] = value
-            # on the rectangle exactly (z_P = 0 on the plane), not c + s d
-            points_out[y, x, 0] = frame[hit, 0, 0] + a * frame[hit, 1, 0] + b * frame[hit, 2, 0]
-            points_out[y, x, 1] = frame[hit, 0, 1] + a * frame[hit, 1, 1] + b * frame[hit, 2, 1]
-            points_out[y, x, 2] = frame[hit, 0, 2] + a * frame[hit, 1, 2] + b * frame[hit, 2, 2]
-            if check_prev:
-                px = prev_points[y, x, 0] - c0
-                py = prev_points[y, x, 1] - c1
-                pz = prev_points[y, x, 2] - c2
-                # camera coordinates R^T (X_P - c)
-                xc = R[0, 0] * px + R[1, 0] * py + R[2, 0] * pz
-                yc = R[0, 1] * px + R[1, 1] * py + R[2, 1] * pz
-                zc = R[0, 2] * px + R[1, 2] * py + R[2, 2] * pz
-                if not zc > 0.0:
-                    return -1.0
-                if lens == 0:
-                    ex = fx * xc / zc + cx - x
-                    ey = fy * yc / zc + cy - y
-                else:
-                    ux, uy = _distort(xc / zc, yc / zc, lens, k)
-                    ex = fx * ux + cx - x
-                    ey = fy * uy + cy - y
-                disp = math.sqrt(ex * ex + ey * ey)
-                if disp > max_disp:
-                    max_disp = disp
-    return max_disp
+    return True
+
+
+@njit
+def _grid_kernel(R, c, gx, gy, rays, lens, k, fx, fy, cx, cy, frame, bounds, group_sphere,
+                 group_range, texture_index, texture_offset, inv_texel, prev_points, check_prev,
+                 points_out):
+    """At the grid pixels ``(gx, gy)`` (M,): the scene points seen from the camera ``R``, ``c``
+    into ``points_out`` (M, 3) (plane frame, m), and ``(displacement, scale)``.
+
+    displacement: if ``check_prev``, the largest image displacement (px) of the points
+    ``prev_points`` (seen at the previous sample) projected into this pose through the lens
+    (``lens``, ``k``, see :func:`_distort`), else 0. scale: the largest texture step (texels)
+    per pixel step, the largest singular value of the Jacobian of the pixel -> texel map by
+    differences with the next pixel in x and y (the previous one on the last column / row)
+    where both see the same surface. Returns ``(-1, 0)`` if a ray meets no surface in front
+    of the camera.
+    """
+    H, W = rays.shape[0], rays.shape[1]
+    c0, c1, c2 = c[0], c[1], c[2]
+    consts = np.empty((frame.shape[0], 3))
+    group_consts = np.empty((group_sphere.shape[0], 4))
+    _surface_constants(frame, group_sphere, c0, c1, c2, consts, group_consts)
+    max_disp = 0.0
+    max_scale = 0.0
+    for m in range(gx.shape[0]):
+        x, y = gx[m], gy[m]
+        hit, a, b = -1, 0.0, 0.0
+        uv = np.empty(6)
+        for j in range(3):
+            xj = x if j != 1 else (x + 1 if x + 1 < W else x - 1)
+            yj = y if j != 2 else (y + 1 if y + 1 < H else y - 1)
+            if xj < 0 or yj < 0:
+                uv[2 * j] = uv[2 * j + 1] = np.nan
+                continue
+            xn = rays[yj, xj, 0]
+            yn = rays[yj, xj, 1]
+            dx = R[0, 0] * xn + R[0, 1] * yn + R[0, 2]
+            dy = R[1, 0] * xn + R[1, 1] * yn + R[1, 2]
+            dz = R[2, 0] * xn + R[2, 1] * yn + R[2, 2]
+            hj, _, aj, bj = _nearest_hit(frame, bounds, group_sphere, group_range, consts,
+                                         group_consts, dx, dy, dz)
+            if j == 0:
+                if hj < 0:
+                    return -1.0, 0.0
+                hit, a, b = hj, aj, bj
+            if hj != hit:
+                uv[2 * j] = uv[2 * j + 1] = np.nan
+                continue
+            inv = inv_texel[texture_index[hj]]
+            uv[2 * j] = aj * inv
+            uv[2 * j + 1] = bj * inv
+        j11, j21 = abs(uv[2] - uv[0]), abs(uv[3] - uv[1])
+        j12, j22 = abs(uv[4] - uv[0]), abs(uv[5] - uv[1])
+        if math.isfinite(j11 + j21 + j12 + j22):
+            # largest eigenvalue of J^T J, J = [[j11, j12], [j21, j22]]
+            p = j11 * j11 + j21 * j21
+            q = j12 * j12 + j22 * j22
+            r = j11 * j12 + j21 * j22
+            lam = 0.5 * (p + q) + math.sqrt(0.25 * (p - q) * (p - q) + r * r)
+            sc = math.sqrt(lam)
+            if sc > max_scale:
+                max_scale = sc
+        # on the rectangle exactly (z_P = 0 on the plane), not c + s d
+        points_out[m, 0] = frame[hit, 0, 0] + a * frame[hit, 1, 0] + b * frame[hit, 2, 0]
+        points_out[m, 1] = frame[hit, 0, 1] + a * frame[hit, 1, 1] + b * frame[hit, 2, 1]
+        points_out[m, 2] = frame[hit, 0, 2] + a * frame[hit, 1, 2] + b * frame[hit, 2, 2]
+        if check_prev:
+            px = prev_points[m, 0] - c0
+            py = prev_points[m, 1] - c1
+            pz = prev_points[m, 2] - c2
+            # camera coordinates R^T (X_P - c)
+            xc = R[0, 0] * px + R[1, 0] * py + R[2, 0] * pz
+            yc = R[0, 1] * px + R[1, 1] * py + R[2, 1] * pz
+            zc = R[0, 2] * px + R[1, 2] * py + R[2, 2] * pz
+            if not zc > 0.0:
+                return -1.0, 0.0
+            if lens == 0:
+                ex = fx * xc / zc + cx - x
+                ey = fy * yc / zc + cy - y
+            else:
+                ux, uy = _distort(xc / zc, yc / zc, lens, k)
+                ex = fx * ux + cx - x
+                ey = fy * uy + cy - y
+            disp = math.sqrt(ex * ex + ey * ey)
+            if disp > max_disp:
+                max_disp = disp
+    return max_disp, max_scale
+
+
+def displacement_grid(width: int, height: int, step: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(x, y)`` int64 pixels where the displacement between samples is measured: every
+    pixel of the border and every ``step``-th pixel in x and y inside (``step = 1``: all)."""
+    gx = np.unique(np.r_[np.arange(0, width, step), width - 1])
+    gy = np.unique(np.r_[np.arange(0, height, step), height - 1])
+    X, Y = np.meshgrid(gx, gy)
+    border = np.zeros((height, width), bool)
+    border[[0, -1], :] = border[:, [0, -1]] = True
+    border[Y, X] = True
+    y, x = np.nonzero(border)
+    return x.astype(np.int64), y.astype(np.int64)
+
+
+#: Spacing (px) of the displacement grid inside the border (:func:`displacement_grid`).
+DISPLACEMENT_GRID_STEP = 16
+
+
+# -- sparse rendering: each pixel rendered only when it can cross a threshold -----------------
+#: Pixels per block of a row whose earliest due sample is kept (:func:`_fire_kernel`).
+FIRE_BLOCK_PX = 16
+#: Samples after a failed skip test before a pixel is tested again (:func:`_fire_kernel`).
+SKIP_RETRY_SAMPLES = 4
+#: Margin (log intensity) by which a skipped pixel must stay inside its thresholds.
+_SKIP_MARGIN = 1e-9
+
+
+def texture_range_pyramid(texture: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Ranges of a periodic texture (rows, cols) over blocks of ``B = 2, 4, ...`` texels
+    (``B <= min(rows, cols)``), for :func:`_skip_horizon`: ``(lo, hi, index)``.
+
+    Block ``(J, I)`` of a level covers texels ``(J B + s) mod rows``, ``(I B + t) mod cols`` for
+    ``s, t = 0 .. B`` (inclusive: the bilinear interpolant on ``[I B, (I + 1) B]`` uses them);
+    ``I = -1 .. ceil(cols / B)``, stored at ``I + 1``. ``lo``, ``hi`` (flat float32): the
+    smallest and largest texel of each block; ``index`` (levels, 4) int64: offset into them,
+    stored rows, stored columns, ``B``.
+    """
+    tex = np.ascontiguousarray(texture, np.float32)
+    rows, cols = tex.shape
+    index, los, his, offset = [], [], [], 0
+    B = 2
+    while B <= min(rows, cols):
+        nr, nc = -(-rows // B) + 2, -(-cols // B) + 2
+        lo, hi = np.empty((nr, nc), np.float32), np.empty((nr, nc), np.float32)
+        _range_level(tex, B, lo, hi)
+        index.append((offset, nr, nc, B))
+        los.append(lo.ravel())
+        his.append(hi.ravel())
+        offset += nr * nc
+        B *= 2
+    if not index:
+        return _NO_SKIPS
+    return np.concatenate(los), np.concatenate(his), np.array(index, np.int64)
+
+
+#: The pyramid of no level: no skips.
+_NO_SKIPS = (np.zeros(0, np.float32), np.zeros(0, np.float32), np.zeros((0, 4), np.int64))
+
+
+@njit
+def _range_level(tex, B, lo_out, hi_out):
+    """One level of :func:`texture_range_pyramid`: block minima / maxima into ``lo_out``,
+    ``hi_out`` (blocks of rows + 2, blocks of columns + 2)."""
+    rows, cols = tex.shape
+    nr, nc = lo_out.shape
+    col_lo = np.empty((rows, nc), np.float32)
+    col_hi = np.empty((rows, nc), np.float32)
+    for j in range(rows):
+        for i in range(nc):
+            lo = np.float32(np.inf)
+            hi = np.float32(-np.inf)
+            for t in range(B + 1):
+                v = tex[j, ((i - 1) * B + t) % cols]
+                lo = min(lo, v)
+                hi = max(hi, v)
+            col_lo[j, i] = lo
+            col_hi[j, i] = hi
+    for jb in range(nr):
+        for i in range(nc):
+            lo = np.float32(np.inf)
+            hi = np.float32(-np.inf)
+            for s in range(B + 1):
+                r = ((jb - 1) * B + s) % rows
+                lo = min(lo, col_lo[r, i])
+                hi = max(hi, col_hi[r, i])
+            lo_out[jb, i] = lo
+            hi_out[jb, i] = hi
+
+
+@njit
+def _level_safe(lev, up, vp, r, cp, cn, drift, t_s, dt_max, pyr_lo, pyr_hi, pyr_index, level_k):
+    """Whether level ``lev`` of the pyramid bounds the texture around ``(up, vp)`` (texels,
+    wrapped) inside the thresholds for ``level_k[lev]`` samples (see :func:`_skip_horizon`)."""
+    k = level_k[lev]
+    if k < 2:
+        return False
+    off, nr, nc, B = pyr_index[lev, 0], pyr_index[lev, 1], pyr_index[lev, 2], pyr_index[lev, 3]
+    # the blocks (stored at index + 1) covering [up - B / 2, up + B / 2]: always two (the
+    # second one of the last block is its extra column), as for v; B is a power of 2, so the
+    # scaling is exact
+    inv_b = 1.0 / B
+    i0 = min(int(math.floor(up * inv_b - 0.5)) + 1, nc - 2)
+    j0 = min(int(math.floor(vp * inv_b - 0.5)) + 1, nr - 2)
+    q = off + j0 * nc + i0
+    lo = min(min(pyr_lo[q], pyr_lo[q + 1]), min(pyr_lo[q + nc], pyr_lo[q + nc + 1]))
+    hi = max(max(pyr_hi[q], pyr_hi[q + 1]), max(pyr_hi[q + nc], pyr_hi[q + nc + 1]))
+    return (np.float64(hi) + drift * (t_s + k * dt_max) - r < cp - _SKIP_MARGIN
+            and r - (np.float64(lo) + drift * t_s) < cn - _SKIP_MARGIN)
+
+
+@njit
+def _skip_horizon(u, v, rows, cols, r, cp, cn, drift, t_s, dt_max, pyr_lo, pyr_hi, pyr_index,
+                  level_k, start):
+    """``(k, reach, level)``: a pixel seeing texture coordinates ``(u, v)`` (texels) with
+    reference ``r``, thresholds ``cp``, ``cn`` and leak drift ``drift`` at ``t_s`` cannot
+    cross a threshold in the next ``k`` samples if its texture point moves less than
+    ``reach`` texels (in u and in v) meanwhile: the texture over the ``reach`` square stays
+    inside ``(r - cn, r + cp)`` (the bilinear interpolant stays within its texels' range),
+    with the drift of ``k`` samples of at most ``dt_max`` s. Level ``l`` of the pyramid
+    (blocks of ``B`` texels) gives ``reach = B / 2`` and ``k = level_k[l]`` (``B / 2`` over a
+    bound of the texture point's motion per sample; levels of ``k < 2`` are not used). The
+    search starts at level ``start`` (the pixel's last), climbs while the levels hold and
+    descends while they fail; ``k = 0``, ``level = start``: no skip."""
+    up = u - math.floor(u / cols) * cols
+    vp = v - math.floor(v / rows) * rows
+    top = pyr_index.shape[0] - 1
+    bottom = 0
+    while bottom <= top and level_k[bottom] < 2:
+        bottom += 1
+    if bottom > top:
+        return 0, 0.0, start
+    lev = min(max(start, bottom), top)
+    if _level_safe(lev, up, vp, r, cp, cn, drift, t_s, dt_max, pyr_lo, pyr_hi, pyr_index,
+                   level_k):
+        while lev < top and _level_safe(lev + 1, up, vp, r, cp, cn, drift, t_s, dt_max,
+                                        pyr_lo, pyr_hi, pyr_index, level_k):
+            lev += 1
+    else:
+        lev -= 1
+        while lev >= bottom and not _level_safe(lev, up, vp, r, cp, cn, drift, t_s, dt_max,
+                                                pyr_lo, pyr_hi, pyr_index, level_k):
+            lev -= 1
+        if lev < bottom:
+            return 0, 0.0, start
+    return level_k[lev], 0.5 * pyr_index[lev, 3], lev
+
+
+@njit
+def _fire_kernel(Rs, cs, ts, base, m_end, due_cap, rays, frame, bounds, group_sphere,
+                 group_range, texture_index, texture_offset, textures, texture_shape, inv_texel,
+                 pyr_lo, pyr_hi, pyr_index, level_k, dt_max, L_last, last_render, due,
+                 block_due, anchor, reach, retry, level, ref, c_pos, c_neg, drift, last_us, refractory_us,
+                 t0_us, out_t, out_x, out_y, out_p, resume):
+    """Render and fire the samples ``resume[0] .. m_end - 1`` (global indices), pixel by pixel
+    as :func:`~pcaflow.datasets.sim.events._events_kernel` would (the same events in the same
+    order), but each pixel only at the samples where it is due.
+
+    Sample ``m`` has the camera ``Rs[m - base]``, ``cs[m - base]`` and time ``ts[m - base + 1]``
+    (``ts[0]``: the sample before ``base``). A pixel rendered at ``m`` is due again at ``m + 1``,
+    or, where :func:`_skip_horizon` (texture range pyramid ``pyr_*``, one plane: rectangle 0;
+    none: every pixel every sample) shows it cannot cross a threshold for ``k >= 2`` samples,
+    at ``min(m + k, due_cap)``: a skipped sample has no crossing, and the pixel's value at the
+    last sample before a crossing is rendered, so the crossings are interpolated between the
+    same values as with every sample rendered. At the end of a skip its texture point must be
+    within ``reach`` of its ``anchor`` (the skip's premise); else ``resume[4]`` counts it.
+    A pixel whose test fails is tested again :data:`SKIP_RETRY_SAMPLES` samples later
+    (``retry``: the sample; near an edge the tests fail sample after sample).
+    ``resume[5]`` counts the pixels rendered.
+
+    Per-pixel state (H, W): ``L_last`` value at ``last_render``; ``due``; ``block_due`` (H,
+    blocks of :data:`FIRE_BLOCK_PX`) the earliest due sample of each block; ``anchor`` (H, W,
+    2), ``reach``, ``retry``, ``level`` (int8: the pyramid level of its last skip); ``ref``, ``c_pos``, ``c_neg``, ``drift``, ``last_us`` as for
+    :func:`~pcaflow.datasets.sim.events._events_kernel`. ``resume`` int64 (6,): the sample,
+    row and column to start at, the number of events in ``out_*``, the skips whose premise
+    failed, the pixels rendered; updated on return. Returns 0 when done, 1 when ``out_*`` are full (resume from
+    ``resume`` after growing them), -1 if a ray meets no surface in front of the camera.
+    """
+    H, W = L_last.shape
+    nb = block_due.shape[1]
+    m0, y0, x0, n, fails, renders = (resume[0], resume[1], resume[2], resume[3], resume[4],
+                                      resume[5])
+    cap = out_t.shape[0]
+    consts = np.empty((frame.shape[0], 3))
+    group_consts = np.empty((group_sphere.shape[0], 4))
+    skipping = pyr_index.shape[0] > 0
+    t_id = texture_index[0]
+    inv = inv_texel[t_id]
+    rows, cols = texture_shape[t_id, 0], texture_shape[t_id, 1]
+    off_a, off_b = texture_offset[0, 0], texture_offset[0, 1]
+    for m in range(m0, m_end):
+        i = m - base
+        R = Rs[i]
+        t_prev = ts[i]
+        t_new = ts[i + 1]
+        span = t_new - t_prev
+        _surface_constants(frame, group_sphere, cs[i, 0], cs[i, 1], cs[i, 2], consts,
+                           group_consts)
+        for y in range(y0 if m == m0 else 0, H):
+            xs = x0 if (m == m0 and y == y0) else 0
+            for blk in range(xs // FIRE_BLOCK_PX, nb):
+                if block_due[y, blk] > m:
+                    continue
+                xb = blk * FIRE_BLOCK_PX
+                xe = min(W, xb + FIRE_BLOCK_PX)
+                for x in range(max(xb, xs), xe):
+                    if due[y, x] > m:
+                        continue
+                    xn = rays[y, x, 0]
+                    yn = rays[y, x, 1]
+                    dx = R[0, 0] * xn + R[0, 1] * yn + R[0, 2]
+                    dy = R[1, 0] * xn + R[1, 1] * yn + R[1, 2]
+                    dz = R[2, 0] * xn + R[2, 1] * yn + R[2, 2]
+                    hit, _, a, b = _nearest_hit(frame, bounds, group_sphere, group_range,
+                                                consts, group_consts, dx, dy, dz)
+                    if hit < 0:
+                        resume[0], resume[1], resume[2], resume[3], resume[4], resume[5] = \
+                            m, y, x, n, fails, renders
+                        return -1
+                    value, _, _ = _texture_at(textures, texture_shape, inv_texel,
+                                              texture_index, texture_offset, hit, a, b)
+                    r = ref[y, x]
+                    if last_render[y, x] == m - 1:
+                        l0 = L_last[y, x] + drift[y, x] * t_prev
+                        l1 = value + drift[y, x] * t_new
+                        if n + crossing_count_bound(l1, r, c_pos[y, x], c_neg[y, x]) > cap:
+                            resume[0], resume[1], resume[2], resume[3], resume[4], \
+                                resume[5] = m, y, x, n, fails, renders
+                            return 1
+                        n, r, last_us[y, x] = pixel_crossings(
+                            l0, l1, r, c_pos[y, x], c_neg[y, x], last_us[y, x], t_prev, span,
+                            refractory_us, t0_us, x, y, out_t, out_x, out_y, out_p, n)
+                        ref[y, x] = r
+                    L_last[y, x] = value
+                    last_render[y, x] = m
+                    k = 0
+                    if skipping:
+                        u = (a + off_a) * inv
+                        v = (b + off_b) * inv
+                        rch = reach[y, x]
+                        if rch > 0.0:
+                            if abs(u - anchor[y, x, 0]) > rch or abs(v - anchor[y, x, 1]) > rch:
+                                fails += 1
+                            reach[y, x] = 0.0
+                        if m >= retry[y, x]:
+                            k, half, level[y, x] = _skip_horizon(
+                                u, v, rows, cols, r, c_pos[y, x], c_neg[y, x], drift[y, x],
+                                t_new, dt_max, pyr_lo, pyr_hi, pyr_index, level_k, level[y, x])
+                            if k >= 2:
+                                reach[y, x] = half
+                                anchor[y, x, 0] = u
+                                anchor[y, x, 1] = v
+                            else:
+                                retry[y, x] = m + SKIP_RETRY_SAMPLES
+                    nxt = m + 1
+                    if k >= 2:
+                        nxt = max(m + 1, min(m + k, due_cap))
+                    due[y, x] = nxt
+                    renders += 1
+                lo = due[y, xb]
+                for x in range(xb + 1, xe):
+                    lo = min(lo, due[y, x])
+                block_due[y, blk] = lo
+    resume[0], resume[1], resume[2], resume[3], resume[4], resume[5] = \
+        m_end, 0, 0, n, fails, renders
+    return 0
 
 
 @njit
@@ -636,7 +981,7 @@ class SceneRenderer:
     since the last :meth:`commit`-ted render; :meth:`commit` accepts it.
     """
 
-    def __init__(self, motion, scene, camera):
+    def __init__(self, motion, scene, camera, grid_step: int = DISPLACEMENT_GRID_STEP):
         self.motion = motion
         self.scene = scene
         self.camera = camera
@@ -652,8 +997,9 @@ class SceneRenderer:
             self.jac = np.ascontiguousarray(camera.pixel_jacobian(
                 self.rays.reshape(-1, 2)).reshape(self.height, self.width, 2, 2))
             self.jac_inv = np.ascontiguousarray(camera.flow_jacobian_lut())
-        self._points = np.zeros((self.height, self.width, 3))
-        self._points_new = np.zeros_like(self._points)
+        self.grid_x, self.grid_y = displacement_grid(self.width, self.height, grid_step)
+        self._grid_points = np.zeros((len(self.grid_x), 3))
+        self._grid_points_new = np.zeros_like(self._grid_points)
         self._have_prev = False
         gx = np.linspace(0.0, self.width - 1.0, 9)
         gy = np.linspace(0.0, self.height - 1.0, 7)
@@ -665,24 +1011,76 @@ class SceneRenderer:
             n = camera.normalized_from_pixel(np.stack([X.ravel(), Y.ravel()], axis=1))
             self._grid_n = (n[:, 0], n[:, 1])
             self._grid_jac = camera.pixel_jacobian(n)
+        a = self.arrays
+        # skipping needs one surface the pixels cannot leave: one unbounded rectangle
+        self.can_skip = a["frame"].shape[0] == 1 and bool(np.all(np.isinf(a["bounds"])))
+        self.skip_arrays = _NO_SKIPS
+        if self.can_skip:
+            rows, cols, start = a["texture_shape"][a["texture_index"][0]]
+            tex = a["textures"][start:start + rows * cols].reshape(rows, cols)
+            self.skip_arrays = texture_range_pyramid(tex)
+
+    def pose(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """``(R_P_c (3, 3), c_P (3,))`` at ``t_s`` (s since start)."""
+        R, c = self.motion.pose_P(np.array([t_s]))
+        return R[0], c[0]
+
+    def measure(self, R: np.ndarray, c: np.ndarray) -> tuple[float, float]:
+        """``(displacement px, scale texels per px)`` of the camera pose ``R``, ``c`` on the
+        displacement grid (:func:`_grid_kernel`; the displacement since the last
+        :meth:`commit`-ted pose, 0 before the first). Displacement -1: a grid pixel's ray meets
+        no surface in front of the camera."""
+        a = self.arrays
+        disp, scale = _grid_kernel(
+            R, c, self.grid_x, self.grid_y, self.rays, self.lens, self.lens_k, self.fx,
+            self.fy, self.cx, self.cy, a["frame"], a["bounds"], a["group_sphere"],
+            a["group_range"], a["texture_index"], a["texture_offset"], a["inv_texel"],
+            self._grid_points, self._have_prev, self._grid_points_new)
+        return float(disp), float(scale)
+
+    def render_values(self, R: np.ndarray, c: np.ndarray, L_out: np.ndarray) -> bool:
+        """Log intensity of every pixel from the camera pose ``R``, ``c`` into ``L_out``; False
+        if some ray meets no surface in front of the camera."""
+        a = self.arrays
+        return bool(_render_all_kernel(
+            R, c, self.rays, a["frame"], a["bounds"], a["group_sphere"], a["group_range"],
+            a["texture_index"], a["texture_offset"], a["textures"], a["texture_shape"],
+            a["inv_texel"], L_out))
 
     def render(self, t_s: float, L_out: np.ndarray) -> float:
-        """Log intensity at ``t_s`` (s since start) into ``L_out``; returns the displacement, px.
-
-        Returns -1 if some ray meets no surface in front of the camera.
-        """
-        R, c = self.motion.pose_P(np.array([t_s]))
-        a = self.arrays
-        return float(_render_kernel(
-            R[0], c[0], self.rays, self.lens, self.lens_k, self.fx, self.fy, self.cx, self.cy,
-            a["frame"], a["bounds"], a["group_sphere"], a["group_range"], a["texture_index"],
-            a["texture_offset"], a["textures"], a["texture_shape"], a["inv_texel"], self._points,
-            self._have_prev, L_out,
-            self._points_new))
+        """Log intensity at ``t_s`` (s since start) into ``L_out``; returns the displacement
+        on the grid since the last :meth:`commit` (px, :meth:`measure`), or -1 if some ray
+        meets no surface in front of the camera."""
+        R, c = self.pose(t_s)
+        if not self.render_values(R, c, L_out):
+            return -1.0
+        return self.measure(R, c)[0]
 
     def commit(self) -> None:
-        self._points, self._points_new = self._points_new, self._points
+        """Accept the last measured pose: later displacements are measured from it."""
+        self._grid_points, self._grid_points_new = self._grid_points_new, self._grid_points
         self._have_prev = True
+
+    def fire(self, Rs, cs, ts, base, m_end, due_cap, texels_per_sample, dt_max, state, events,
+             refractory_us, t0_us, resume, skip: bool = True) -> int:
+        """:func:`_fire_kernel` of this scene for the samples ``resume[0] .. m_end - 1``;
+        ``texels_per_sample``: the bound of a pixel's texture motion per sample that skips
+        assume. ``state`` has the per-pixel arrays (``L_last``, ``last_render``, ``due``,
+        ``block_due``, ``anchor``, ``reach``, ``retry``, ``level``, ``ref``, ``c_pos``,
+        ``c_neg``, ``drift``, ``last_us``), ``events`` the output arrays ``t``, ``x``, ``y``,
+        ``p``. ``skip``: start skips where the scene allows them (:attr:`can_skip`); skips
+        already under way are kept either way."""
+        a = self.arrays
+        lo, hi, index = self.skip_arrays if skip else _NO_SKIPS
+        level_k = np.array([int(0.5 * B / texels_per_sample) for B in index[:, 3]], np.int64)
+        return int(_fire_kernel(
+            Rs, cs, ts, base, m_end, due_cap, self.rays, a["frame"], a["bounds"],
+            a["group_sphere"], a["group_range"], a["texture_index"], a["texture_offset"],
+            a["textures"], a["texture_shape"], a["inv_texel"], lo, hi, index, level_k, dt_max,
+            state["L_last"], state["last_render"], state["due"], state["block_due"],
+            state["anchor"], state["reach"], state["retry"], state["level"], state["ref"],
+            state["c_pos"], state["c_neg"], state["drift"], state["last_us"], refractory_us,
+            t0_us, events.t, events.x, events.y, events.p, resume))
 
     def depth_along_rays(self, t_s: float, xn: np.ndarray, yn: np.ndarray):
         """``(depth (M,) m, surface id (M,))`` of the scene along normalized rays ``(xn, yn)``
@@ -713,11 +1111,18 @@ class SceneRenderer:
 
     def _event_chunks(self, t_s: np.ndarray):
         """``(slice, (R, c, v, w))`` per chunk of at most ``_GT_CHUNK`` events: the camera's
-        pose and twist at each event's time ``t_s`` (s)."""
+        pose and twist at each event's time ``t_s`` (s), computed once per distinct time of
+        a time-sorted chunk (tens of events share each microsecond of an HD sensor)."""
         n = len(t_s)
         for i in range(0, n, _GT_CHUNK):
             sl = slice(i, min(n, i + _GT_CHUNK))
-            yield sl, self.motion.state(t_s[sl])
+            t = t_s[sl]
+            if len(t) > 1 and np.all(t[1:] >= t[:-1]):
+                first = np.r_[True, t[1:] != t[:-1]]
+                which = np.cumsum(first) - 1
+                yield sl, tuple(a[which] for a in self.motion.state(t[first]))
+            else:
+                yield sl, self.motion.state(t)
 
     def groundtruth(self, x: np.ndarray, y: np.ndarray, t_s: np.ndarray):
         """Per-event ground truth at integer pixels ``x``, ``y`` and times ``t_s`` (s), a dict:
@@ -831,8 +1236,8 @@ class PlaneRenderer(SceneRenderer):
     (:func:`~pcaflow.datasets.sim.surfaces.plane_scene` of a
     :class:`~pcaflow.datasets.sim.scene.PlaneTexture`)."""
 
-    def __init__(self, motion, texture, camera):
-        super().__init__(motion, plane_scene(texture), camera)
+    def __init__(self, motion, texture, camera, grid_step: int = DISPLACEMENT_GRID_STEP):
+        super().__init__(motion, plane_scene(texture), camera, grid_step)
         self.texture = texture
 
 

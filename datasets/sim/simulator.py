@@ -4,9 +4,11 @@ A camera (pinhole, or with a radial-tangential or equidistant lens) moves along 
 analytic 6-DoF trajectory in front of a textured plane (:mod:`~pcaflow.datasets.sim.motion`,
 :mod:`~pcaflow.datasets.sim.scene`), or watches the paper's two-stripes scene. The log
 intensity of every sensor pixel is rendered along that pixel's ray (so through a lens the
-events are in distorted pixels) at adaptively chosen times so that no pixel's scene point moves
-more than ``max_px_per_sample`` pixels between consecutive samples
-(:mod:`~pcaflow.datasets.sim.render`); events are the threshold crossings of the
+events are in distorted pixels) at adaptively chosen times so that no scene point moves more
+than ``max_px_per_sample`` pixels between consecutive samples (measured on a grid of the
+image, :mod:`~pcaflow.datasets.sim.render`); a pixel is rendered only at the samples where it
+can cross a threshold, which gives the same events as rendering it at every sample
+(:func:`_fire_scene`); events are the threshold crossings of the
 piecewise-linear log intensity, with per-pixel threshold mismatch, a refractory period and leak
 events, plus background activity, hot pixels, timestamp jitter and readout quantization
 (:mod:`~pcaflow.datasets.sim.events`); :data:`SENSOR_PRESETS` holds a DAVIS240C, a DAVIS346,
@@ -32,6 +34,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import warnings
 from pathlib import Path
 from collections.abc import Iterator
 from typing import Any, Callable
@@ -55,6 +58,18 @@ from pcaflow.errors import ConfigError, EventFileError
 
 #: Initial capacity of the event buffer (it doubles when a sample interval needs more).
 _INITIAL_EVENT_CAPACITY = 1 << 20
+#: Samples per batch of :func:`_fire_scene`.
+_FIRE_BATCH_SAMPLES = 256
+#: Factor on the texture motion per sample that :func:`_fire_scene`'s skips assume: 10 % for
+#: the displacement between the grid's pixels, 10 % for the scale between them and between the
+#: samples.
+_SKIP_SAFETY = 1.21
+#: :func:`_fire_scene` stops skipping for :data:`_DENSE_BATCHES` batches after a batch in which
+#: it rendered more than this fraction of the pixels per sample (a skip test per rendered
+#: pixel costs about as much as the render: measured on the 240x180 checkerboard, where ~60 %
+#: are rendered and skipping is 1.5x slower than rendering every pixel).
+_SKIP_MAX_RENDERED = 0.35
+_DENSE_BATCHES = 8
 #: Events per chunk :func:`stream_simulation` writes (and per batch of the signal's spill).
 DEFAULT_STREAM_CHUNK_EVENTS = 1 << 20
 
@@ -500,12 +515,11 @@ def _no_ray(opt, t_s):
 
 def _sample_and_fire(opt: SimulatorOptions, renderer, c_pos, c_neg, rng_leak, progress,
                      spill: sim_stream.SignalSpill, batch_events: int):
-    """Render at adaptive times from 0 to ``duration_s`` and spill the threshold crossings.
-
-    Each interval is chosen from the motion-field speed at its start (90 % of the bound) and
-    accepted only if the renderer measures no pixel moving more than ``max_px_per_sample``;
-    otherwise it is shortened and rendered again. The crossings go to ``spill`` in batches of
-    at least ``batch_events`` (whole intervals). Returns ``(times, displacements)``.
+    """Render every pixel at adaptive times (:func:`_next_sample`) from 0 to ``duration_s``
+    and spill the threshold crossings (the stripes scene; surface scenes: :func:`_fire_scene`).
+    The crossings go to ``spill`` in batches of
+    at least ``batch_events`` (whole intervals). Returns ``(times, displacements, stats)``
+    (:func:`_render_stats`: every pixel rendered at every sample).
     """
     H, W = opt.height, opt.width
     L_prev, L_new = np.empty((H, W)), np.empty((H, W))
@@ -520,24 +534,10 @@ def _sample_and_fire(opt: SimulatorOptions, renderer, c_pos, c_neg, rng_leak, pr
     last_us = np.full((H, W), sim_events.NEVER_US, np.int64)
     buf = _EventBuffer(min(_INITIAL_EVENT_CAPACITY, 2 * batch_events))
     times, disps = [0.0], []
-    T, bound = opt.duration_s, opt.max_px_per_sample
+    T = opt.duration_s
     t, next_report = 0.0, 0.0
     while t < T:
-        speed = renderer.speed_bound_px_s(t)
-        if not math.isfinite(speed):
-            raise _no_ray(opt, t)
-        dt = min(opt.max_sample_interval_s, 0.9 * bound / speed if speed > 0 else math.inf)
-        while True:
-            if dt < 1e-9:
-                raise ConfigError(f"at t = {t:.6f} s the image moves more than {bound} px in 1 ns "
-                                  f"(motion too fast to sample)")
-            t1 = T if t + dt >= T * (1.0 - 1e-12) else t + dt
-            disp = renderer.render(t1, L_new)
-            if disp < 0:
-                raise _no_ray(opt, t1)
-            if disp <= bound:
-                break
-            dt = (t1 - t) * 0.9 * bound / disp
+        t1, disp = _next_sample(opt, renderer, t, lambda t1: renderer.render(t1, L_new))
         renderer.commit()
         sim_events.threshold_crossings(L_prev, L_new, drift, t, t1, ref, c_pos, c_neg, last_us,
                                        opt.refractory_us, opt.t0_us, buf)
@@ -555,7 +555,160 @@ def _sample_and_fire(opt: SimulatorOptions, renderer, c_pos, c_neg, rng_leak, pr
             progress(t / T)
             next_report = t / T + 0.01
     spill.append(buf.t[:buf.n], buf.x[:buf.n], buf.y[:buf.n], buf.p[:buf.n], None)
-    return np.array(times), np.array(disps)
+    return np.array(times), np.array(disps), _render_stats(
+        len(times) * H * W, len(times) * H * W, 0)
+
+
+def _next_sample(opt: SimulatorOptions, renderer, t: float, attempt) -> tuple[float, float]:
+    """``(t1, displacement)``: the sample after ``t``. The interval is chosen from the
+    motion-field speed at ``t`` (90 % of ``max_px_per_sample``) and accepted only if
+    ``attempt(t1)`` (render or measure at ``t1``: the largest displacement since ``t``, px;
+    negative if a ray meets no surface) is within the bound; otherwise it is shortened."""
+    T, bound = opt.duration_s, opt.max_px_per_sample
+    speed = renderer.speed_bound_px_s(t)
+    if not math.isfinite(speed):
+        raise _no_ray(opt, t)
+    dt = min(opt.max_sample_interval_s, 0.9 * bound / speed if speed > 0 else math.inf)
+    while True:
+        if dt < 1e-9:
+            raise ConfigError(f"at t = {t:.6f} s the image moves more than {bound} px in 1 ns "
+                              f"(motion too fast to sample)")
+        t1 = T if t + dt >= T * (1.0 - 1e-12) else t + dt
+        disp = attempt(t1)
+        if disp < 0:
+            raise _no_ray(opt, t1)
+        if disp <= bound:
+            return t1, disp
+        dt = (t1 - t) * 0.9 * bound / disp
+
+
+class _Schedule:
+    """The sample times of a surface scene, chosen as :func:`_sample_and_fire` chooses them
+    (the displacement measured on the renderer's grid), a batch at a time."""
+
+    def __init__(self, opt: SimulatorOptions, renderer):
+        self.opt, self.renderer, self.t = opt, renderer, 0.0
+
+    def take(self, count: int) -> dict[str, np.ndarray]:
+        """Up to ``count`` more samples: times ``t`` (s), poses ``R``, ``c``, displacement
+        since the previous sample ``disp`` (px) and scale (texels per px, :meth:`sim_render.
+        SceneRenderer.measure`)."""
+        opt, renderer = self.opt, self.renderer
+        rows = []
+        while len(rows) < count and self.t < self.opt.duration_s:
+            measured = {}
+
+            def attempt(t1):
+                measured["pose"] = renderer.pose(t1)
+                measured["disp"], measured["scale"] = renderer.measure(*measured["pose"])
+                return measured["disp"]
+
+            t1, disp = _next_sample(opt, renderer, self.t, attempt)
+            renderer.commit()
+            rows.append((t1, *measured["pose"], disp, measured["scale"]))
+            self.t = t1
+        return {"t": np.array([r[0] for r in rows]), "R": np.array([r[1] for r in rows]),
+                "c": np.array([r[2] for r in rows]), "disp": np.array([r[3] for r in rows]),
+                "scale": np.array([r[4] for r in rows])}
+
+
+def _fire_scene(opt: SimulatorOptions, renderer, c_pos, c_neg, rng_leak, progress,
+                spill: sim_stream.SignalSpill, batch_events: int, skip: bool | None = None):
+    """:func:`_sample_and_fire` of a surface scene, rendering each pixel only where it can
+    fire (:func:`sim_render._fire_kernel`; the same events).
+
+    The samples come in batches of :data:`_FIRE_BATCH_SAMPLES`; a pixel's skip may reach
+    into the next batch, so the texture motion per sample it assumes is bounded over both:
+    the largest scale times the largest displacement, times :data:`_SKIP_SAFETY` (for the
+    pixels between the grid's and the poses between the samples). ``skip``: None to skip
+    where it pays (:data:`_SKIP_MAX_RENDERED`), True / False to skip always / never. Returns
+    ``(times, displacements, stats)``, stats as :func:`_render_stats`.
+    """
+    H, W = opt.height, opt.width
+    R0, c0 = renderer.pose(0.0)
+    L0 = np.empty((H, W))
+    disp0, _ = renderer.measure(R0, c0)
+    if disp0 < 0 or not renderer.render_values(R0, c0, L0):
+        raise _no_ray(opt, 0.0)
+    renderer.commit()
+    ref = L0.copy()
+    drift = np.zeros((H, W))
+    if opt.leak_rate_hz > 0:
+        drift[:] = opt.leak_rate_hz * opt.contrast_threshold
+        ref -= sim_events.leak_reference_offsets(rng_leak, c_pos)
+    blocks = -(-W // sim_render.FIRE_BLOCK_PX)
+    state = {"L_last": L0, "last_render": np.zeros((H, W), np.int64),
+             "due": np.ones((H, W), np.int64), "block_due": np.ones((H, blocks), np.int64),
+             "anchor": np.zeros((H, W, 2)), "reach": np.zeros((H, W)),
+             "retry": np.zeros((H, W), np.int64), "level": np.zeros((H, W), np.int8),
+             "ref": ref,
+             "c_pos": c_pos, "c_neg": c_neg, "drift": drift,
+             "last_us": np.full((H, W), sim_events.NEVER_US, np.int64)}
+    buf = _EventBuffer(min(_INITIAL_EVENT_CAPACITY, 2 * batch_events))
+    schedule = _Schedule(opt, renderer)
+    times, disps, fails = [np.zeros(1)], [], 0
+    base, t_before = 1, 0.0
+    adaptive = skip is None
+    skip = renderer.can_skip if adaptive else bool(skip) and renderer.can_skip
+    dense_batches, rendered = 0, H * W
+    batch = schedule.take(_FIRE_BATCH_SAMPLES)
+    while len(batch["t"]):
+        after = schedule.take(_FIRE_BATCH_SAMPLES)
+        n, n_after = len(batch["t"]), len(after["t"])
+        both = {k: np.concatenate([batch[k], after[k]]) for k in ("disp", "scale")}
+        per_sample = max(_SKIP_SAFETY * float(np.max(both["scale"])) * float(np.max(
+            both["disp"])), 1e-9)
+        ts = np.r_[t_before, batch["t"]]
+        resume = np.array([base, 0, 0, buf.n, fails, 0], np.int64)
+        while True:
+            status = renderer.fire(batch["R"], batch["c"], ts, base, base + n,
+                                   base + n + n_after - 1 if n_after else base + n - 1,
+                                   per_sample, opt.max_sample_interval_s, state, buf,
+                                   opt.refractory_us, opt.t0_us, resume, skip)
+            buf.n = int(resume[3])
+            if status == 1:
+                buf.grow()
+                continue
+            if status < 0:
+                raise _no_ray(opt, float(ts[resume[0] - base + 1]))
+            break
+        fails = int(resume[4])
+        rendered += int(resume[5])
+        # skips cost a test per rendered pixel: where they leave most pixels rendered, render
+        # densely for a while (and try again)
+        if not adaptive:
+            pass
+        elif skip and resume[5] > _SKIP_MAX_RENDERED * n * H * W:
+            skip, dense_batches = False, 0
+        elif not skip and renderer.can_skip:
+            dense_batches += 1
+            skip = dense_batches >= _DENSE_BATCHES
+        times.append(batch["t"])
+        disps.append(batch["disp"])
+        base, t_before = base + n, float(batch["t"][-1])
+        if buf.n >= batch_events and n_after:
+            # later samples come after t_before: their events are no earlier than this (1 us
+            # margin for the rounding of a crossing's time)
+            spill.append(buf.t[:buf.n], buf.x[:buf.n], buf.y[:buf.n], buf.p[:buf.n],
+                         opt.t0_us + int(math.floor(t_before * 1e6)) - 1)
+            buf.n = 0
+        if progress is not None:
+            progress(t_before / opt.duration_s)
+        batch = after
+    spill.append(buf.t[:buf.n], buf.x[:buf.n], buf.y[:buf.n], buf.p[:buf.n], None)
+    times = np.concatenate(times)
+    return (times, np.concatenate(disps) if disps else np.zeros(0),
+            _render_stats(rendered, len(times) * H * W, fails))
+
+
+def _render_stats(rendered: int, pixel_samples: int, fails: int) -> dict[str, Any]:
+    """How a simulation rendered: ``pixels_rendered`` of ``pixel_samples`` (pixels x samples),
+    ``skip_failures`` (skips whose premise did not hold at their end; 0 in every test)."""
+    if fails:
+        warnings.warn(f"the simulator skipped {fails} pixel renders whose premise (the texture "
+                      f"under the pixel moves less than the bound) failed: events near them may "
+                      f"be missing; please report the options", RuntimeWarning, stacklevel=3)
+    return {"pixels_rendered": rendered, "pixel_samples": pixel_samples, "skip_failures": fails}
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -608,10 +761,13 @@ class _Run:
         self.hot_pixels = np.zeros(0, np.int64)
         self.counts = np.zeros(len(EVENT_SOURCES), np.int64)
         self.sample_times_s = self.sample_max_displacement_px = None
+        self.render_stats: dict[str, Any] = {}
 
     def chunks(self, spill: sim_stream.SignalSpill) -> Iterator[GroundTruthChunk]:
         opt, rngs, progress = self.opt, self.rngs, self.progress
-        self.sample_times_s, self.sample_max_displacement_px = _sample_and_fire(
+        fire = _fire_scene if isinstance(self.renderer, sim_render.SceneRenderer) else \
+            _sample_and_fire
+        self.sample_times_s, self.sample_max_displacement_px, self.render_stats = fire(
             opt, self.renderer, self.c_pos, self.c_neg, rngs["leak"],
             None if progress is None else (lambda f: progress(0.8 * f)), spill,
             self.chunk_events)
@@ -858,7 +1014,8 @@ def write_simulation(outdir: str | os.PathLike, result: SimulationResult,
 @dataclasses.dataclass(frozen=True)
 class SimulationSummary:
     """What :func:`stream_simulation` wrote: the directory, the options, the event count, the
-    camera and the ``[sensor]`` / ``[scene]`` descriptions of ``simulation.toml``."""
+    camera, the ``[sensor]`` / ``[scene]`` descriptions of ``simulation.toml`` and how it was
+    rendered (:func:`_render_stats`)."""
 
     path: Path
     options: SimulatorOptions
@@ -866,6 +1023,7 @@ class SimulationSummary:
     camera: CameraModel
     sensor_info: dict[str, Any]
     scene_info: dict[str, Any]
+    render_stats: dict[str, Any]
 
 
 def stream_simulation(outdir: str | os.PathLike, options: SimulatorOptions | None = None,
@@ -897,7 +1055,7 @@ def stream_simulation(outdir: str | os.PathLike, options: SimulatorOptions | Non
     if progress is not None:
         progress(1.0)
     return SimulationSummary(out, opt, int(run.counts.sum()), run.camera, run.sensor_info(),
-                             run.scene_info)
+                             run.scene_info, run.render_stats)
 
 
 def _write_directory(outdir, camera: CameraModel, chunks, finish) -> Path:
