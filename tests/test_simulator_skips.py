@@ -105,6 +105,8 @@ def test_adaptive_skipping_turns_itself_off_where_it_does_not_pay():
     for a, b in zip(events, dense):
         np.testing.assert_array_equal(a, b)
     assert stats["pixels_rendered"] > 0.6 * stats["pixel_samples"]
+    # skips under way when it turned dense kept their premise
+    assert stats["skip_failures"] == 0
 
 
 def test_boxes_never_skip():

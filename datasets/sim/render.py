@@ -421,27 +421,6 @@ def _range_level(tex, B, lo_out, hi_out):
 
 
 @njit
-def _level_safe(lev, up, vp, r, cp, cn, drift, t_s, dt_max, pyr_lo, pyr_hi, pyr_index, level_k):
-    """Whether level ``lev`` of the pyramid bounds the texture around ``(up, vp)`` (texels,
-    wrapped) inside the thresholds for ``level_k[lev]`` samples (see :func:`_skip_horizon`)."""
-    k = level_k[lev]
-    if k < 2:
-        return False
-    off, nr, nc, B = pyr_index[lev, 0], pyr_index[lev, 1], pyr_index[lev, 2], pyr_index[lev, 3]
-    # the blocks (stored at index + 1) covering [up - B / 2, up + B / 2]: always two (the
-    # second one of the last block is its extra column), as for v; B is a power of 2, so the
-    # scaling is exact
-    inv_b = 1.0 / B
-    i0 = min(int(math.floor(up * inv_b - 0.5)) + 1, nc - 2)
-    j0 = min(int(math.floor(vp * inv_b - 0.5)) + 1, nr - 2)
-    q = off + j0 * nc + i0
-    lo = min(min(pyr_lo[q], pyr_lo[q + 1]), min(pyr_lo[q + nc], pyr_lo[q + nc + 1]))
-    hi = max(max(pyr_hi[q], pyr_hi[q + 1]), max(pyr_hi[q + nc], pyr_hi[q + nc + 1]))
-    return (np.float64(hi) + drift * (t_s + k * dt_max) - r < cp - _SKIP_MARGIN
-            and r - (np.float64(lo) + drift * t_s) < cn - _SKIP_MARGIN)
-
-
-@njit
 def _skip_horizon(u, v, rows, cols, r, cp, cn, drift, t_s, dt_max, pyr_lo, pyr_hi, pyr_index,
                   level_k, start):
     """``(k, reach, level)``: a pixel seeing texture coordinates ``(u, v)`` (texels) with
@@ -460,30 +439,43 @@ def _skip_horizon(u, v, rows, cols, r, cp, cn, drift, t_s, dt_max, pyr_lo, pyr_h
     bottom = 0
     while bottom <= top and level_k[bottom] < 2:
         bottom += 1
-    if bottom > top:
-        return 0, 0.0, start
     lev = min(max(start, bottom), top)
-    if _level_safe(lev, up, vp, r, cp, cn, drift, t_s, dt_max, pyr_lo, pyr_hi, pyr_index,
-                   level_k):
-        while lev < top and _level_safe(lev + 1, up, vp, r, cp, cn, drift, t_s, dt_max,
-                                        pyr_lo, pyr_hi, pyr_index, level_k):
-            lev += 1
-    else:
-        lev -= 1
-        while lev >= bottom and not _level_safe(lev, up, vp, r, cp, cn, drift, t_s, dt_max,
-                                                pyr_lo, pyr_hi, pyr_index, level_k):
-            lev -= 1
-        if lev < bottom:
-            return 0, 0.0, start
-    return level_k[lev], 0.5 * pyr_index[lev, 3], lev
+    best = -1
+    step = 0
+    while bottom <= lev <= top:
+        k = level_k[lev]
+        off, nr, nc, B = pyr_index[lev, 0], pyr_index[lev, 1], pyr_index[lev, 2], pyr_index[lev, 3]
+        # the blocks (stored at index + 1) covering [up - B / 2, up + B / 2]: always two (the
+        # second one of the last block is its extra column), as for v; B is a power of 2, so
+        # the scaling is exact
+        inv_b = 1.0 / B
+        i0 = min(int(math.floor(up * inv_b - 0.5)) + 1, nc - 2)
+        j0 = min(int(math.floor(vp * inv_b - 0.5)) + 1, nr - 2)
+        q = off + j0 * nc + i0
+        lo = min(min(pyr_lo[q], pyr_lo[q + 1]), min(pyr_lo[q + nc], pyr_lo[q + nc + 1]))
+        hi = max(max(pyr_hi[q], pyr_hi[q + 1]), max(pyr_hi[q + nc], pyr_hi[q + nc + 1]))
+        if (np.float64(hi) + drift * (t_s + k * dt_max) - r < cp - _SKIP_MARGIN
+                and r - (np.float64(lo) + drift * t_s) < cn - _SKIP_MARGIN):
+            best = lev
+            if step < 0:
+                break
+            step = 1
+        else:
+            if step > 0:
+                break
+            step = -1
+        lev += step
+    if best < 0:
+        return 0, 0.0, start
+    return level_k[best], 0.5 * pyr_index[best, 3], best
 
 
 @njit
 def _fire_kernel(Rs, cs, ts, base, m_end, due_cap, rays, frame, bounds, group_sphere,
                  group_range, texture_index, texture_offset, textures, texture_shape, inv_texel,
-                 pyr_lo, pyr_hi, pyr_index, level_k, dt_max, L_last, last_render, due,
-                 block_due, anchor, reach, retry, level, ref, c_pos, c_neg, drift, last_us, refractory_us,
-                 t0_us, out_t, out_x, out_y, out_p, resume):
+                 pyr_lo, pyr_hi, pyr_index, level_k, dt_max, L_last, due, block_due, anchor,
+                 reach, retry, level, ref, c_pos, c_neg, drift, last_us, refractory_us, t0_us,
+                 out_t, out_x, out_y, out_p, resume):
     """Render and fire the samples ``resume[0] .. m_end - 1`` (global indices), pixel by pixel
     as :func:`~pcaflow.datasets.sim.events._events_kernel` would (the same events in the same
     order), but each pixel only at the samples where it is due.
@@ -491,22 +483,24 @@ def _fire_kernel(Rs, cs, ts, base, m_end, due_cap, rays, frame, bounds, group_sp
     Sample ``m`` has the camera ``Rs[m - base]``, ``cs[m - base]`` and time ``ts[m - base + 1]``
     (``ts[0]``: the sample before ``base``). A pixel rendered at ``m`` is due again at ``m + 1``,
     or, where :func:`_skip_horizon` (texture range pyramid ``pyr_*``, one plane: rectangle 0;
-    none: every pixel every sample) shows it cannot cross a threshold for ``k >= 2`` samples,
-    at ``min(m + k, due_cap)``: a skipped sample has no crossing, and the pixel's value at the
-    last sample before a crossing is rendered, so the crossings are interpolated between the
-    same values as with every sample rendered. At the end of a skip its texture point must be
-    within ``reach`` of its ``anchor`` (the skip's premise); else ``resume[4]`` counts it.
-    A pixel whose test fails is tested again :data:`SKIP_RETRY_SAMPLES` samples later
-    (``retry``: the sample; near an edge the tests fail sample after sample).
-    ``resume[5]`` counts the pixels rendered.
+    none: no new skips) shows it cannot cross a threshold for ``k >= 2`` samples, at
+    ``min(m + k, due_cap)`` (a skip: ``reach > 0``): a skipped sample has no crossing, and the
+    pixel's value at the last sample of the skip is rendered, so the crossings after it are
+    interpolated between the same values as with every sample rendered. At the end of a skip
+    its texture point must be within ``reach`` of its ``anchor`` (the skip's premise); else
+    ``resume[4]`` counts it. A pixel whose test fails is tested again
+    :data:`SKIP_RETRY_SAMPLES` samples later (``retry``: the sample; near an edge the tests
+    fail sample after sample). ``resume[5]`` counts the pixels rendered.
 
-    Per-pixel state (H, W): ``L_last`` value at ``last_render``; ``due``; ``block_due`` (H,
+    Per-pixel state (H, W): ``L_last`` its last rendered value, ``due``; ``block_due`` (H,
     blocks of :data:`FIRE_BLOCK_PX`) the earliest due sample of each block; ``anchor`` (H, W,
-    2), ``reach``, ``retry``, ``level`` (int8: the pyramid level of its last skip); ``ref``, ``c_pos``, ``c_neg``, ``drift``, ``last_us`` as for
-    :func:`~pcaflow.datasets.sim.events._events_kernel`. ``resume`` int64 (6,): the sample,
-    row and column to start at, the number of events in ``out_*``, the skips whose premise
-    failed, the pixels rendered; updated on return. Returns 0 when done, 1 when ``out_*`` are full (resume from
-    ``resume`` after growing them), -1 if a ray meets no surface in front of the camera.
+    2), ``reach`` (0: no skip), ``retry``, ``level`` (int8: the pyramid level of its last
+    skip); ``ref``, ``c_pos``, ``c_neg``, ``last_us`` as for
+    :func:`~pcaflow.datasets.sim.events._events_kernel`; ``drift``: the leak drift of every
+    pixel, 1/s. ``resume`` int64 (6,): the sample, row and column to start at, the number of
+    events in ``out_*``, the skips whose premise failed, the pixels rendered; updated on
+    return. Returns 0 when done, 1 when ``out_*`` are full (resume from ``resume`` after
+    growing them), -1 if a ray meets no surface in front of the camera.
     """
     H, W = L_last.shape
     nb = block_due.shape[1]
@@ -526,6 +520,8 @@ def _fire_kernel(Rs, cs, ts, base, m_end, due_cap, rays, frame, bounds, group_sp
         t_prev = ts[i]
         t_new = ts[i + 1]
         span = t_new - t_prev
+        drift_prev = drift * t_prev
+        drift_new = drift * t_new
         _surface_constants(frame, group_sphere, cs[i, 0], cs[i, 1], cs[i, 2], consts,
                            group_consts)
         for y in range(y0 if m == m0 else 0, H):
@@ -552,41 +548,43 @@ def _fire_kernel(Rs, cs, ts, base, m_end, due_cap, rays, frame, bounds, group_sp
                     value, _, _ = _texture_at(textures, texture_shape, inv_texel,
                                               texture_index, texture_offset, hit, a, b)
                     r = ref[y, x]
-                    if last_render[y, x] == m - 1:
-                        l0 = L_last[y, x] + drift[y, x] * t_prev
-                        l1 = value + drift[y, x] * t_new
-                        if n + crossing_count_bound(l1, r, c_pos[y, x], c_neg[y, x]) > cap:
-                            resume[0], resume[1], resume[2], resume[3], resume[4], \
-                                resume[5] = m, y, x, n, fails, renders
-                            return 1
-                        n, r, last_us[y, x] = pixel_crossings(
-                            l0, l1, r, c_pos[y, x], c_neg[y, x], last_us[y, x], t_prev, span,
-                            refractory_us, t0_us, x, y, out_t, out_x, out_y, out_p, n)
-                        ref[y, x] = r
+                    rch = reach[y, x]
+                    if rch == 0.0:
+                        # rendered at the previous sample too: its crossings since then
+                        l1 = value + drift_new
+                        cp = c_pos[y, x]
+                        cn = c_neg[y, x]
+                        if l1 - r >= cp or r - l1 >= cn:
+                            if n + crossing_count_bound(l1, r, cp, cn) > cap:
+                                resume[0], resume[1], resume[2], resume[3], resume[4], \
+                                    resume[5] = m, y, x, n, fails, renders
+                                return 1
+                            n, r, last_us[y, x] = pixel_crossings(
+                                L_last[y, x] + drift_prev, l1, r, cp, cn, last_us[y, x],
+                                t_prev, span, refractory_us, t0_us, x, y, out_t, out_x, out_y,
+                                out_p, n)
+                            ref[y, x] = r
                     L_last[y, x] = value
-                    last_render[y, x] = m
-                    k = 0
-                    if skipping:
+                    nxt = m + 1
+                    test = skipping and m >= retry[y, x]
+                    if rch > 0.0 or test:
                         u = (a + off_a) * inv
                         v = (b + off_b) * inv
-                        rch = reach[y, x]
                         if rch > 0.0:
                             if abs(u - anchor[y, x, 0]) > rch or abs(v - anchor[y, x, 1]) > rch:
                                 fails += 1
                             reach[y, x] = 0.0
-                        if m >= retry[y, x]:
+                        if test:
                             k, half, level[y, x] = _skip_horizon(
-                                u, v, rows, cols, r, c_pos[y, x], c_neg[y, x], drift[y, x],
-                                t_new, dt_max, pyr_lo, pyr_hi, pyr_index, level_k, level[y, x])
+                                u, v, rows, cols, r, c_pos[y, x], c_neg[y, x], drift, t_new,
+                                dt_max, pyr_lo, pyr_hi, pyr_index, level_k, level[y, x])
                             if k >= 2:
                                 reach[y, x] = half
                                 anchor[y, x, 0] = u
                                 anchor[y, x, 1] = v
+                                nxt = max(m + 1, min(m + k, due_cap))
                             else:
                                 retry[y, x] = m + SKIP_RETRY_SAMPLES
-                    nxt = m + 1
-                    if k >= 2:
-                        nxt = max(m + 1, min(m + k, due_cap))
                     due[y, x] = nxt
                     renders += 1
                 lo = due[y, xb]
@@ -1065,10 +1063,10 @@ class SceneRenderer:
              refractory_us, t0_us, resume, skip: bool = True) -> int:
         """:func:`_fire_kernel` of this scene for the samples ``resume[0] .. m_end - 1``;
         ``texels_per_sample``: the bound of a pixel's texture motion per sample that skips
-        assume. ``state`` has the per-pixel arrays (``L_last``, ``last_render``, ``due``,
-        ``block_due``, ``anchor``, ``reach``, ``retry``, ``level``, ``ref``, ``c_pos``,
-        ``c_neg``, ``drift``, ``last_us``), ``events`` the output arrays ``t``, ``x``, ``y``,
-        ``p``. ``skip``: start skips where the scene allows them (:attr:`can_skip`); skips
+        assume. ``state`` has the per-pixel arrays (``L_last``, ``due``, ``block_due``,
+        ``anchor``, ``reach``, ``retry``, ``level``, ``ref``, ``c_pos``, ``c_neg``,
+        ``last_us``) and the leak ``drift`` (1/s), ``events`` the output arrays ``t``, ``x``,
+        ``y``, ``p``. ``skip``: start skips where the scene allows them (:attr:`can_skip`); skips
         already under way are kept either way."""
         a = self.arrays
         lo, hi, index = self.skip_arrays if skip else _NO_SKIPS
@@ -1077,9 +1075,9 @@ class SceneRenderer:
             Rs, cs, ts, base, m_end, due_cap, self.rays, a["frame"], a["bounds"],
             a["group_sphere"], a["group_range"], a["texture_index"], a["texture_offset"],
             a["textures"], a["texture_shape"], a["inv_texel"], lo, hi, index, level_k, dt_max,
-            state["L_last"], state["last_render"], state["due"], state["block_due"],
-            state["anchor"], state["reach"], state["retry"], state["level"], state["ref"],
-            state["c_pos"], state["c_neg"], state["drift"], state["last_us"], refractory_us,
+            state["L_last"], state["due"], state["block_due"], state["anchor"],
+            state["reach"], state["retry"], state["level"], state["ref"], state["c_pos"],
+            state["c_neg"], float(state["drift"]), state["last_us"], refractory_us,
             t0_us, events.t, events.x, events.y, events.p, resume))
 
     def depth_along_rays(self, t_s: float, xn: np.ndarray, yn: np.ndarray):

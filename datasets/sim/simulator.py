@@ -632,18 +632,16 @@ def _fire_scene(opt: SimulatorOptions, renderer, c_pos, c_neg, rng_leak, progres
         raise _no_ray(opt, 0.0)
     renderer.commit()
     ref = L0.copy()
-    drift = np.zeros((H, W))
+    drift = 0.0
     if opt.leak_rate_hz > 0:
-        drift[:] = opt.leak_rate_hz * opt.contrast_threshold
+        drift = opt.leak_rate_hz * opt.contrast_threshold
         ref -= sim_events.leak_reference_offsets(rng_leak, c_pos)
     blocks = -(-W // sim_render.FIRE_BLOCK_PX)
-    state = {"L_last": L0, "last_render": np.zeros((H, W), np.int64),
-             "due": np.ones((H, W), np.int64), "block_due": np.ones((H, blocks), np.int64),
-             "anchor": np.zeros((H, W, 2)), "reach": np.zeros((H, W)),
-             "retry": np.zeros((H, W), np.int64), "level": np.zeros((H, W), np.int8),
-             "ref": ref,
-             "c_pos": c_pos, "c_neg": c_neg, "drift": drift,
-             "last_us": np.full((H, W), sim_events.NEVER_US, np.int64)}
+    state = {"L_last": L0, "due": np.ones((H, W), np.int64),
+             "block_due": np.ones((H, blocks), np.int64), "anchor": np.zeros((H, W, 2)),
+             "reach": np.zeros((H, W)), "retry": np.zeros((H, W), np.int64),
+             "level": np.zeros((H, W), np.int8), "ref": ref, "c_pos": c_pos, "c_neg": c_neg,
+             "drift": drift, "last_us": np.full((H, W), sim_events.NEVER_US, np.int64)}
     buf = _EventBuffer(min(_INITIAL_EVENT_CAPACITY, 2 * batch_events))
     schedule = _Schedule(opt, renderer)
     times, disps, fails = [np.zeros(1)], [], 0
