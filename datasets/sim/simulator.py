@@ -58,8 +58,9 @@ from pcaflow.errors import ConfigError, EventFileError
 
 #: Initial capacity of the event buffer (it doubles when a sample interval needs more).
 _INITIAL_EVENT_CAPACITY = 1 << 20
-#: Samples per batch of :func:`_fire_scene`.
+#: Samples per batch of :func:`_fire_scene`, and per call of its kernel.
 _FIRE_BATCH_SAMPLES = 256
+_FIRE_CALL_SAMPLES = 16
 #: Factor on the texture motion per sample that :func:`_fire_scene`'s skips assume: 10 % for
 #: the displacement between the grid's pixels, 10 % for the scale between them and between the
 #: samples.
@@ -657,19 +658,32 @@ def _fire_scene(opt: SimulatorOptions, renderer, c_pos, c_neg, rng_leak, progres
         per_sample = max(_SKIP_SAFETY * float(np.max(both["scale"])) * float(np.max(
             both["disp"])), 1e-9)
         ts = np.r_[t_before, batch["t"]]
+        due_cap = base + n + n_after - 1 if n_after else base + n - 1
         resume = np.array([base, 0, 0, buf.n, fails, 0], np.int64)
-        while True:
-            status = renderer.fire(batch["R"], batch["c"], ts, base, base + n,
-                                   base + n + n_after - 1 if n_after else base + n - 1,
-                                   per_sample, opt.max_sample_interval_s, state, buf,
-                                   opt.refractory_us, opt.t0_us, resume, skip)
-            buf.n = int(resume[3])
-            if status == 1:
-                buf.grow()
-                continue
-            if status < 0:
-                raise _no_ray(opt, float(ts[resume[0] - base + 1]))
-            break
+        # the kernel runs a few samples at a time, so the spill's batches stay near
+        # batch_events (the writing holds one of them with its ground truth)
+        for m_end in range(base + _FIRE_CALL_SAMPLES, base + n + _FIRE_CALL_SAMPLES,
+                           _FIRE_CALL_SAMPLES):
+            m_end = min(m_end, base + n)
+            while True:
+                status = renderer.fire(batch["R"], batch["c"], ts, base, m_end, due_cap,
+                                       per_sample, opt.max_sample_interval_s, state, buf,
+                                       opt.refractory_us, opt.t0_us, resume, skip)
+                buf.n = int(resume[3])
+                if status == 1:
+                    buf.grow()
+                    continue
+                if status < 0:
+                    raise _no_ray(opt, float(ts[resume[0] - base + 1]))
+                break
+            t_done = float(ts[m_end - base])
+            if buf.n >= batch_events and t_done < opt.duration_s:
+                # later samples come after t_done: their events are no earlier than this (1 us
+                # margin for the rounding of a crossing's time)
+                spill.append(buf.t[:buf.n], buf.x[:buf.n], buf.y[:buf.n], buf.p[:buf.n],
+                             opt.t0_us + int(math.floor(t_done * 1e6)) - 1)
+                buf.n = 0
+                resume[3] = 0
         fails = int(resume[4])
         rendered += int(resume[5])
         # skips cost a test per rendered pixel: where they leave most pixels rendered, render
@@ -684,12 +698,6 @@ def _fire_scene(opt: SimulatorOptions, renderer, c_pos, c_neg, rng_leak, progres
         times.append(batch["t"])
         disps.append(batch["disp"])
         base, t_before = base + n, float(batch["t"][-1])
-        if buf.n >= batch_events and n_after:
-            # later samples come after t_before: their events are no earlier than this (1 us
-            # margin for the rounding of a crossing's time)
-            spill.append(buf.t[:buf.n], buf.x[:buf.n], buf.y[:buf.n], buf.p[:buf.n],
-                         opt.t0_us + int(math.floor(t_before * 1e6)) - 1)
-            buf.n = 0
         if progress is not None:
             progress(t_before / opt.duration_s)
         batch = after
