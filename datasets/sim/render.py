@@ -646,7 +646,7 @@ def _groundtruth_kernel(x, y, rays, jac, jac_inv, pinhole, R, c, v, w, fx, fy, f
     (unused if ``pinhole``, where ``fx``, ``fy`` give both); ``R`` (N, 3, 3) ``R_P_c``, ``c``
     (N, 3) camera centre in the plane frame, ``v`` (N, 3) m/s and ``w`` (N, 3) rad/s the camera
     twist in the camera frame, each at the event's time; the scene as for
-    :func:`_render_kernel`. Writes the motion field in pixels (px/s) and normalized coordinates
+    :func:`_render_all_kernel`. Writes the motion field in pixels (px/s) and normalized coordinates
     (1/s), the gradient per pixel (1/px) and per normalized unit, the depth (m) and the surface
     id. Returns 0, or -1 if a ray meets no surface.
     """
@@ -975,8 +975,10 @@ class SceneRenderer:
     """Renders a :class:`~pcaflow.datasets.sim.surfaces.SurfaceScene` along a camera motion.
 
     ``camera``: a :class:`~pcaflow.calib.CameraModel` (pinhole or with a lens). :meth:`render`
-    draws the image at a time and measures the largest displacement of any pixel's scene point
-    since the last :meth:`commit`-ted render; :meth:`commit` accepts it.
+    draws the image at a time and measures (:meth:`measure`) the largest displacement of the
+    grid pixels' scene points since the last :meth:`commit`-ted pose; :meth:`commit` accepts
+    it. ``grid_step``: :func:`displacement_grid`'s (1: every pixel). :meth:`fire` renders and
+    fires the pixels due at a run of samples, skipping where :attr:`can_skip` (one plane).
     """
 
     def __init__(self, motion, scene, camera, grid_step: int = DISPLACEMENT_GRID_STEP):
