@@ -267,10 +267,10 @@ def _grid_kernel(R, c, gx, gy, rays, lens, k, fx, fy, cx, cy, frame, bounds, gro
     _surface_constants(frame, group_sphere, c0, c1, c2, consts, group_consts)
     max_disp = 0.0
     max_scale = 0.0
+    uv = np.empty(6)
     for m in range(gx.shape[0]):
         x, y = gx[m], gy[m]
         hit, a, b = -1, 0.0, 0.0
-        uv = np.empty(6)
         for j in range(3):
             xj = x if j != 1 else (x + 1 if x + 1 < W else x - 1)
             yj = y if j != 2 else (y + 1 if y + 1 < H else y - 1)
