@@ -68,7 +68,7 @@ _SKIP_SAFETY = 1.21
 #: :func:`_fire_scene` stops skipping for :data:`_DENSE_BATCHES` batches after a batch in which
 #: it rendered more than this fraction of the pixels per sample (a skip test per rendered
 #: pixel costs about as much as the render: measured on the 240x180 checkerboard, where ~60 %
-#: are rendered and skipping is 1.5x slower than rendering every pixel).
+#: are rendered and skipping is 1.3-1.5x slower than rendering every pixel).
 _SKIP_MAX_RENDERED = 0.35
 _DENSE_BATCHES = 8
 #: Events per chunk :func:`stream_simulation` writes (and per batch of the signal's spill).
