@@ -97,7 +97,7 @@ def _synthetic_chunk(k: int, n: int):
     valid = t % 5 == 0
     vx = np.where(valid, (t % 1000 + 1) * 0.25, np.nan)
     cols = {"vx": vx, "vy": -vx, "lifetime_s": 1 / np.abs(vx), "valid": valid,
-            "reason": (~valid).astype(np.uint8), "t_ref_us": t - 10}
+            "reason": (~valid).astype(np.uint8), "t_ref_us": np.where(valid, t - 10, t)}
     return ev, cols
 
 
@@ -169,7 +169,7 @@ def test_corrupt_h5_flow_file_is_one_clear_error(tmp_path):
         for k in range(3):
             w.append(*_synthetic_chunk(k, 100_000))
     with h5py.File(path) as f:
-        info = f["lifetime_s"].id.get_chunk_info(1)
+        info = f["lifetime_s"].id.get_chunk_info(0)   # packed: 60,000 values, one chunk
     data = bytearray(path.read_bytes())
     data[info.byte_offset + 16: info.byte_offset + info.size] = np.random.default_rng(0).bytes(info.size - 16)
     bad = tmp_path / "bad.h5"
@@ -194,3 +194,109 @@ def test_corrupt_h5_flow_file_is_one_clear_error(tmp_path):
         del f["reason"]
     with pytest.raises(EventFileError, match=r"f\.h5, HDF5 object /reason: column reason"):
         read_flow_file(path)
+
+
+def test_h5_packs_the_columns_that_hold_values_on_some_rows_only(tmp_path):
+    path = tmp_path / "f.h5"
+    ev, cols = _synthetic_chunk(0, 10_000)
+    planarity = np.where(ev.t % 3 == 0, 0.01 * (ev.t % 7), np.nan)    # other rows than valid
+    cols = {**cols, "planarity": planarity}
+    with FlowH5Writer(path, 240, 180, "pca") as w:
+        w.append(ev, cols)
+        empty_ev, empty = _synthetic_chunk(1, 0)
+        w.append(empty_ev, {**empty, "planarity": np.empty(0)})   # appends nothing
+    valid = cols["valid"]
+    with h5py.File(path) as f:
+        assert f.attrs["pcaflow_flow_file"] == 2
+        for k in ("vx", "vy", "lifetime_s", "t_ref_us"):
+            assert f[k].shape == (valid.sum(),) and f[k].attrs["rows_where"] == "valid"
+        assert f["t_ref_us"].attrs["fill"] == "t_us" and f["vx"].attrs["fill"] == "nan"
+        assert f["planarity"].shape == (np.isfinite(planarity).sum(),)
+        np.testing.assert_array_equal(f["masks/planarity"][:], np.isfinite(planarity))
+        assert f["t_us"].shape == (10_000,) and "rows_where" not in f["t_us"].attrs
+    back = read_flow_file(path)
+    assert list(back)[3:] == ["t_us", "x", "y", "p", *cols]      # after width, height, method
+    for k, v in cols.items():
+        want = v.astype(np.float32) if k in FLOAT32_COLUMNS else v
+        np.testing.assert_array_equal(back[k], want, err_msg=k)
+    # streamed in chunks that split the packed runs anywhere: the same rows
+    parts = list(iter_flow_file(path, chunk_rows=777))
+    for k in cols:
+        np.testing.assert_array_equal(np.concatenate([p[k] for p in parts]), back[k], err_msg=k)
+
+
+def test_h5_writer_refuses_a_value_its_layout_would_drop(tmp_path):
+    path = tmp_path / "f.h5"
+    ev, cols = _synthetic_chunk(0, 1000)
+    for name, bad in (("vx", cols["vx"].copy()), ("t_ref_us", cols["t_ref_us"].copy())):
+        bad[1] = 5.0 if name == "vx" else bad[1] - 1       # row 1 is not valid
+        with pytest.raises(ValueError, match=f"flow column {name} holds a value at row 1001, "
+                                             f"where valid marks none"):
+            with FlowH5Writer(path, 240, 180, "pca") as w:
+                w.append(ev, cols)
+                w.append(*_synthetic_chunk(1, 1000)[:1], {**cols, name: bad})
+        assert not path.exists() and _leftovers(tmp_path) == []
+
+
+def test_h5_reads_layout_1_and_refuses_a_broken_packed_column(tmp_path):
+    ev, cols = _synthetic_chunk(0, 5000)
+    # layout 1: every column dense, no packing attributes
+    old = tmp_path / "v1.h5"
+    with h5py.File(old, "w") as f:
+        f.attrs.update(pcaflow_flow_file=1, width=240, height=180, method="pca")
+        names = ["t_us", "x", "y", "p", *cols]
+        f.attrs["columns"] = np.array(names, dtype=h5py.string_dtype())
+        for k, v in {"t_us": ev.t, "x": ev.x, "y": ev.y, "p": ev.p, **cols}.items():
+            f[k] = v.astype(np.float32) if k in FLOAT32_COLUMNS else v
+    new = tmp_path / "v2.h5"
+    with FlowH5Writer(new, 240, 180, "pca") as w:
+        w.append(ev, cols)
+    _same(read_flow_file(old), read_flow_file(new), float32_in_b=False)
+    # a packed column shorter or longer than its mask, a mask that is gone, a newer layout
+    for name, edit, message in (
+            ("short.h5", lambda f: f["vx"].resize((f["vx"].shape[0] - 3,)),
+             r"packed column vx ends at value 997, but valid marks more rows"),
+            ("long.h5", lambda f: f["vy"].resize((f["vy"].shape[0] + 3,)),
+             r"packed column vy has 1003 values, but valid marks 1000 rows"),
+            ("nomask.h5", lambda f: f["vx"].attrs.modify("rows_where", "masks/vx"),
+             r"packed column vx: its mask 'masks/vx'"),
+            ("v9.h5", lambda f: f.attrs.modify("pcaflow_flow_file", 9),
+             r"layout 9 is not one this pcaflow reads")):
+        bad = tmp_path / name
+        bad.write_bytes(new.read_bytes())
+        with h5py.File(bad, "a") as f:
+            edit(f)
+        with pytest.raises(EventFileError, match=message):
+            read_flow_file(bad)
+        with pytest.raises(EventFileError, match=message):
+            for _ in iter_flow_file(bad, chunk_rows=999):
+                pass
+
+
+def test_pack_kernels_agree_with_numpy():
+    from pcaflow.datasets.formats.flow_file_h5 import _pack_defined, _pack_where
+    rng = np.random.default_rng(3)
+    n = 5000
+    mask = rng.random(n) < 0.2
+    v = np.where(mask, rng.normal(size=n) * 1e3, np.nan)
+    v[np.flatnonzero(mask)[:5]] = [np.nan, np.inf, -np.inf, 0.0, -0.0]   # kept where marked
+    ref = rng.integers(0, 10**15, n)
+    tv = np.where(mask, ref - rng.integers(1, 10**4, n), ref)
+    none = np.empty(0, np.int64)
+    for values, fill, dtype in ((v, none, np.float32), (v, none, np.float64), (tv, ref, np.int64)):
+        out = np.empty(n, dtype)
+        k, bad = _pack_where(values, mask, fill, out)
+        assert (k, bad) == (mask.sum(), -1)
+        np.testing.assert_array_equal(out[:k], values[mask].astype(dtype))
+        # the first row outside the mask that breaks the fill is found
+        rows = np.flatnonzero(~mask)[[7, 40]]
+        broken = values.copy()
+        broken[rows] = 1 if fill.size else 2.5
+        assert _pack_where(broken, mask, fill, out)[1] == rows[0]
+    w = rng.normal(size=n)
+    w[rng.random(n) < 0.7] = np.nan
+    w[:3] = [np.inf, -np.inf, np.nan]
+    out, m = np.empty(n, np.float32), np.empty(n, np.bool_)
+    k = _pack_defined(w, out, m)
+    np.testing.assert_array_equal(m, ~np.isnan(w))
+    np.testing.assert_array_equal(out[:k], w[~np.isnan(w)].astype(np.float32))
