@@ -673,6 +673,18 @@ def test_fast_medians_equal_numpy(n):
     assert np.isnan(S._median(x))
 
 
+@pytest.mark.parametrize("n", [1, 2, 3, 4, 5, 10, 11, 1000, 1001])
+def test_select_median_equals_numpy(n):
+    from pcaflow.vo import egomotion_solvers as S
+    rng = np.random.default_rng(n)
+    for trial in range(20):
+        # continuous values, and few distinct values (ties around the median)
+        x = rng.normal(size=n) if trial % 2 else rng.integers(0, 4, n).astype(float)
+        assert S._select_median(x.copy()) == np.median(x)
+    x[n // 2] = np.nan
+    assert np.isnan(S._select_median(x.copy()))
+
+
 @pytest.mark.parametrize("loss", ["none", "cauchy", "huber"])
 @pytest.mark.parametrize("p, hetero", [(3, False), (8, False), (6, True), (8, True)])
 @pytest.mark.parametrize("iterations, tol", [(1, 0.0), (4, 0.0), (30, 1e-9)])

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import math
 
 import numpy as np
 from scipy import special
@@ -197,12 +198,89 @@ _NO_ROWS = np.zeros((0, 0))
 
 
 @njit
-def _scale_kernel(r, q, floor):
+def _select_median(a):
+    """``np.median(a)`` by quickselect (median-of-three pivots), reordering ``a`` in place;
+    NaN if any element is NaN. The test suite checks it against ``np.median``."""
+    n = a.shape[0]
+    for i in range(n):
+        if a[i] != a[i]:
+            return math.nan
+    h = n // 2
+    lo, hi = 0, n - 1
+    while lo < hi:
+        x, y, z = a[lo], a[(lo + hi) // 2], a[hi]
+        pivot = max(min(x, y), min(max(x, y), z))
+        i, j = lo, hi
+        while i <= j:
+            while a[i] < pivot:
+                i += 1
+            while a[j] > pivot:
+                j -= 1
+            if i <= j:
+                a[i], a[j] = a[j], a[i]
+                i += 1
+                j -= 1
+        if h <= j:
+            hi = j
+        elif h >= i:
+            lo = i
+        else:
+            break
+    if n % 2:
+        return a[h]
+    lower = a[0]
+    for i in range(1, h):
+        lower = max(lower, a[i])
+    return (lower + a[h]) / 2.0
+
+
+@njit
+def _abs_scale(r, q, scratch, floor):
     """``max(1.4826 median|r / q|, floor)`` (:func:`robust_scale` of ``r / q``)."""
-    a = np.empty(r.size)
-    for i in range(r.size):
-        a[i] = abs(r[i] / q[i])
-    return max(1.4826 * np.median(a), floor)
+    for i in range(r.shape[0]):
+        scratch[i] = abs(r[i] / q[i])
+    return max(1.4826 * _select_median(scratch), floor)
+
+
+@njit
+def _affine_rows(AT, theta, m, out):
+    """``out = A theta - m`` from ``AT = A^T`` (p, n), row by row (contiguous, vectorized)."""
+    for i in range(out.shape[0]):
+        out[i] = -m[i]
+    for a in range(AT.shape[0]):
+        t = theta[a]
+        row = AT[a]
+        for i in range(out.shape[0]):
+            out[i] += row[i] * t
+
+
+@njit(fastmath={"reassoc", "contract"})
+def _weighted_dot(w, x, y):
+    """``sum_i w_i x_i y_i``, summed in any order (SIMD): the IRLS normal equations differ
+    from a fixed-order sum by rounding only (the test suite's tolerance)."""
+    s = 0.0
+    for i in range(w.shape[0]):
+        s += w[i] * x[i] * y[i]
+    return s
+
+
+@njit(fastmath={"reassoc", "contract"})
+def _robust_weights(r, q, s0, k, loss, w):
+    """``w_i = w(r_i / (s0 q_i)) / q_i^2`` (:func:`robust_weights`' IRLS weight), one loop per
+    loss so that each vectorizes."""
+    c = 1.0 / (s0 * k)
+    n = r.shape[0]
+    if loss == 0:
+        for i in range(n):
+            w[i] = 1.0 / (q[i] * q[i])
+    elif loss == 1:
+        for i in range(n):
+            u = r[i] / q[i] * c
+            w[i] = 1.0 / ((1.0 + u * u) * (q[i] * q[i]))
+    else:
+        for i in range(n):
+            u = abs(r[i] / q[i] * c)
+            w[i] = (1.0 if u <= 1.0 else 1.0 / max(u, 1e-300)) / (q[i] * q[i])
 
 
 @njit
@@ -211,41 +289,36 @@ def _irls_kernel(J, m, Jt, sigma_dir, theta, loss, k, floor, iterations, tol):
     reweighted solves, until the step is ``<= tol (|theta| + floor)``. ``Jt`` with 0 rows:
     homoscedastic (``q = 1``); else the scales ``q_i`` of :func:`event_scales` with the residual
     scale from 3 fixed-point rounds, as in :func:`robust_linear`. ``loss``: 0 none, 1 Cauchy,
-    2 Huber. The test suite has the numpy reference."""
+    2 Huber. Rows are kept transposed (one contiguous row per unknown) so that the residuals,
+    weights and normal-equation sums vectorize. The test suite has the numpy reference."""
     n, p = J.shape
     hetero = Jt.shape[0] == n and sigma_dir > 0
     theta = theta.copy()
-    q = np.ones(n)
-    wJ = np.empty((n, p))
     JT = np.ascontiguousarray(J.T)
+    JtT = np.ascontiguousarray(Jt.T) if hetero else JT
+    zero = np.zeros(n)
+    r, ut, w, scratch = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+    q = np.ones(n)
+    H = np.empty((p, p))
+    g = np.empty(p)
     for _ in range(iterations):
-        r = J @ theta - m
+        _affine_rows(JT, theta, m, r)
+        q[:] = 1.0
+        s0 = _abs_scale(r, q, scratch, floor)
         if hetero:
-            ut = Jt @ theta
-            q[:] = 1.0
-            s0 = _scale_kernel(r, q, floor)
+            _affine_rows(JtT, theta, zero, ut)
             for _round in range(4):     # 3 fixed-point rounds, then the final scales
                 for i in range(n):
                     e = sigma_dir * ut[i] / s0
                     q[i] = np.sqrt(1.0 + e * e)
                 if _round < 3:
-                    s0 = _scale_kernel(r, q, floor)
-        else:
-            s0 = _scale_kernel(r, q, floor)
-        w = np.empty(n)
-        for i in range(n):
-            u = abs(r[i] / (s0 * q[i])) / k
-            if loss == 0:
-                wi = 1.0
-            elif loss == 1:
-                wi = 1.0 / (1.0 + u * u)
-            else:
-                wi = 1.0 if u <= 1.0 else 1.0 / max(u, 1e-300)
-            w[i] = wi / (q[i] * q[i])
-            for a in range(p):
-                wJ[i, a] = w[i] * J[i, a]
-        H = JT @ wJ
-        g = JT @ (w * m)
+                    s0 = _abs_scale(r, q, scratch, floor)
+        _robust_weights(r, q, s0, k, loss, w)
+        for a in range(p):
+            for b in range(a, p):
+                H[a, b] = _weighted_dot(w, JT[a], JT[b])
+                H[b, a] = H[a, b]
+            g[a] = _weighted_dot(w, JT[a], m)
         D = np.empty(p)
         for a in range(p):
             D[a] = 1.0 / np.sqrt(max(H[a, a], 1e-300))
