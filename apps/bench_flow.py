@@ -180,12 +180,14 @@ def _pinned_cli(args, cpu: int) -> tuple[float, float]:
     return _pinned_run(args, cpu)[:2]
 
 
-def _pinned_run(args, cpu: int) -> tuple[float, float, float]:
+def _pinned_run(args, cpu: int, script: Path | None = None) -> tuple[float, float, float]:
     """:func:`_pinned_cli` and the child's own peak resident set, MB (its rusage, from
-    ``os.wait4``: not the largest of all children so far)."""
+    ``os.wait4``: not the largest of all children so far); ``python SCRIPT ARGS`` instead when
+    ``script`` is given."""
+    program = [str(script)] if script is not None else ["-m", "pcaflow.apps.cli"]
     with tempfile.TemporaryFile() as err:
         t0 = time.perf_counter()
-        proc = subprocess.Popen([sys.executable, "-m", "pcaflow.apps.cli", *map(str, args)],
+        proc = subprocess.Popen([sys.executable, *program, *map(str, args)],
                                 stdout=subprocess.DEVNULL, stderr=err,
                                 preexec_fn=lambda: os.sched_setaffinity(0, {cpu}))
         _, status, use = os.wait4(proc.pid, 0)
@@ -193,7 +195,7 @@ def _pinned_run(args, cpu: int) -> tuple[float, float, float]:
         proc.returncode = os.waitstatus_to_exitcode(status)
         if proc.returncode != 0:
             err.seek(0)
-            raise RuntimeError(f"pcaflow {' '.join(map(str, args))} failed: "
+            raise RuntimeError(f"{' '.join(program)} {' '.join(map(str, args))} failed: "
                                f"{err.read().decode(errors='replace')[-2000:]}")
     return wall, use.ru_utime + use.ru_stime, use.ru_maxrss / 1024
 
@@ -274,6 +276,27 @@ def bench_flow_hd(repeats: int = 3, duration_s: float = 0.1, tiles: int = 5,
     return out
 
 
+#: The control of :func:`bench_flow_end_to_end`: the same work as ``pcaflow flow SEQ --method
+#: pca --out OUT.npz`` (read the events, filters and PCA flow with the defaults, the
+#: normalized flow through the calibration, every column of the flow file) as a plain script
+#: would do it, all events in memory at once and one ``np.savez``, without the command's
+#: streaming, checks and atomic writer.
+PLAIN_SCRIPT = """\
+import sys
+import numpy as np
+from pcaflow.datasets import open_sequence
+from pcaflow.flow.estimator import make_estimator, with_normalized_flow
+
+seq = open_sequence(sys.argv[1])
+ev = seq.events.read()
+f = with_normalized_flow(make_estimator("pca", ev.width, ev.height).process(ev), ev, seq.camera)
+np.savez(sys.argv[2], t_us=ev.t, x=ev.x, y=ev.y, p=ev.p, vx=f.vx, vy=f.vy,
+         lifetime_s=f.lifetime_s, valid=f.valid, reason=f.reason, vx_n=f.vx_n, vy_n=f.vy_n,
+         t_ref_us=f.t_ref_us, planarity=f.planarity, width=ev.width, height=ev.height,
+         method="pca")
+"""
+
+
 def bench_flow_end_to_end(repeats: int = 3, duration_s: float = 2.0,
                           workdir: str | None = None, log=print, large_tiles: int = 10) -> dict:
     """``pcaflow flow --method pca`` end to end, each run a fresh process pinned to one core
@@ -283,7 +306,9 @@ def bench_flow_end_to_end(repeats: int = 3, duration_s: float = 2.0,
     ``large_tiles`` times in time (a large file, where the fixed cost of a process is a small
     share); medians of ``repeats`` of wall and CPU time, in M events/s. A 1,000-event prefix
     of the same text gives the fixed cost of a run (start-up, numba's first calls). The
-    issue's targets: >= 3 M events/s from text, >= 5 M from HDF5."""
+    :data:`PLAIN_SCRIPT` on both ECD texts is the control of the issue's "no slower than a
+    plain script doing the same work". The issue's targets: >= 3 M events/s from text, >= 5 M
+    from HDF5."""
     import statistics
 
     out = {"environment": environment_line()}
@@ -319,22 +344,41 @@ def bench_flow_end_to_end(repeats: int = 3, duration_s: float = 2.0,
                       (f"HDF5 events, {label}", d / "tiled.h5", ".npz", m),
                       (f"HDF5 events, {label}", d / "tiled.h5", ".h5", m)]
         cases.append(("ECD text, first 1,000 events", tiny, ".npz", 1000))
+        script = d / "plain_flow.py"
+        script.write_text(PLAIN_SCRIPT)
+        plain = [k for k, c in enumerate(cases) if c[0].startswith("ECD text") and c[2] == ".npz"
+                 and c[3] > 1000]
+        cases += [(f"{cases[k][0]}, plain script", cases[k][1], ".npz", cases[k][3])
+                  for k in plain]
         runs: dict[int, list[tuple[float, float]]] = {k: [] for k in range(len(cases))}
         for _ in range(repeats):
-            for k, (_, src, suffix, _) in enumerate(cases):
-                runs[k].append(_pinned_cli(["flow", src, "--method", "pca", "--out",
-                                            d / f"out{k}{suffix}", "-q"], cpu))
+            for k, (label, src, suffix, _) in enumerate(cases):
+                if label.endswith("plain script"):
+                    runs[k].append(_pinned_run([src, d / f"out{k}{suffix}"], cpu, script)[:2])
+                else:
+                    runs[k].append(_pinned_cli(["flow", src, "--method", "pca", "--out",
+                                                d / f"out{k}{suffix}", "-q"], cpu))
     results = []
     for k, (label, _, suffix, count) in enumerate(cases):
         wall = statistics.median(w for w, _ in runs[k])
         cpu_s = statistics.median(c for _, c in runs[k])
         results.append({"input": label, "output": suffix, "events": count, "wall_s": wall,
                         "cpu_s": cpu_s})
-        log(f"end to end: `pcaflow flow --method pca` {label} ({count:,} events) -> {suffix}, "
+        what = ("the plain script (PLAIN_SCRIPT)" if label.endswith("plain script")
+                else "`pcaflow flow --method pca`")
+        log(f"end to end: {what} {label} ({count:,} events) -> {suffix}, "
             f"pinned to CPU {cpu}, median of {repeats}: wall {wall:.2f} s "
             f"(runs {', '.join(f'{w:.2f}' for w, _ in runs[k])}) = {count / wall / 1e6:.2f} M "
             f"events/s; CPU {cpu_s:.2f} s = {count / cpu_s / 1e6:.2f} M events/s")
-    fixed = results[-1]["cpu_s"]
+    by_label = {(r["input"], r["output"]): r for r in results}
+    for r in results:
+        if r["input"].endswith(", plain script"):
+            source = r["input"].removesuffix(", plain script")
+            ratios = ", ".join(f"-> {suffix} {by_label[(source, suffix)]['wall_s'] / r['wall_s']:.2f}x"
+                               for suffix in (".npz", ".h5") if (source, suffix) in by_label)
+            log(f"end to end: `pcaflow flow` against the plain script, {source}, wall (same "
+                f"run): {ratios}")
+    fixed = by_label[("ECD text, first 1,000 events", ".npz")]["cpu_s"]
     beyond = results[0]["cpu_s"] - fixed
     if beyond > 0:
         log(f"end to end: fixed cost of a run (1,000 events) {fixed:.2f} s CPU; beyond it, text "

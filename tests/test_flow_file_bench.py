@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
+import numpy as np
 import pytest
 
 from pcaflow.apps.bench_flow import profile_cli
@@ -33,11 +37,34 @@ def test_end_to_end_bench_runs_every_case(tmp_path):
     assert cases == [("ECD text", ".npz"), ("ECD text", ".h5"), ("HDF5 events", ".npz"),
                      ("HDF5 events", ".h5"), ("ECD text, tiled 2x", ".npz"),
                      ("ECD text, tiled 2x", ".h5"), ("HDF5 events, tiled 2x", ".npz"),
-                     ("HDF5 events, tiled 2x", ".h5"), ("ECD text, first 1,000 events", ".npz")]
+                     ("HDF5 events, tiled 2x", ".h5"), ("ECD text, first 1,000 events", ".npz"),
+                     ("ECD text, plain script", ".npz"),
+                     ("ECD text, tiled 2x, plain script", ".npz")]
     counts = [c["events"] for c in r["end_to_end"]]
-    assert counts[-1] == 1000 < counts[0] and counts[4:8] == [2 * counts[0]] * 4
+    assert counts[8] == 1000 < counts[0] and counts[4:8] == [2 * counts[0]] * 4
+    assert counts[9:] == [counts[0], 2 * counts[0]]
     assert all(c["wall_s"] > 0 and c["cpu_s"] > 0 for c in r["end_to_end"])
     assert sum("M events/s" in line for line in lines) >= 5
+    assert sum("against the plain script" in line and "-> .h5" in line for line in lines) == 2
+
+
+def test_plain_script_does_the_work_of_pcaflow_flow(shared_data, tmp_path):
+    """The benchmark's control writes what ``pcaflow flow --method pca --out F.npz`` writes."""
+    from pcaflow.apps.bench_flow import PLAIN_SCRIPT
+
+    seq = shared_data / "ecd_windows/shapes_translation"
+    script = tmp_path / "plain.py"
+    script.write_text(PLAIN_SCRIPT)
+    for args in ([str(script), seq, tmp_path / "plain.npz"],
+                 ["-m", "pcaflow.apps.cli", "flow", seq, "--method", "pca", "--out",
+                  tmp_path / "cli.npz", "-q"]):
+        res = subprocess.run([sys.executable, *map(str, args)], capture_output=True, text=True,
+                             timeout=600)
+        assert res.returncode == 0, res.stderr
+    a, b = read_flow_file(tmp_path / "cli.npz"), read_flow_file(tmp_path / "plain.npz")
+    assert sorted(a) == sorted(b)
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
 
 
 @pytest.mark.slow
