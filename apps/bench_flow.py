@@ -220,11 +220,14 @@ def estimator_state_mb(method: str, width: int, height: int) -> float:
 
 
 def bench_flow_hd(repeats: int = 3, duration_s: float = 0.1, tiles: int = 5,
-                  workdir: str | None = None, log=print, sample: Path | None = None) -> dict:
+                  workdir: str | None = None, log=print, sample: Path | None = None,
+                  large_tiles: int = 25) -> dict:
     """``pcaflow flow --method pca --out F.h5`` on a 1280x720 sensor, each run a fresh process
     pinned to one core (the last): the simulated IMX636 preset (6-DoF checkerboard,
     ``duration_s`` seconds, the sequence tiled ``tiles`` times in time) from HDF5 and from a
-    Prophesee RAW EVT 3.0 file (:func:`~pcaflow.datasets.formats.prophesee.write_evt3`), and,
+    Prophesee RAW EVT 3.0 file (:func:`~pcaflow.datasets.formats.prophesee.write_evt3`), the
+    same as EVT 3.0 tiled ``large_tiles`` times when that is more (a long recording, where the
+    fixed cost of a process no longer counts), and,
     when ``sample`` exists, that real EVT 3.0 recording; medians of ``repeats`` of wall and
     CPU time in M events/s, the runs' peak resident set, and the estimator's state for the
     sensor. The issue's target: >= 5 M events/s end to end, state < 300 MB."""
@@ -249,6 +252,10 @@ def bench_flow_hd(repeats: int = 3, duration_s: float = 0.1, tiles: int = 5,
         write_evt3(d / "hd.raw", _TiledSource(events, tiles))
         label = f"simulated imx636 6-DoF {duration_s} s tiled {tiles}x"
         cases = [(f"HDF5, {label}", d / "hd.h5", n), (f"EVT 3.0 RAW, {label}", d / "hd.raw", n)]
+        if large_tiles > tiles:
+            write_evt3(d / "hd_long.raw", _TiledSource(events, large_tiles))
+            cases.append((f"EVT 3.0 RAW, simulated imx636 6-DoF {duration_s} s tiled "
+                          f"{large_tiles}x", d / "hd_long.raw", large_tiles * len(events)))
         if sample is not None and Path(sample).is_file():
             from pcaflow.datasets.formats.prophesee import open_events
             cases.append((f"EVT 3.0 RAW, real {Path(sample).name}", Path(sample),

@@ -75,9 +75,10 @@ def test_hd_bench_runs_every_case(tmp_path):
 
     lines = []
     r = bench_flow_hd(repeats=1, duration_s=0.002, tiles=2, workdir=tmp_path, log=lines.append,
-                      sample=tmp_path / "absent.raw")
-    assert [c["input"].split(",")[0] for c in r["hd"]] == ["HDF5", "EVT 3.0 RAW"]
+                      sample=tmp_path / "absent.raw", large_tiles=3)
+    assert [c["input"].split(",")[0] for c in r["hd"]] == ["HDF5", "EVT 3.0 RAW", "EVT 3.0 RAW"]
     assert r["hd"][0]["events"] == r["hd"][1]["events"] > 0
+    assert r["hd"][2]["events"] == 3 * r["hd"][0]["events"] // 2
     assert all(c["wall_s"] > 0 and c["peak_rss_mb"] > 0 for c in r["hd"])
     assert 40 < r["hd_state_mb"] < 300          # 2 polarities x 1280 x 720 x (3 int64 maps)
     assert any("absent.raw is absent" in line for line in lines)
