@@ -540,14 +540,14 @@ class VoFrontend:
                 self._event_times.append((events.t, kept))
         if f.vx_n is None:
             raise ConfigError("the VO front-end needs normalized flow (run_flow with a camera)")
-        ok = f.valid
+        ok = np.flatnonzero(f.valid)      # the tests below only on the rows with flow
         if vo.min_speed_px_s > 0:
-            ok = ok & (np.hypot(f.vx, f.vy) >= vo.min_speed_px_s)
+            ok = ok[np.hypot(f.vx[ok], f.vy[ok]) >= vo.min_speed_px_s]
         if self._lens_ok is not None:
-            ok = ok & self._lens_ok[events.y, events.x]
-        if not ok.any():
+            ok = ok[self._lens_ok[events.y[ok], events.x[ok]]]
+        if not len(ok):
             return
-        self.n_flow_events += int(ok.sum())
+        self.n_flow_events += len(ok)
         xy = self.camera.normalize_events(events.x[ok], events.y[ok])
         if self._t_first is None:
             self._t_first = int(events.t[ok][0])   # keyframes start with the first flow event
@@ -557,7 +557,7 @@ class VoFrontend:
         else:                        # baselines: the geometric estimate of that delay
             t_flow = events.t[ok] - np.minimum(vo.flow_delay_lifetimes * f.lifetime_s[ok] * 1e6,
                                                vo.max_flow_delay_us).astype(np.int64)
-        planarity = f.planarity[ok] if f.planarity is not None else np.full(int(ok.sum()), np.nan)
+        planarity = f.planarity[ok] if f.planarity is not None else np.full(len(ok), np.nan)
         self._pending.append((t_flow, xy[:, 0], xy[:, 1], f.vx_n[ok], f.vy_n[ok], planarity,
                               self._t_last))
         if self._windows is None:
