@@ -9,9 +9,20 @@ import numba
 JIT_OPTIONS = dict(cache=True, nogil=True, fastmath=False, error_model="numpy")
 
 
+#: ``fastmath`` flags of :func:`njit_sum`: reassociation (and fused multiply-add), which lets
+#: LLVM vectorize a floating-point sum; the result then differs from a fixed-order sum by
+#: rounding only, so such kernels' tests compare with their references to a tolerance.
+SUM_FASTMATH = {"reassoc", "contract"}
+
+
 def njit(*args, **kwargs):
     """``numba.njit`` with the project's settings (keyword arguments override them)."""
     options = {**JIT_OPTIONS, **kwargs}
     if args and callable(args[0]) and len(args) == 1:
         return numba.njit(**options)(args[0])
     return numba.njit(*args, **options)
+
+
+def njit_sum(func):
+    """:func:`njit` for a reduction whose summation order may change (:data:`SUM_FASTMATH`)."""
+    return njit(fastmath=SUM_FASTMATH)(func)

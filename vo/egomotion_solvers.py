@@ -30,7 +30,7 @@ import math
 import numpy as np
 from scipy import special
 
-from pcaflow._jit import njit
+from pcaflow._jit import njit, njit_sum
 from pcaflow.geometry import tangent_basis, vee
 from pcaflow.vo.motion_field import normal_flow_rows, planar_flow_rows
 
@@ -254,7 +254,7 @@ def _affine_rows(AT, theta, m, out):
             out[i] += row[i] * t
 
 
-@njit(fastmath={"reassoc", "contract"})
+@njit_sum
 def _weighted_dot(w, x, y):
     """``sum_i w_i x_i y_i``, summed in any order (SIMD): the IRLS normal equations differ
     from a fixed-order sum by rounding only (the test suite's tolerance)."""
@@ -264,7 +264,7 @@ def _weighted_dot(w, x, y):
     return s
 
 
-@njit(fastmath={"reassoc", "contract"})
+@njit
 def _robust_weights(r, q, s0, k, loss, w):
     """``w_i = w(r_i / (s0 q_i)) / q_i^2`` (:func:`robust_weights`' IRLS weight), one loop per
     loss so that each vectorizes."""
