@@ -683,6 +683,7 @@ def test_select_median_equals_numpy(n):
         assert S._select_median(x.copy()) == np.median(x)
     x[n // 2] = np.nan
     assert np.isnan(S._select_median(x.copy()))
+    assert np.isnan(S._select_median(np.empty(0)))     # np.median's NaN, not a read past the end
 
 
 @pytest.mark.parametrize("loss", ["none", "cauchy", "huber"])

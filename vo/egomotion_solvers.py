@@ -200,8 +200,10 @@ _NO_ROWS = np.zeros((0, 0))
 @njit
 def _select_median(a):
     """``np.median(a)`` by quickselect (median-of-three pivots), reordering ``a`` in place;
-    NaN if any element is NaN. The test suite checks it against ``np.median``."""
+    NaN if any element is NaN or ``a`` is empty. The test suite checks it against ``np.median``."""
     n = a.shape[0]
+    if n == 0:
+        return math.nan
     for i in range(n):
         if a[i] != a[i]:
             return math.nan
