@@ -1067,14 +1067,15 @@ class SceneRenderer:
         ``texels_per_sample``: the bound of a pixel's texture motion per sample that skips
         assume. ``state`` has the per-pixel arrays (``L_last``, ``due``, ``block_due``,
         ``anchor``, ``reach``, ``retry``, ``level``, ``ref``, ``c_pos``, ``c_neg``,
-        ``last_us``) and the leak ``drift`` (1/s), ``events`` the output arrays ``t``, ``x``,
+        ``last_us``, ``rays``: the pixels' normalized rays, :attr:`rays` or a copy) and the leak
+        ``drift`` (1/s), ``events`` the output arrays ``t``, ``x``,
         ``y``, ``p``. ``skip``: start skips where the scene allows them (:attr:`can_skip`); skips
         already under way are kept either way."""
         a = self.arrays
         lo, hi, index = self.skip_arrays if skip else _NO_SKIPS
         level_k = np.array([int(0.5 * B / texels_per_sample) for B in index[:, 3]], np.int64)
         return int(_fire_kernel(
-            Rs, cs, ts, base, m_end, due_cap, self.rays, a["frame"], a["bounds"],
+            Rs, cs, ts, base, m_end, due_cap, state["rays"], a["frame"], a["bounds"],
             a["group_sphere"], a["group_range"], a["texture_index"], a["texture_offset"],
             a["textures"], a["texture_shape"], a["inv_texel"], lo, hi, index, level_k, dt_max,
             state["L_last"], state["due"], state["block_due"], state["anchor"],

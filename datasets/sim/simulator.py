@@ -637,12 +637,7 @@ def _fire_scene(opt: SimulatorOptions, renderer, c_pos, c_neg, rng_leak, progres
     if opt.leak_rate_hz > 0:
         drift = opt.leak_rate_hz * opt.contrast_threshold
         ref -= sim_events.leak_reference_offsets(rng_leak, c_pos)
-    blocks = -(-W // sim_render.FIRE_BLOCK_PX)
-    state = {"L_last": L0, "due": np.ones((H, W), np.int64),
-             "block_due": np.ones((H, blocks), np.int64), "anchor": np.zeros((H, W, 2)),
-             "reach": np.zeros((H, W)), "retry": np.zeros((H, W), np.int64),
-             "level": np.zeros((H, W), np.int8), "ref": ref, "c_pos": c_pos, "c_neg": c_neg,
-             "drift": drift, "last_us": np.full((H, W), sim_events.NEVER_US, np.int64)}
+    state = _pixel_state(L0, ref, c_pos, c_neg, renderer.rays, drift)
     buf = _EventBuffer(min(_INITIAL_EVENT_CAPACITY, 2 * batch_events))
     schedule = _Schedule(opt, renderer)
     times, disps, fails = [np.zeros(1)], [], 0
@@ -705,6 +700,34 @@ def _fire_scene(opt: SimulatorOptions, renderer, c_pos, c_neg, rng_leak, progres
     times = np.concatenate(times)
     return (times, np.concatenate(disps) if disps else np.zeros(0),
             _render_stats(rendered, len(times) * H * W, fails))
+
+
+#: Per-pixel state of :func:`sim_render._fire_kernel` that a rendered pixel reads and writes,
+#: packed into one record per pixel (:func:`_pixel_state`).
+_PIXEL_RECORD = np.dtype([("L_last", "f8"), ("ref", "f8"), ("c_pos", "f8"), ("c_neg", "f8"),
+                          ("reach", "f8"), ("anchor", "f8", (2,)), ("rays", "f8", (2,)),
+                          ("retry", "i8"), ("last_us", "i8"), ("level", "i1")])
+
+
+def _pixel_state(L0, ref, c_pos, c_neg, rays, drift: float) -> dict[str, Any]:
+    """The ``state`` of :meth:`SceneRenderer.fire <pcaflow.datasets.sim.render.SceneRenderer.fire>`:
+    the fields a rendered pixel uses (its last value, reference, thresholds, skip, refractory
+    clock and ray) are views into one 97-byte record per pixel (:data:`_PIXEL_RECORD`), so a
+    pixel rendered between sleeping ones touches two cache lines instead of one or more per
+    array: at 1280x720 the state (~100 MB) is far beyond the caches and a sample renders ~20 %
+    of the pixels, scattered along the edges (the fire kernel 10 % faster, docs/benchmarks.md).
+    ``due`` and ``block_due``, which the sweep reads for every pixel of a block it visits, stay
+    dense arrays of their own."""
+    H, W = L0.shape
+    rec = np.zeros((H, W), _PIXEL_RECORD)
+    rec["L_last"], rec["ref"], rec["c_pos"], rec["c_neg"] = L0, ref, c_pos, c_neg
+    rec["last_us"] = sim_events.NEVER_US
+    rec["rays"] = rays
+    state: dict[str, Any] = {k: rec[k] for k in _PIXEL_RECORD.names}
+    state.update(due=np.ones((H, W), np.int64),
+                 block_due=np.ones((H, -(-W // sim_render.FIRE_BLOCK_PX)), np.int64),
+                 drift=drift)
+    return state
 
 
 def _render_stats(rendered: int, pixel_samples: int, fails: int) -> dict[str, Any]:
