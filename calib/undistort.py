@@ -121,6 +121,30 @@ def flow_jacobian_lut(camera) -> np.ndarray:
     return lut
 
 
+def interpolate_table(table: np.ndarray, x, y) -> np.ndarray:
+    """Bilinear interpolation of a per-pixel table ``table`` (height, width, ...) at sub-pixel
+    positions ``x``, ``y`` (float px, pixel centres at integers), one row per point (N, ...):
+    between the four surrounding pixel centres, and linear extrapolation from the outer cell
+    beyond the outer pixel centres. Exact for a table that is affine in the pixel position (a
+    pinhole's normalized coordinates and Jacobian); NaN where a corner used is NaN."""
+    x = np.asarray(x, dtype=np.float64).ravel()
+    y = np.asarray(y, dtype=np.float64).ravel()
+    if x.shape != y.shape:
+        raise ValueError(f"x and y must have one shape, got {x.shape} and {y.shape}")
+    h, w = table.shape[:2]
+    with np.errstate(invalid="ignore"):
+        x0 = np.clip(np.floor(np.nan_to_num(x)), 0, max(w - 2, 0)).astype(np.intp)
+        y0 = np.clip(np.floor(np.nan_to_num(y)), 0, max(h - 2, 0)).astype(np.intp)
+    x1 = np.minimum(x0 + 1, w - 1)
+    y1 = np.minimum(y0 + 1, h - 1)
+    shape = (-1,) + (1,) * (table.ndim - 2)
+    fx = (x - x0).reshape(shape)
+    fy = (y - y0).reshape(shape)
+    top = table[y0, x0] + fx * (table[y0, x1] - table[y0, x0])
+    bottom = table[y1, x0] + fx * (table[y1, x1] - table[y1, x0])
+    return top + fy * (bottom - top)
+
+
 def check_event_pixels(camera, x, y) -> tuple[np.ndarray, np.ndarray]:
     """Validate event pixel columns/rows (integer arrays, same length, on the sensor); return intp."""
     x = np.asarray(x)

@@ -320,13 +320,18 @@ def with_normalized_flow(result: FlowResult, events: EventArray, camera) -> Flow
     ok = np.flatnonzero(result.valid)
     if ok.size:
         jac = camera.flow_jacobian_events(events.x[ok], events.y[ok])
-        fx = result.vx[ok]
-        fy = result.vy[ok]
-        det = jac[:, 0, 0] * jac[:, 1, 1] - jac[:, 0, 1] * jac[:, 1, 0]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            wx = (jac[:, 1, 1] * fx - jac[:, 1, 0] * fy) / det
-            wy = (jac[:, 0, 0] * fy - jac[:, 0, 1] * fx) / det
-            g = (fx * fx + fy * fy) / (wx * wx + wy * wy)
-        vx_n[ok] = g * wx
-        vy_n[ok] = g * wy
+        vx_n[ok], vy_n[ok] = normalized_normal_flow(result.vx[ok], result.vy[ok], jac)
     return dataclasses.replace(result, vx_n=vx_n, vy_n=vy_n)
+
+
+def normalized_normal_flow(vx: np.ndarray, vy: np.ndarray, jac: np.ndarray
+                           ) -> tuple[np.ndarray, np.ndarray]:
+    """Normal flow ``(vx, vy)`` (px/s, N) in normalized coordinates (1/s) through the flow
+    Jacobians ``jac`` (N, 2, 2, ``d(normalized)/d(pixel)``): ``|v|^2 w / |w|^2`` with
+    ``w = J^-T v`` (see :func:`with_normalized_flow`); NaN where ``J`` is singular or NaN."""
+    det = jac[:, 0, 0] * jac[:, 1, 1] - jac[:, 0, 1] * jac[:, 1, 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        wx = (jac[:, 1, 1] * vx - jac[:, 1, 0] * vy) / det
+        wy = (jac[:, 0, 0] * vy - jac[:, 0, 1] * vx) / det
+        g = (vx * vx + vy * vy) / (wx * wx + wy * wy)
+    return g * wx, g * wy

@@ -244,6 +244,53 @@ def test_luts_match_direct_computation(name):
     np.testing.assert_allclose(lut[y[0], x[0]], cam.normalized_from_pixel(px[:1])[0], atol=1e-13)
 
 
+#: Largest distance (px) of the interpolated normalized coordinates from the exact inverse on
+#: the sensor, and largest relative error of the interpolated flow Jacobian: measured 2.1e-3 /
+#: 6.3e-2 / 3.4e-3 / 1.7e-14 px and 6.7e-5 / 3.0e-4 / 3.8e-5 / 0 (the fisheye's outer field
+#: bends most within a pixel).
+POINTS_TOLERANCE = {"ecd_radtan": (5e-3, 2e-4), "equidistant": (0.1, 1e-3),
+                    "rational": (5e-3, 1e-4), "none": (1e-12, 1e-12)}
+
+
+@pytest.mark.parametrize("name", list(CAMERAS))
+def test_sub_pixel_points_interpolate_the_tables(name):
+    """:meth:`normalize_points` / :meth:`flow_jacobian_points` at sub-pixel positions: the
+    tables at pixel centres, the exact inverse in between within the measured bound, and an
+    affine (pinhole) model exactly, half a pixel beyond the outer centres too."""
+    cam = CAMERAS[name]
+    px = pixels_in_image(cam, 5000, 3)
+    inside = ((px[:, 0] >= 0) & (px[:, 0] <= cam.width - 1) & (px[:, 1] >= 0)
+              & (px[:, 1] <= cam.height - 1))
+    n = cam.normalize_points(px[:, 0], px[:, 1])
+    err = np.hypot(*((n - cam.normalized_from_pixel(px)) * [cam.fx, cam.fy]).T)
+    jac = cam.flow_jacobian_points(px[:, 0], px[:, 1])
+    exact = cam.flow_jacobian(px)
+    rel = np.abs(jac - exact).reshape(-1, 4).max(axis=1) / np.abs(exact).reshape(-1, 4).max(axis=1)
+    pos_tol, jac_tol = POINTS_TOLERANCE[name]
+    assert err[inside].max() <= pos_tol and rel[inside].max() <= jac_tol
+    if name == "none":
+        assert err.max() <= pos_tol and rel.max() <= jac_tol
+    x = np.array([0, 17, cam.width - 1], np.uint16)
+    y = np.array([cam.height - 1, 5, 0], np.uint16)
+    np.testing.assert_allclose(cam.normalize_points(x.astype(float), y.astype(float)),
+                               cam.normalize_events(x, y), rtol=0, atol=1e-15)
+    np.testing.assert_allclose(cam.flow_jacobian_points(x.astype(float), y.astype(float)),
+                               cam.flow_jacobian_events(x, y), rtol=0, atol=1e-15)
+
+
+def test_interpolated_table_propagates_nan_and_extrapolates_linearly():
+    from pcaflow.calib.undistort import interpolate_table
+    table = np.add.outer(np.arange(4.0) * 10, np.arange(5.0))[..., None]   # 10 y + x
+    out = interpolate_table(table, [1.25, -1.0, 6.0, np.nan], [2.5, 0.0, 3.5, 1.0])
+    np.testing.assert_allclose(out[:3, 0], [26.25, -1.0, 41.0])
+    assert np.isnan(out[3, 0])
+    table[2, 1, 0] = np.nan
+    assert np.isnan(interpolate_table(table, [1.5], [1.5])[0, 0])
+    assert interpolate_table(table, [3.5], [1.5])[0, 0] == pytest.approx(18.5)
+    with pytest.raises(ValueError, match="one shape"):
+        interpolate_table(table, [1.0, 2.0], [1.0])
+
+
 def test_luts_are_cached_read_only_and_shared_by_equal_models():
     cam = ECD_DAVIS240C
     twin = dataclasses.replace(cam)

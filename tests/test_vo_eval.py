@@ -1,10 +1,11 @@
 """``pcaflow vo-eval``: the simulated runs through the ideal and the realistic sensor, the twin
 summary, and the report the real CLI writes.
 
-Measured on seed 0, 0.5 s (the defaults run 2 s): checkerboard 6-DoF, visual ATE 0.64 % (ideal)
-and 0.55 % (davis240c) of the path after Sim(3), anchored rotation 0.14° and 0.16°, solver
-planar on both; boxes 6-DoF, ATE 9.1 % and 7.9 %, solver general on both (planar / general
-residual ratio 2.87 and 2.14). The thresholds are those with a margin of about 1.5x.
+Measured on seed 0, 0.5 s (the defaults run 2 s): checkerboard 6-DoF, visual ATE 0.52 % (ideal)
+and 0.44 % (davis240c) of the path after Sim(3), anchored rotation 0.19° and 0.12°, solver
+planar on both; boxes 6-DoF, the probe takes the general model on both (planar / general
+residual ratio 2.32 and 1.71) and the run's check keeps the planar run, ATE 1.95 % and
+1.06 %. The thresholds hold those with a margin of 1.5x or more.
 """
 
 from __future__ import annotations
@@ -86,7 +87,7 @@ def test_cli_reports_the_boxes_twins_with_the_chosen_solver(tmp_path):
         # disagreed beyond their covariances: the planar run was kept (run_vo's check)
         # (its ratio, measured 1.68 with 0.1 depth cells, is >= vo.scene_model_ratio by the label)
         assert cells[7].startswith("general → planar (")
-        assert float(cells[3]) <= 3.0        # visual ATE %, measured 1.96 / 1.17 (general 9.1 / 7.9)
+        assert float(cells[3]) <= 3.0        # visual ATE %, measured 1.95 / 1.06
     assert tables["ideal"][3] != tables["davis240c"][3]
     summary = [line for line in text.splitlines() if line.startswith("| boxes | 6dof | davis240c |")]
     (line,) = summary

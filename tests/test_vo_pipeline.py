@@ -1,12 +1,13 @@
 """End-to-end visual odometry (:func:`pcaflow.vo.pipeline.run_vo`) on the built-in sequence.
 
 The sequence is the demo's: checkerboard, 6-DoF, 2 s, seed 0, default options. Measured there
-(docs/results/vo.md): visual-only ATE 0.63 % of the path after Sim(3), rotation 0.44 deg
-anchored, per-window angular-velocity error median 3.2 %, 1 of 99 windows degenerate;
-visual-inertial: Sim(3) scale of the metric result 0.990, rotation RMSE 0.27 deg without any
-alignment (first keyframe anchored at the ground truth). The thresholds are those measurements
-with a margin of about 1.5x; the assertions are for seed 0 only (the six seeds of vo-eval
-span 0.39-0.86 % and 0.44-0.97 deg).
+(docs/results/vo.md): visual-only ATE 0.78 % of the path after Sim(3), rotation 0.38 deg
+anchored, per-window angular-velocity error median 3.3 %, 1 of 99 windows degenerate;
+visual-inertial: Sim(3) scale of the metric result 0.991, rotation RMSE 0.20 deg without any
+alignment (first keyframe anchored at the ground truth). The thresholds (ATE 0.95 %, rotation
+0.66 deg, omega 4.8 %, scale within 3 %, VI rotation 0.4 deg) are 1.2-2x those measurements;
+the assertions are for seed 0 only (the six seeds of vo-eval span 0.40-0.78 % and
+0.38-0.88 deg).
 """
 
 import dataclasses
@@ -243,3 +244,26 @@ def test_imu_axes_the_images_contradict_are_not_fused(vi_run):
     cfg = default_vo_options()
     cfg["vo"] = dataclasses.replace(cfg["vo"], check_imu_axes=False)
     assert run_vo(flipped, cfg).imu is not None     # off: fused as given
+
+
+def test_through_the_ecd_lens_the_vo_is_as_accurate_as_through_a_pinhole(tmp_path):
+    """The same 6-DoF motion (seed 1, 2 s) through the DAVIS240C lens of the Event Camera
+    Dataset and through a pinhole with its intrinsics: the lens's run is within 1.3x of the
+    pinhole's in visual ATE (Sim(3)) and anchored rotation. Measured 0.63 % / 0.67 deg against
+    0.61 % / 0.73 deg; with each estimate's bearing and flow Jacobian at the event's pixel
+    instead of where its edge was at the flow time, the lens gave 1.24 % / 1.68 deg."""
+    k = dict(fx=199.092366542, fy=198.82882047, cx=132.192071378, cy=110.712660011)
+    lens = dict(distortion="radtan", dist_coeffs=(-0.368436311798, 0.150947243557,
+                                                  -0.000296130534385, -0.000759431726241, 0.0))
+    errs = {}
+    for name, extra in (("pinhole", {}), ("lens", lens)):
+        run_simulation(tmp_path / name, scene="checkerboard", motion="6dof", duration_s=2.0,
+                       seed=1, **k, **extra)
+        seq = open_sequence(tmp_path / name)
+        res = run_vo(seq)
+        vis = res.visual.as_trajectory()
+        e = evaluate_trajectory(vis, seq.groundtruth, align="sim3")
+        rot = evaluate_trajectory(vis, seq.groundtruth, align="none").ate_rot.rmse
+        errs[name] = (100 * e.ate_trans.rmse / e.path_length_m, rot)
+    assert errs["lens"][0] <= 1.3 * errs["pinhole"][0], errs
+    assert errs["lens"][1] <= 1.3 * errs["pinhole"][1], errs

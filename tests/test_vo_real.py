@@ -12,14 +12,11 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from pcaflow.calib.camera import CameraModel
 from pcaflow.datasets import open_sequence
-from pcaflow.errors import ConfigError
 from pcaflow.flow.chunk import FlowChunk
 from pcaflow.flow.result import FlowResult
 from pcaflow.datasets.events import EventArray
-from pcaflow.flow.estimator import with_normalized_flow as with_normalized
 from pcaflow.vo.egomotion import EgoMotionOptions
-from pcaflow.vo.frontend import (VoFrontend, VoOptions, _planar_events, _window_length,
-                                 lens_distortion_map)
+from pcaflow.vo.frontend import VoFrontend, VoOptions, _planar_events, _window_length
 from pcaflow.vo.pipeline import default_vo_options, run_vo
 
 
@@ -58,40 +55,33 @@ def test_planar_events_do_not_relax_a_sparse_or_normal_window():
     assert len(_planar_events(_window(r), 0.05, 150)[0]) == 100
 
 
-def test_lens_distortion_map_is_the_radial_displacement_share():
-    """A pinhole is 0 everywhere; through a radial lens ``p_d = p_u (1 + k1 r^2 + k2 r^4)``, so
-    the share at each pixel is ``|k1 r^2 + k2 r^4|`` with ``r`` its undistorted radius."""
-    pin = CameraModel(64, 48, 50.0, 51.0, 31.5, 23.5)
-    assert np.array_equal(lens_distortion_map(pin), np.zeros((48, 64)))
-    k1, k2 = -0.368, 0.151
-    cam = CameraModel(240, 180, 199.1, 198.8, 132.2, 110.7, "radtan", (k1, k2, 0.0, 0.0, 0.0))
-    r2 = np.sum(cam.undistortion_lut() ** 2, axis=2)
-    np.testing.assert_allclose(lens_distortion_map(cam), np.abs(k1 * r2 + k2 * r2 * r2),
-                               atol=1e-9)
-
-
-def test_the_front_end_leaves_out_the_events_where_the_lens_distorts_most():
-    """Events at pixels beyond ``max_lens_distortion`` never reach a window; ``inf`` keeps all;
-    a negative share is refused."""
+@pytest.mark.parametrize("with_t_ref", [True, False])
+def test_the_front_end_places_each_estimate_where_its_edge_was_at_the_flow_time(with_t_ref):
+    """An estimate describes its edge at its flow time ``t_flow`` (``t_ref_us``, or 1.5
+    lifetimes back for the baselines), when the edge was ``v (t - t_flow)`` behind the event:
+    bearing and flow Jacobian are taken there. Flow of 50 px/s along x, 30 ms back: 1.5 px."""
+    from pcaflow.flow.estimator import normalized_normal_flow
     cam = CameraModel(240, 180, 199.1, 198.8, 132.2, 110.7, "radtan", (-0.368, 0.151, 0, 0, 0))
-    ok = lens_distortion_map(cam) <= 0.15
-    assert 0.8 < ok.mean() < 0.9 and ok[110, 132] and not ok[0, 0]
-    rng = np.random.default_rng(0)
-    n = 5000
-    x, y = rng.integers(0, 240, n).astype(np.uint16), rng.integers(0, 180, n).astype(np.uint16)
-    t = np.arange(n, dtype=np.int64) * 20          # 100 ms: within the probe, still pending
+    rng = np.random.default_rng(1)
+    n = 3000
+    x, y = rng.integers(2, 238, n).astype(np.uint16), rng.integers(0, 180, n).astype(np.uint16)
+    t = 40_000 + np.arange(n, dtype=np.int64) * 20
     ev = EventArray(t, x, y, np.ones(n, np.int8), 240, 180)
-    flow = FlowResult(np.full(n, 50.0), np.zeros(n), np.full(n, 0.02), np.ones(n, bool),
-                      np.zeros(n, np.uint8))
-    seen = {}
-    for share in (0.15, np.inf):
-        front = VoFrontend(cam, VoOptions(solver="rotation", max_lens_distortion=share),
-                           EgoMotionOptions(solver="rotation"))
-        front.add(FlowChunk(ev, with_normalized(flow, ev, cam), "pca"))
-        seen[share] = sum(len(q[0]) for q in front._pending)
-    assert seen[np.inf] == n and seen[0.15] == int(ok[y, x].sum())
-    with pytest.raises(ConfigError, match="max_lens_distortion"):
-        VoOptions(max_lens_distortion=-0.1).validate()
+    vx, vy = np.full(n, 50.0), np.full(n, -20.0)
+    flow = FlowResult(vx, vy, np.full(n, 0.02), np.ones(n, bool), np.zeros(n, np.uint8),
+                      t_ref_us=t - 30_000 if with_t_ref else None)
+    front = VoFrontend(cam, VoOptions(solver="rotation"), EgoMotionOptions(solver="rotation"))
+    front.add(FlowChunk(ev, flow, "pca" if with_t_ref else "plane"))
+    t_flow, xn, yn, vxn, vyn = (np.concatenate([q[k] for q in front._pending]) for k in range(5))
+    np.testing.assert_array_equal(t_flow, t - 30_000)
+    ref = np.stack([x - 1.5, y + 0.6], axis=1)
+    np.testing.assert_allclose(np.stack([xn, yn], axis=1), cam.normalized_from_pixel(ref),
+                               rtol=0, atol=0.005 / 198.8)
+    want = normalized_normal_flow(vx, vy, cam.flow_jacobian(ref))
+    np.testing.assert_allclose(vxn, want[0], rtol=1e-3)
+    np.testing.assert_allclose(vyn, want[1], rtol=1e-3)
+    at_event = normalized_normal_flow(vx, vy, cam.flow_jacobian_events(x, y))
+    assert np.median(np.abs(vxn / at_event[0] - 1)) > 1e-3     # the lens: not the event's pixel
 
 
 def test_window_length_is_the_smallest_multiple_that_holds_the_flow_budget():
@@ -122,19 +112,29 @@ def test_a_short_recording_gets_shorter_windows_where_its_flow_fills_them():
 @pytest.mark.parametrize("name", ["boxes_rotation", "poster_rotation", "shapes_translation"])
 def test_default_vo_on_the_short_real_ecd_windows(shared_data, name):
     """30,000-event windows of 5-50 ms: the default run cuts them into four windows; the fast
-    rotations are measured by the rotation-only model (their translation does not pass the
-    F-test) and agree with the rotation solver on 2 ms windows (docs/results/vo.md)."""
+    rotations' measured windows agree with the rotation solver on 2 ms windows (the table of
+    docs/results/vo.md): mean angular velocity within 8 % (measured 0.4 % on boxes_rotation,
+    4.6 % on poster_rotation). Their model is the rotation-only one where the translation does
+    not pass the F-test; on these 1 ms windows the test is close (F 2-8 against its 7.3):
+    poster_rotation's second window takes the planar model (translational flow about a tenth
+    of the rotational), so the model is not asserted."""
     res = run_vo(open_sequence(shared_data / "ecd_windows" / name))
     assert len(res.windows) >= 3
     measured = [w for w in res.windows if w.model in ("planar", "rotation")]
     assert len(measured) >= 2
     # a window the model selection gives to the rotation-only model is measured: valid
     assert all(w.valid for w in measured)
+    assert all(w.reason == "TRANSLATION_UNOBSERVABLE" for w in measured if w.model == "rotation")
     if name.endswith("rotation"):
-        assert {w.model for w in measured} == {"rotation"}
-        assert all(w.reason == "TRANSLATION_UNOBSERVABLE" for w in measured)
         speeds = [np.linalg.norm(w.omega_rad_s) for w in measured]
-        assert min(speeds) > 3.0                        # 5.9 and 9.2 rad/s with 2 ms windows
+        assert min(speeds) > 3.0                        # 5.9 and 9.6 rad/s with 2 ms windows
+        cfg = default_vo_options()
+        cfg["vo"] = dataclasses.replace(cfg["vo"], solver="rotation", window_us=2000)
+        cfg["egomotion"] = dataclasses.replace(cfg["egomotion"], min_events=50)
+        ref = run_vo(open_sequence(shared_data / "ecd_windows" / name), cfg)
+        om_ref = np.mean([w.omega_rad_s for w in ref.windows if w.valid], axis=0)
+        om = np.mean([w.omega_rad_s for w in measured], axis=0)
+        assert np.linalg.norm(om - om_ref) <= 0.08 * np.linalg.norm(om_ref)
 
 
 def test_default_vo_moves_the_planarity_test_to_the_windows():

@@ -23,6 +23,7 @@ import numpy as np
 
 from pcaflow.errors import ConfigError
 from pcaflow.flow.chunk import FlowChunk
+from pcaflow.flow.estimator import normalized_normal_flow
 from pcaflow.flow.estimator import METHODS
 from pcaflow.flow.result import Reason
 from pcaflow.vo.egomotion import (DepthScaleTracker, EgoMotionEstimate, EgoMotionOptions,
@@ -77,42 +78,16 @@ class VoOptions:
     of the constant-velocity stand-in for a failed window; ``min_speed_px_s``: events with a
     slower normal flow (px/s) are not used by the ego-motion (slow edges have long lifetimes,
     few supporting events in the PCA neighbourhood and over-estimated speeds);
-    ``max_lens_distortion``: events at pixels where the lens moves the image point by more than
-    this share of its distance from the principal point (``|p_d - p_u| / |p_u|``, normalized
-    coordinates, :func:`lens_distortion_map`; a pinhole is 0 everywhere) are not used by the
-    ego-motion; off (inf) by default, because the simulator and the real recordings disagree.
-    Through the DAVIS240C lens (k1 = -0.37, k2 = 0.15) in the simulator the outer events
-    (0.15 ~ 36 deg off axis, 13 % of the pixels, 8-10 % of the flow events) doubled the
-    rotation drift of a lens-only 6-DoF run (visual ATE 1.04 % / rotation 1.59 deg; 0.46 % /
-    0.62 deg at 0.15, the pinhole's 0.50 % / 0.62 deg), although their flow is as accurate as
-    elsewhere (normal-speed error 3.3-3.7 % of the speed), the ego-motion bias their flow
-    errors imply is the same with and without them, weighting them by their Jacobian
-    recovered a tenth of it, a longer flow-delay cap nothing, and a pinhole with the same
-    field of view loses nothing from its outer events. DAVIS240C preset (0.5 Hz/px background
-    activity, 0.1 % hot pixels), ATE % / rotation deg, every event -> 0.15 / 0.18: seeds 0-5
-    0.90 / 0.97 -> 0.73 / 0.68 / 0.70 / 0.74; held-out seeds 6-11 0.73 / 0.93 -> 0.78 / 0.76
-    / 0.71 / 0.64 (the ideal pinhole there 0.71 / 0.85). On the real ECD windows:
-    shapes_rotation against the mocap 8.6 -> 6.4 % (0.15 and 0.18), but the fast
-    boxes_rotation, against its 2 ms rotation-only estimate, 0.0 -> 16.5 % (0.15; its first
-    window's translation then passes the F-test) and poster_rotation 0.9 -> 8.1 % (0.18: 0.3 %
-    and 1.4 %). Through the DAVIS346 preset's equidistant fisheye 0.18 keeps only the inner
-    ~40 deg and took seeds 0-2 from 0.49 / 0.34 to 1.47 / 2.16: a share does not carry over
-    from one lens model to another. Where the cost lies (same preset, seeds 0-5): the
-    simulator's normal flow with independent 3 % speed and 1.5 deg direction noise at PCA's
-    events gives the lens and the pinhole the same result (0.23 / 0.25 and 0.23 / 0.23), so
-    the VO's geometry is exact; that flow in place of PCA's at the outer events alone
-    (normalized radius above 0.8, 9 % of the lens's flow events, 0.6 % of the pinhole's) brings
-    the lens run to the pinhole's (0.90 / 0.96 -> 0.59 / 0.59; pinhole 0.59 / 0.64), although
-    the outer estimates' speed and direction errors match the inner ones' in median, 90th and
-    99th percentile. Their errors are correlated (along an edge, over time), and the outer
-    events carry the most leverage on the rotation; no weighting that undoes it is known.
     ``flow_delay_lifetimes``, ``max_flow_delay_us``: an event's flow describes the edge over the
     support behind it, so it is assigned to the window of its flow's time, not of ``t``: the
     PCA methods report that time (``t_ref_us``, the centroid of the fit's support; median 1.66
     lifetimes before ``t`` on the checkerboard); for the baselines it is estimated as
     ``t - min(k lifetime, max)``. Measured with the estimate on the 6-DoF simulation (seed 0):
     per-window angular-velocity error 15.3 % without the delay, 10.7 % with k = 1, 8.6 % with
-    k = 1.5, 12.2 % with k = 2. The delay is capped at ``max_flow_delay_us`` either way.
+    k = 1.5, 12.2 % with k = 2. The delay is capped at ``max_flow_delay_us`` either way. At
+    that time the edge was ``v (t - t_flow)`` behind the event (``v`` its pixel normal flow):
+    the estimate's bearing and flow Jacobian are taken there (docs/algorithms.md, "Flow
+    position").
     ``max_eigen_ratio``, ``min_planar_events``: the planarity test of the PCA flow, applied per
     window by the VO (the flow runs with its own test off and reports each estimate's
     ``planarity``, ``l_min / l_mid``): a window uses its events with a ratio of at most
@@ -181,7 +156,6 @@ class VoOptions:
     initial_scale: float = 1.0
     degenerate_sigma: float = 1.0
     min_speed_px_s: float = 0.0
-    max_lens_distortion: float = math.inf
     flow_delay_lifetimes: float = 1.5
     max_flow_delay_us: int = 50_000
     bridge_windows: int = 3
@@ -212,9 +186,6 @@ class VoOptions:
                 and all(isinstance(b, int) and b >= 1 for b in self.baselines)
                 and list(self.baselines) == sorted(set(self.baselines))):
             bad("baselines", "increasing integers starting with 1")
-        if not (isinstance(self.max_lens_distortion, (int, float))
-                and 0 <= self.max_lens_distortion <= math.inf):
-            bad("max_lens_distortion", "a share >= 0 (inf: every event)")
         if not (isinstance(self.max_events_per_window, int) and self.max_events_per_window >= 100):
             bad("max_events_per_window", "an integer >= 100")
         if self.robust not in ("huber", "cauchy", "none"):
@@ -288,21 +259,6 @@ class WindowRecord:
     v_units_s: tuple[float, float, float]
     n_inliers: int
     model: str = ""
-
-
-def lens_distortion_map(camera) -> np.ndarray:
-    """(height, width) float: how far the lens moves each pixel's image point, as a share of
-    its distance from the principal point, ``|p_d - p_u| / |p_u|`` with ``p_d`` the pixel's
-    distorted and ``p_u`` its undistorted normalized coordinates (0 at the principal point and
-    everywhere for a pinhole; NaN where the model cannot be inverted)."""
-    yy, xx = np.mgrid[0:camera.height, 0:camera.width]
-    x, y = xx.ravel(), yy.ravel()
-    pu = camera.undistortion_lut().reshape(-1, 2)
-    pd = np.stack([(x - camera.cx) / camera.fx, (y - camera.cy) / camera.fy], axis=1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        share = np.hypot(*(pd - pu).T) / np.hypot(*pu.T)
-    share[np.hypot(*pu.T) == 0] = 0.0
-    return share.reshape(camera.height, camera.width)
 
 
 #: Share of planar estimates below which a window's planarity test is relaxed to its budget:
@@ -417,8 +373,6 @@ class VoFrontend:
         if vo.solver != "auto":
             self._use_solver(vo.solver)
         self.rotation_solver = dataclasses.replace(ego, solver="rotation")
-        self._lens_ok = None if camera is None or vo.max_lens_distortion == math.inf else (
-            lens_distortion_map(camera) <= vo.max_lens_distortion)
         self.history: deque = deque(maxlen=max(max(vo.baselines), vo.bridge_windows))
         self.measurements: list[RelativePoseMeasurement] = []
         self.records: list[WindowRecord] = []
@@ -538,17 +492,12 @@ class VoFrontend:
                 self._count_events(events.t, kept)
             elif self._t_first is not None:
                 self._event_times.append((events.t, kept))
-        if f.vx_n is None:
-            raise ConfigError("the VO front-end needs normalized flow (run_flow with a camera)")
         ok = np.flatnonzero(f.valid)      # the tests below only on the rows with flow
         if vo.min_speed_px_s > 0:
             ok = ok[np.hypot(f.vx[ok], f.vy[ok]) >= vo.min_speed_px_s]
-        if self._lens_ok is not None:
-            ok = ok[self._lens_ok[events.y[ok], events.x[ok]]]
         if not len(ok):
             return
         self.n_flow_events += len(ok)
-        xy = self.camera.normalize_events(events.x[ok], events.y[ok])
         if self._t_first is None:
             self._t_first = int(events.t[ok][0])   # keyframes start with the first flow event
             self._event_times.append((events.t, kept))
@@ -557,9 +506,16 @@ class VoFrontend:
         else:                        # baselines: the geometric estimate of that delay
             t_flow = events.t[ok] - np.minimum(vo.flow_delay_lifetimes * f.lifetime_s[ok] * 1e6,
                                                vo.max_flow_delay_us).astype(np.int64)
+        # the estimate describes the edge at t_flow, when it was where its normal flow puts it
+        # (about 1.7 px behind the event): bearing and flow Jacobian there, not at the event
+        lag_s = (events.t[ok] - t_flow) * 1e-6
+        vx, vy = f.vx[ok], f.vy[ok]
+        x_ref = events.x[ok] - vx * lag_s
+        y_ref = events.y[ok] - vy * lag_s
+        xy = self.camera.normalize_points(x_ref, y_ref)
+        vx_n, vy_n = normalized_normal_flow(vx, vy, self.camera.flow_jacobian_points(x_ref, y_ref))
         planarity = f.planarity[ok] if f.planarity is not None else np.full(len(ok), np.nan)
-        self._pending.append((t_flow, xy[:, 0], xy[:, 1], f.vx_n[ok], f.vy_n[ok], planarity,
-                              self._t_last))
+        self._pending.append((t_flow, xy[:, 0], xy[:, 1], vx_n, vy_n, planarity, self._t_last))
         if self._windows is None:
             if self._t_last - self._t_first < vo.window_probe_us:
                 return
