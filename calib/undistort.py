@@ -14,10 +14,12 @@ The functions here take a :class:`pcaflow.calib.camera.CameraModel`; use its met
 from __future__ import annotations
 
 import functools
+import math
 
 import cv2
 import numpy as np
 
+from pcaflow._jit import njit
 from pcaflow.calib import distortion as _dist
 
 #: Newton polishing stops when the distorted-coordinate residual is below this (normalized units).
@@ -126,23 +128,43 @@ def interpolate_table(table: np.ndarray, x, y) -> np.ndarray:
     positions ``x``, ``y`` (float px, pixel centres at integers), one row per point (N, ...):
     between the four surrounding pixel centres, and linear extrapolation from the outer cell
     beyond the outer pixel centres. Exact for a table that is affine in the pixel position (a
-    pinhole's normalized coordinates and Jacobian); NaN where a corner used is NaN."""
-    x = np.asarray(x, dtype=np.float64).ravel()
-    y = np.asarray(y, dtype=np.float64).ravel()
+    pinhole's normalized coordinates and Jacobian); NaN where a corner used is NaN or a
+    position is NaN. Compiled (:func:`_interpolate_kernel`); the test suite has the numpy
+    reference."""
+    x = np.ascontiguousarray(x, dtype=np.float64).ravel()
+    y = np.ascontiguousarray(y, dtype=np.float64).ravel()
     if x.shape != y.shape:
         raise ValueError(f"x and y must have one shape, got {x.shape} and {y.shape}")
     h, w = table.shape[:2]
-    with np.errstate(invalid="ignore"):
-        x0 = np.clip(np.floor(np.nan_to_num(x)), 0, max(w - 2, 0)).astype(np.intp)
-        y0 = np.clip(np.floor(np.nan_to_num(y)), 0, max(h - 2, 0)).astype(np.intp)
-    x1 = np.minimum(x0 + 1, w - 1)
-    y1 = np.minimum(y0 + 1, h - 1)
-    shape = (-1,) + (1,) * (table.ndim - 2)
-    fx = (x - x0).reshape(shape)
-    fy = (y - y0).reshape(shape)
-    top = table[y0, x0] + fx * (table[y0, x1] - table[y0, x0])
-    bottom = table[y1, x0] + fx * (table[y1, x1] - table[y1, x0])
-    return top + fy * (bottom - top)
+    flat = np.ascontiguousarray(table, dtype=np.float64).reshape(h, w, -1)
+    out = np.empty((x.shape[0], flat.shape[2]))
+    _interpolate_kernel(flat, x, y, out)
+    return out.reshape((x.shape[0],) + table.shape[2:])
+
+
+@njit
+def _interpolate_kernel(table, x, y, out):
+    """:func:`interpolate_table` of a (height, width, channels) table into ``out`` (N, channels):
+    cell ``floor`` of each position clamped to the table, then two linear steps along x and one
+    along y."""
+    h, w, c = table.shape
+    for i in range(x.shape[0]):
+        xi = x[i]
+        yi = y[i]
+        if not (xi == xi and yi == yi):
+            for k in range(c):
+                out[i, k] = math.nan
+            continue
+        x0 = int(min(max(math.floor(xi), 0.0), max(w - 2, 0)))
+        y0 = int(min(max(math.floor(yi), 0.0), max(h - 2, 0)))
+        x1 = min(x0 + 1, w - 1)
+        y1 = min(y0 + 1, h - 1)
+        fx = xi - x0
+        fy = yi - y0
+        for k in range(c):
+            top = table[y0, x0, k] + fx * (table[y0, x1, k] - table[y0, x0, k])
+            bottom = table[y1, x0, k] + fx * (table[y1, x1, k] - table[y1, x0, k])
+            out[i, k] = top + fy * (bottom - top)
 
 
 def check_event_pixels(camera, x, y) -> tuple[np.ndarray, np.ndarray]:

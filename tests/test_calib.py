@@ -278,6 +278,37 @@ def test_sub_pixel_points_interpolate_the_tables(name):
                                cam.flow_jacobian_events(x, y), rtol=0, atol=1e-15)
 
 
+def _interpolate_reference(table, x, y):
+    """Numpy reference of ``interpolate_table``: the four corners by fancy indexing."""
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    h, w = table.shape[:2]
+    with np.errstate(invalid="ignore"):
+        x0 = np.clip(np.floor(np.nan_to_num(x)), 0, max(w - 2, 0)).astype(np.intp)
+        y0 = np.clip(np.floor(np.nan_to_num(y)), 0, max(h - 2, 0)).astype(np.intp)
+    x1, y1 = np.minimum(x0 + 1, w - 1), np.minimum(y0 + 1, h - 1)
+    shape = (-1,) + (1,) * (table.ndim - 2)
+    fx, fy = (x - x0).reshape(shape), (y - y0).reshape(shape)
+    top = table[y0, x0] + fx * (table[y0, x1] - table[y0, x0])
+    bottom = table[y1, x0] + fx * (table[y1, x1] - table[y1, x0])
+    return top + fy * (bottom - top)
+
+
+@pytest.mark.parametrize("shape", [(7, 9, 2), (5, 6, 2, 2), (1, 4, 3), (3, 1, 2)])
+def test_interpolated_table_kernel_matches_its_reference(shape):
+    from pcaflow.calib.undistort import interpolate_table
+    rng = np.random.default_rng(4)
+    table = rng.normal(size=shape)
+    table[0, 0] = np.nan
+    h, w = shape[:2]
+    x = np.concatenate([rng.uniform(-3, w + 2, 500), [np.nan, 0.0, w - 1.0, 1e9]])
+    y = np.concatenate([rng.uniform(-3, h + 2, 500), [1.0, np.nan, h - 1.0, -1e9]])
+    got = interpolate_table(table, x, y)
+    want = _interpolate_reference(table, x, y)
+    assert got.shape == want.shape == (len(x),) + shape[2:]
+    np.testing.assert_array_equal(np.isnan(got), np.isnan(want))
+    np.testing.assert_allclose(got, want, rtol=1e-14, atol=1e-14, equal_nan=True)
+
+
 def test_interpolated_table_propagates_nan_and_extrapolates_linearly():
     from pcaflow.calib.undistort import interpolate_table
     table = np.add.outer(np.arange(4.0) * 10, np.arange(5.0))[..., None]   # 10 y + x
