@@ -12,6 +12,8 @@ from pcaflow.atomic import atomic_open
 from pcaflow.datasets.formats.flow_file import FlowFileWriter
 from pcaflow.datasets.registry import open_sequence
 from pcaflow.datasets.sim.simulator import read_groundtruth_flow, run_simulation
+from pcaflow.flow.chunk import FlowChunk
+from pcaflow.flow.estimator import with_normalized_flow
 from pcaflow.flow.metrics import flow_errors, lifetime_errors
 from pcaflow.apps.eval_report import write_report
 from pcaflow.datasets.formats.trajectory_io import write_tum
@@ -37,8 +39,10 @@ def run_demo(outdir: Path, duration_s: float = 2.0, seed: int = 0, progress_fact
     traj_path = outdir / "trajectory.txt"
     bar = progress_factory("flow + vo") if progress_factory else None
     with FlowFileWriter(flow_path, seq.events.width, seq.events.height, "pca") as w:
-        result = run_vo(seq, cfg, progress=bar,
-                        on_flow=lambda chunk: w.append(chunk.events, chunk.columns()))
+        def write_flow(chunk):
+            flow = with_normalized_flow(chunk.flow, chunk.events, seq.camera)
+            w.append(chunk.events, FlowChunk(chunk.events, flow, chunk.method).columns())
+        result = run_vo(seq, cfg, progress=bar, on_flow=write_flow)
     if bar:
         bar.close()
     write_tum(traj_path, result.trajectory)

@@ -45,9 +45,7 @@ def run_flow(source: EventSource | EventArray, method: str = "pca", *,
         chunks = source.chunks(chunk_events)
     else:
         raise ConfigError(f"expected an EventSource or EventArray, got {type(source).__name__}")
-    if camera is not None and (camera.width, camera.height) != (source.width, source.height):
-        raise ConfigError(f"calibration is for a {camera.width}x{camera.height} sensor, the "
-                          f"events are from a {source.width}x{source.height} sensor")
+    check_camera(camera, source.width, source.height)
     est = make_estimator(method, source.width, source.height, **(options or {}))
     marks = sorted(int(t) for t in state_at) if on_state is not None else []
     done = 0
@@ -68,6 +66,14 @@ def run_flow(source: EventSource | EventArray, method: str = "pca", *,
             progress(done)
     for t in marks:
         on_state(t, est)
+
+
+def check_camera(camera, width: int, height: int) -> None:
+    """ConfigError unless ``camera`` (None: no calibration, nothing to check) is for a
+    ``width`` x ``height`` sensor."""
+    if camera is not None and (camera.width, camera.height) != (width, height):
+        raise ConfigError(f"calibration is for a {camera.width}x{camera.height} sensor, the "
+                          f"events are from a {width}x{height} sensor")
 
 
 def _flow_chunk(est, chunk: EventArray, camera, method: str) -> FlowChunk:

@@ -12,6 +12,7 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from pcaflow.calib.camera import CameraModel
 from pcaflow.datasets import open_sequence
+from pcaflow.errors import ConfigError
 from pcaflow.flow.chunk import FlowChunk
 from pcaflow.flow.result import FlowResult
 from pcaflow.datasets.events import EventArray
@@ -82,6 +83,17 @@ def test_the_front_end_places_each_estimate_where_its_edge_was_at_the_flow_time(
     np.testing.assert_allclose(vyn, want[1], rtol=1e-3)
     at_event = normalized_normal_flow(vx, vy, cam.flow_jacobian_events(x, y))
     assert np.median(np.abs(vxn / at_event[0] - 1)) > 1e-3     # the lens: not the event's pixel
+
+
+def test_the_front_end_refuses_a_calibration_of_another_sensor():
+    cam = CameraModel(240, 180, 199.1, 198.8, 132.2, 110.7)
+    ev = EventArray(np.array([1], np.int64), np.array([3], np.uint16), np.array([4], np.uint16),
+                    np.ones(1, np.int8), 346, 260)
+    flow = FlowResult(np.ones(1), np.zeros(1), np.ones(1), np.ones(1, bool), np.zeros(1, np.uint8))
+    front = VoFrontend(cam, VoOptions(), EgoMotionOptions())
+    with pytest.raises(ConfigError, match="calibration is for a 240x180 sensor, the events are "
+                                          "from a 346x260 sensor"):
+        front.add(FlowChunk(ev, flow, "pca"))
 
 
 def test_window_length_is_the_smallest_multiple_that_holds_the_flow_budget():

@@ -23,8 +23,8 @@ import numpy as np
 
 from pcaflow.errors import ConfigError
 from pcaflow.flow.chunk import FlowChunk
-from pcaflow.flow.estimator import normalized_normal_flow
-from pcaflow.flow.estimator import METHODS
+from pcaflow.flow.estimator import METHODS, normalized_normal_flow
+from pcaflow.flow.run import check_camera
 from pcaflow.flow.result import Reason
 from pcaflow.vo.egomotion import (DepthScaleTracker, EgoMotionEstimate, EgoMotionOptions,
                                   PlanarTracker, estimate_window, grid_cell_keys, relative_pose)
@@ -482,6 +482,7 @@ class VoFrontend:
     def add(self, chunk: FlowChunk) -> None:
         """Add one chunk of flow; solves the windows it completes."""
         vo, events, f = self.vo, chunk.events, chunk.flow
+        check_camera(self.camera, events.width, events.height)
         self.n_events += len(events)
         self.reason_counts += np.bincount(f.reason, minlength=len(Reason))[:len(Reason)]
         if len(events):

@@ -113,7 +113,8 @@ def run_vo(seq: Sequence, config: dict | None = None,
     IMU, the visual-inertial fusion.
 
     ``config``: component name -> options (defaults: :func:`default_vo_options`);
-    ``progress(events_done)``; ``on_flow(chunk)`` (each :class:`FlowChunk`) and
+    ``progress(events_done)``; ``on_flow(chunk)`` (each :class:`FlowChunk`, pixel flow only:
+    :func:`~pcaflow.flow.estimator.with_normalized_flow` adds the normalized columns) and
     ``on_window(k, t_end_us, estimate)`` (each window, ``t_end_us`` its exclusive end) are
     called as the run goes (for visualization). ``chunk_events``: events per flow chunk
     (default: the flow module's); the result does not depend on it.
@@ -166,8 +167,9 @@ def _vo_pass(seq: Sequence, vo: VoOptions, ego: EgoMotionOptions, flow_options: 
              progress, on_window, on_flow, chunking: dict) -> VoResult:
     """One pass of :func:`run_vo`: the flow through the front-end, then the fusion."""
     front = VoFrontend(seq.camera, vo, ego, on_window=on_window)
-    for chunk in run_flow(seq.events, vo.flow_method, options=flow_options, camera=seq.camera,
-                          progress=progress, **chunking):
+    # pixel flow: the front-end takes each estimate into normalized coordinates itself
+    for chunk in run_flow(seq.events, vo.flow_method, options=flow_options, progress=progress,
+                          **chunking):
         if on_flow is not None:
             on_flow(chunk)
         front.add(chunk)

@@ -182,7 +182,7 @@ def plan_vo_shards(seq: Sequence, config: dict | None, shard_us: int, last_us: i
     if seq.camera is None:
         raise CalibrationError(seq.path, NO_CALIBRATION)
     front = VoFrontend(seq.camera, vo, ego)
-    for chunk in run_flow(seq.events, vo.flow_method, options=flow_options, camera=seq.camera):
+    for chunk in run_flow(seq.events, vo.flow_method, options=flow_options):
         front.add(chunk)
         if front.window_us is not None:      # the probe has fixed the grid and the solver
             break
@@ -285,7 +285,7 @@ def run_vo_shard(seq: Sequence, config: dict | None, plan: VoShardPlan, k: int,
     def on_state(t, est):
         digests[marks[t]] = state_digest(est, t)
 
-    for chunk in run_flow(src, vo.flow_method, options=flow_options, camera=seq.camera,
+    for chunk in run_flow(src, vo.flow_method, options=flow_options,
                           progress=progress, state_at=tuple(marks),
                           on_state=on_state if vo.flow_method in SHARDABLE_METHODS else None):
         t = chunk.events.t
