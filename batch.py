@@ -458,7 +458,10 @@ def _run_jobs(spec: BatchSpec, todo: list[Job], out: Path, progress: bool | None
 
     from pcaflow import batch_jobs as bj
     from pcaflow.batch_progress import ProgressLine, make_tracker
-    opts = {"max_retries": spec.max_retries, "num_cpus": 1}
+    # SPREAD: jobs are independent and CPU-bound, so they go to every node of a cluster as
+    # soon as it is free; Ray's default packs tasks onto the submitting node first, and short
+    # jobs could all run there while another node sat idle
+    opts = {"max_retries": spec.max_retries, "num_cpus": 1, "scheduling_strategy": "SPREAD"}
     job_task = ray.remote(**opts)(_job_task)
     plan_task = ray.remote(**opts)(_after)
     shard_task = ray.remote(**opts)(_guarded_call)
