@@ -308,7 +308,8 @@ def bench_flow_end_to_end(repeats: int = 3, duration_s: float = 2.0,
                           workdir: str | None = None, log=print, large_tiles: int = 10) -> dict:
     """``pcaflow flow --method pca`` end to end, each run a fresh process pinned to one core
     (the last): from ECD text (with its calibration: 13 columns) and from HDF5 events (no
-    calibration: 11 columns), to ``.npz`` and ``.h5``, on the simulated 6-DoF checkerboard of
+    calibration: 11 columns; gzip as ``pcaflow convert`` writes them, and, on the large file,
+    Blosc/zstd as DSEC does), to ``.npz`` and ``.h5``, on the simulated 6-DoF checkerboard of
     ``duration_s`` seconds and, when ``large_tiles`` > 1, on that sequence tiled
     ``large_tiles`` times in time (a large file, where the fixed cost of a process is a small
     share); medians of ``repeats`` of wall and CPU time, in M events/s. A 1,000-event prefix
@@ -344,12 +345,16 @@ def bench_flow_end_to_end(repeats: int = 3, duration_s: float = 2.0,
             write_events_txt(tiled / "events.txt", _TiledSource(events, large_tiles))
             (tiled / "calib.txt").write_text((seq / "calib.txt").read_text())
             write_h5(d / "tiled.h5", _TiledSource(events, large_tiles))
+            # DSEC's compression, where `pcaflow convert` writes gzip by default
+            write_h5(d / "tiled_blosc.h5", _TiledSource(events, large_tiles),
+                     compression="blosc-zstd")
             label = f"tiled {large_tiles}x"
             m = large_tiles * n
             cases += [(f"ECD text, {label}", tiled, ".npz", m),
                       (f"ECD text, {label}", tiled, ".h5", m),
                       (f"HDF5 events, {label}", d / "tiled.h5", ".npz", m),
-                      (f"HDF5 events, {label}", d / "tiled.h5", ".h5", m)]
+                      (f"HDF5 events, {label}", d / "tiled.h5", ".h5", m),
+                      (f"HDF5 events (Blosc/zstd), {label}", d / "tiled_blosc.h5", ".h5", m)]
         cases.append(("ECD text, first 1,000 events", tiny, ".npz", 1000))
         script = d / "plain_flow.py"
         script.write_text(PLAIN_SCRIPT)

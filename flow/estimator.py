@@ -24,6 +24,7 @@ from collections.abc import Iterator, Mapping
 
 import numpy as np
 
+from pcaflow._jit import njit
 from pcaflow.datasets.events import EventArray
 from pcaflow.errors import ConfigError
 from pcaflow.flow.filters import NEVER, EventFilter, check_events
@@ -307,21 +308,58 @@ def with_normalized_flow(result: FlowResult, events: EventArray, camera) -> Flow
 
     A normal flow ``v = s n`` (pixels) says only that the full flow ``u`` satisfies
     ``n . u = s``. With ``J = d(normalized)/d(pixel)`` at the event's pixel
-    (``camera.flow_jacobian_events``) and ``u_n = J u``, that is ``(J^-T n) . u_n = s``: the
+    (``camera.flow_jacobian_lut``) and ``u_n = J u``, that is ``(J^-T n) . u_n = s``: the
     normal in normalized coordinates is ``m = J^-T n`` (an edge's normal does not map like a
     vector through an anisotropic ``J``) and the normal speed ``s / |m|``, so
     ``v_n = |v|^2 w / |w|^2`` with ``w = J^-T v``. For an isotropic ``J`` (a pinhole with
     ``fx = fy``) this is ``J v``; through a lens it is not. A full flow (LK where both
-    eigenvalues pass) gives the same constraint on ``u_n``.
+    eigenvalues pass) gives the same constraint on ``u_n``. One compiled pass over the rows
+    (:func:`_normalized_flow_rows`; :func:`normalized_normal_flow` is the same arithmetic on
+    arrays, and the tests hold the two equal).
     """
     n = len(result)
-    vx_n = np.full(n, np.nan)
-    vy_n = np.full(n, np.nan)
-    ok = np.flatnonzero(result.valid)
-    if ok.size:
-        jac = camera.flow_jacobian_events(events.x[ok], events.y[ok])
-        vx_n[ok], vy_n[ok] = normalized_normal_flow(result.vx[ok], result.vy[ok], jac)
+    vx_n = np.empty(n)
+    vy_n = np.empty(n)
+    if n:
+        x, y = np.asarray(events.x), np.asarray(events.y)
+        if not (np.issubdtype(x.dtype, np.integer) and np.issubdtype(y.dtype, np.integer)):
+            raise ValueError(f"x and y must be integer pixel indices, got {x.dtype} and {y.dtype}")
+        bad = _normalized_flow_rows(np.asarray(result.vx, np.float64),
+                                    np.asarray(result.vy, np.float64), result.valid, x, y,
+                                    camera.flow_jacobian_lut(), vx_n, vy_n)
+        if bad >= 0:
+            raise ValueError(f"event off the {camera.width}x{camera.height} sensor at index "
+                             f"{bad}: x={int(x[bad])}, y={int(y[bad])}")
     return dataclasses.replace(result, vx_n=vx_n, vy_n=vy_n)
+
+
+@njit
+def _normalized_flow_rows(vx, vy, valid, x, y, jac, out_x, out_y):
+    """:func:`with_normalized_flow`'s rows: ``out_x``, ``out_y`` = the normalized normal flow
+    of each valid row through ``jac[y, x]`` (H, W, 2, 2), NaN elsewhere (the arithmetic of
+    :func:`normalized_normal_flow`). Returns the first valid row whose pixel is off the
+    table, -1 if none (the rows from it on are not written)."""
+    H, W = jac.shape[0], jac.shape[1]
+    nan = np.nan
+    for i in range(vx.shape[0]):
+        if not valid[i]:
+            out_x[i] = nan
+            out_y[i] = nan
+            continue
+        xi = np.int64(x[i])
+        yi = np.int64(y[i])
+        if xi < 0 or yi < 0 or xi >= W or yi >= H:
+            return i
+        j00, j01 = jac[yi, xi, 0, 0], jac[yi, xi, 0, 1]
+        j10, j11 = jac[yi, xi, 1, 0], jac[yi, xi, 1, 1]
+        a, b = vx[i], vy[i]
+        det = j00 * j11 - j01 * j10
+        wx = (j11 * a - j10 * b) / det
+        wy = (j00 * b - j01 * a) / det
+        g = (a * a + b * b) / (wx * wx + wy * wy)
+        out_x[i] = g * wx
+        out_y[i] = g * wy
+    return -1
 
 
 def normalized_normal_flow(vx: np.ndarray, vy: np.ndarray, jac: np.ndarray

@@ -37,12 +37,13 @@ def test_end_to_end_bench_runs_every_case(tmp_path):
     assert cases == [("ECD text", ".npz"), ("ECD text", ".h5"), ("HDF5 events", ".npz"),
                      ("HDF5 events", ".h5"), ("ECD text, tiled 2x", ".npz"),
                      ("ECD text, tiled 2x", ".h5"), ("HDF5 events, tiled 2x", ".npz"),
-                     ("HDF5 events, tiled 2x", ".h5"), ("ECD text, first 1,000 events", ".npz"),
+                     ("HDF5 events, tiled 2x", ".h5"), ("HDF5 events (Blosc/zstd), tiled 2x", ".h5"),
+                     ("ECD text, first 1,000 events", ".npz"),
                      ("ECD text, plain script", ".npz"),
                      ("ECD text, tiled 2x, plain script", ".npz")]
     counts = [c["events"] for c in r["end_to_end"]]
-    assert counts[8] == 1000 < counts[0] and counts[4:8] == [2 * counts[0]] * 4
-    assert counts[9:] == [counts[0], 2 * counts[0]]
+    assert counts[9] == 1000 < counts[0] and counts[4:9] == [2 * counts[0]] * 5
+    assert counts[10:] == [counts[0], 2 * counts[0]]
     assert all(c["wall_s"] > 0 and c["cpu_s"] > 0 for c in r["end_to_end"])
     assert sum("M events/s" in line for line in lines) >= 5
     assert sum("against the plain script" in line and "-> .h5" in line for line in lines) == 2

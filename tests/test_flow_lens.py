@@ -38,3 +38,36 @@ def test_pixel_normal_flow_maps_to_the_normalized_normal_flow(lens_sequence):
     jv = np.einsum("nij,nj->ni", seq.camera.flow_jacobian_events(ev.x, ev.y), px)[signal]
     rel = np.linalg.norm(jv - want, axis=1) / np.linalg.norm(want, axis=1)
     assert np.median(rel) > 0.03
+
+
+def test_normalized_flow_kernel_matches_the_array_reference():
+    """``with_normalized_flow`` (one compiled pass) against the plain numpy arithmetic of
+    ``normalized_normal_flow`` on the looked-up Jacobians: equal to rounding on the valid rows,
+    NaN on the others; an event off the table is an error naming it."""
+    from pcaflow.calib import CameraModel
+    from pcaflow.datasets.events import EventArray
+    from pcaflow.flow.estimator import normalized_normal_flow
+    cam = CameraModel(64, 48, 50.0, 52.0, 31.0, 24.5, distortion="radtan",
+                      dist_coeffs=(-0.37, 0.15, 0.001, -0.002, 0.0))
+    rng = np.random.default_rng(4)
+    n = 5000
+    x = rng.integers(0, 64, n).astype(np.uint16)
+    y = rng.integers(0, 48, n).astype(np.uint16)
+    ev = EventArray(np.arange(n, dtype=np.int64), x, y, np.ones(n, np.int8), 64, 48)
+    valid = rng.random(n) < 0.4
+    vx = np.where(valid, rng.normal(0, 300, n), np.nan)
+    vy = np.where(valid, rng.normal(0, 300, n), np.nan)
+    vx[np.flatnonzero(valid)[:3]] = 0.0          # a zero flow: 0 / 0 gives NaN in both
+    vy[np.flatnonzero(valid)[:3]] = 0.0
+    fake = FlowResult(vx, vy, np.ones(n), valid,
+                      np.where(valid, Reason.OK, Reason.DEGENERATE).astype(np.uint8))
+    got = with_normalized_flow(fake, ev, cam)
+    ok = np.flatnonzero(valid)
+    want_x, want_y = normalized_normal_flow(vx[ok], vy[ok], cam.flow_jacobian_lut()[y[ok], x[ok]])
+    np.testing.assert_allclose(got.vx_n[ok], want_x, rtol=1e-13, atol=0, equal_nan=True)
+    np.testing.assert_allclose(got.vy_n[ok], want_y, rtol=1e-13, atol=0, equal_nan=True)
+    assert np.isnan(got.vx_n[~valid]).all() and np.isnan(got.vy_n[~valid]).all()
+    assert np.isnan(got.vx_n[ok[:3]]).all()
+    off = EventArray(ev.t, np.where(np.arange(n) == ok[7], 64, x).astype(np.uint16), y, ev.p, 65, 48)
+    with pytest.raises(ValueError, match=f"off the 64x48 sensor at index {ok[7]}: x=64"):
+        with_normalized_flow(fake, off, cam)

@@ -24,7 +24,7 @@ dataset that marks them and ``fill`` says what the other rows read back as (``na
 ``t_ref_us`` are packed under ``valid`` (the flow result's contract: NaN, and for
 ``t_ref_us`` the event's own time, where not valid); ``planarity`` under ``masks/planarity``
 (the rows a fit reached the planarity test). On the simulated 6-DoF checkerboard 15 % of the
-rows are valid: zstd then compresses a seventh of the flow values instead of the NaN of every
+rows are valid: the compressor then gets a seventh of the flow values instead of the NaN of every
 row, which took two thirds of the write time (docs/benchmarks.md). The writer checks the
 contract on every chunk: a value where the mask says none is an error, never dropped.
 Readers return every column dense, one row per event, so the layout is invisible to them.
@@ -33,11 +33,11 @@ Root attributes: ``width``, ``height`` (int64), ``method`` (string), ``columns``
 names in the writer's order) and ``pcaflow_flow_file`` (the layout version,
 :data:`LAYOUT_VERSION`; version 1 files, every column dense, are read too).
 
-Each dataset is chunked (:data:`CHUNK_ROWS` rows) and compressed with Blosc/zstd level 1 with
-byte shuffle (``hdf5plugin``): on the 2.5 M-event simulated 6-DoF sequence it was 13.5 bytes per
-event against gzip-1's 13.4 at 0.38x gzip's write time, and zstd level 5 saved 12 % more bytes at
-6x the write time (docs/benchmarks.md). The writer streams chunk by chunk into resizable
-datasets (bounded memory) and writes to a temporary renamed onto the target when complete
+Each dataset is chunked (:data:`CHUNK_ROWS` rows) and compressed with Blosc/lz4 level 9 with
+bit shuffle (``hdf5plugin``): with the packed columns it wrote the 2.5 M-event simulated 6-DoF
+sequence in 0.6x the time of Blosc/zstd-1 with byte shuffle, 6.8 against 7.0 bytes per event
+(the seven real ECD windows: 7.4 against 7.2; docs/benchmarks.md). The writer streams chunk
+by chunk into resizable datasets (bounded memory) and writes to a temporary renamed onto the target when complete
 (:func:`pcaflow.atomic.atomic_path`, which also removes what a killed run left).
 """
 
@@ -85,7 +85,7 @@ FILLS = {"t_ref_us": "t_us"}
 
 
 def _compression() -> dict:
-    return dict(hdf5plugin.Blosc(cname="zstd", clevel=1, shuffle=hdf5plugin.Blosc.SHUFFLE))
+    return dict(hdf5plugin.Blosc(cname="lz4", clevel=9, shuffle=hdf5plugin.Blosc.BITSHUFFLE))
 
 
 def _stored_dtype(name: str, v: np.ndarray) -> np.dtype:
