@@ -273,6 +273,25 @@ def test_h5_reads_layout_1_and_refuses_a_broken_packed_column(tmp_path):
                 pass
 
 
+def test_h5_reads_files_of_any_blosc_codec(tmp_path, monkeypatch):
+    """The writer's codec (Blosc/lz4 + bit shuffle) is stored in each dataset's filter, so a
+    file written with another (Blosc/zstd + byte shuffle, the earlier default) reads the same."""
+    import hdf5plugin
+    from pcaflow.datasets.formats import flow_file_h5
+    ev, cols = _synthetic_chunk(0, 20_000)
+    lz4 = tmp_path / "lz4.h5"
+    with FlowH5Writer(lz4, 240, 180, "pca") as w:
+        w.append(ev, cols)
+    monkeypatch.setattr(flow_file_h5, "_compression", lambda: dict(
+        hdf5plugin.Blosc(cname="zstd", clevel=1, shuffle=hdf5plugin.Blosc.SHUFFLE)))
+    zstd = tmp_path / "zstd.h5"
+    with FlowH5Writer(zstd, 240, 180, "pca") as w:
+        w.append(ev, cols)
+    with h5py.File(lz4) as a, h5py.File(zstd) as b:
+        assert a["vx"]._filters != b["vx"]._filters
+    _same(read_flow_file(zstd), read_flow_file(lz4), float32_in_b=False)
+
+
 def test_pack_kernels_agree_with_numpy():
     from pcaflow.datasets.formats.flow_file_h5 import _pack_defined, _pack_where
     rng = np.random.default_rng(3)
