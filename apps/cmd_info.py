@@ -6,7 +6,9 @@ import json
 
 from pcaflow.apps.common import Progress, add_reader_options, add_verbosity_options, quiet, reader_options
 from pcaflow.datasets.info import HOT_PIXEL_FACTOR, HOT_PIXEL_MIN_EVENTS, sequence_info
+from pcaflow.datasets.formats.flow_file import INFO_QUANTILES, flow_file_info, is_flow_file
 from pcaflow.datasets.registry import SUPPORTED, open_sequence
+from pcaflow.errors import ConfigError
 
 
 def add_parser(sub) -> None:
@@ -23,8 +25,12 @@ def add_parser(sub) -> None:
                        f"{HOT_PIXEL_MIN_EVENTS} events and more than {HOT_PIXEL_FACTOR:g} x the "
                        "second-busiest of the 8 neighbours); for a simulated sequence also the sensor "
                        "non-idealities its simulation.toml states, beside what is measured. "
-                       f"Readable: {SUPPORTED}.")
-    p.add_argument("path", help="event file or sequence directory")
+                       f"Readable: {SUPPORTED}. A flow file of `pcaflow flow` (.npz, or .h5 "
+                       "with its pcaflow_flow_file attribute) gets its own summary: method, "
+                       "sensor, rows, time span, the rows with flow and why the others have "
+                       "none, the 10 / 50 / 90 % speed and lifetime over the rows with flow, "
+                       "and the columns.")
+    p.add_argument("path", help="event file, sequence directory, or flow file")
     p.add_argument("--json", action="store_true", help="print the numbers as one JSON object")
     add_reader_options(p)
     add_verbosity_options(p)
@@ -32,6 +38,8 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
+    if is_flow_file(args.path):
+        return _flow_file(args)
     seq = open_sequence(args.path, **reader_options(args))
     bar = Progress("reading", quiet=quiet(args))   # --quiet: the numbers only
     info = sequence_info(seq, progress=bar, size_from_option=args.sensor is not None)
@@ -74,6 +82,42 @@ def run(args) -> int:
     for k, v in info.items():
         if k not in shown:
             print(f"{k:<15} {v}")
+    return 0
+
+
+def _flow_file(args) -> int:
+    """``pcaflow info`` of a flow file (:func:`flow_file_info`)."""
+    given = [o for o, v in (("--sensor", args.sensor), ("--sort", args.sort),
+                            ("--drop-off-sensor", args.drop_off_sensor)) if v]
+    if given:
+        raise ConfigError(f"{' and '.join(given)} read events; {args.path} is a flow file of "
+                          f"`pcaflow flow`, which holds its events as they were read")
+    bar = Progress("reading", quiet=quiet(args))
+    info = flow_file_info(args.path, progress=bar)
+    bar.close()
+    if args.json:
+        print(json.dumps(info, indent=2))
+        return 0
+
+    def quantiles(q, scale, unit, fmt):
+        if q is None:
+            return "-"
+        others = ", ".join(f"{p:.0%} {format(v * scale, fmt)}" for p, v in zip(INFO_QUANTILES, q)
+                           if p != 0.5)
+        return f"median {format(q[INFO_QUANTILES.index(0.5)] * scale, fmt)} {unit} ({others})"
+    rows = info["rows"]
+    print(f"path            {info['path']}")
+    print(f"flow file       {info['layout']}, method {info['method']}")
+    print(f"sensor          {info['sensor']}")
+    print(f"events          {rows:,} (one row per input event)")
+    if rows:
+        print(f"time            {info['t_first_us']} .. {info['t_last_us']} us")
+        print(f"duration        {info['duration_s']:.6f} s")
+        print(f"with flow       {info['with_flow']:,} ({info['with_flow_fraction']:.1%})")
+    print(f"reasons         {_counts(info['reasons'])}")
+    print(f"speed           {quantiles(info['speed_px_s_quantiles'], 1.0, 'px/s', '.4g')}")
+    print(f"lifetime        {quantiles(info['lifetime_s_quantiles'], 1e3, 'ms', '.4g')}")
+    print(f"columns         {' '.join(info['columns'])}")
     return 0
 
 

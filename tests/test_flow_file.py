@@ -71,6 +71,54 @@ def test_npz_and_h5_hold_the_same_columns(shared_data, tmp_path):
         _same(whole, joined, float32_in_b=False)
 
 
+def test_flow_file_info_summarizes_both_layouts(shared_data, tmp_path):
+    """``flow_file_info`` (``pcaflow info`` of a flow file): the same counts from the ``.npz``
+    and the ``.h5``, equal to the whole file's; its speed and lifetime quantiles within 0.5 %
+    of numpy's exact ones; an events ``.h5`` is not taken for a flow file."""
+    from pcaflow.datasets.formats.flow_file import INFO_QUANTILES, flow_file_info, is_flow_file
+    from pcaflow.datasets.formats.hdf5 import write_h5
+    seq = open_sequence(shared_data / SEQ)
+    npz, h5 = _write_both(seq, tmp_path, chunk_events=7_000)
+    whole = read_flow_file(npz)
+    v = whole["valid"]
+    infos = [flow_file_info(p, progress=(seen := []).append) for p in (npz, h5)]
+    assert seen[-1] == len(v)
+    for info in infos:
+        assert info["rows"] == len(v) and info["with_flow"] == int(v.sum())
+        assert info["method"] == "pca" and info["sensor"] == "240x180"
+        assert (info["t_first_us"], info["t_last_us"]) == (whole["t_us"][0], whole["t_us"][-1])
+        counts = np.bincount(whole["reason"], minlength=7)
+        assert info["reasons"] == {r: int(counts[k]) for k, r in enumerate(
+            ("ok", "filtered_refractory", "filtered_activity", "too_few_neighbours",
+             "plane_rejected", "degenerate", "no_regularization_support")) if counts[k]}
+        assert info["columns"] == [k for k in whole if k not in ("width", "height", "method")]
+        for key, exact in (("speed_px_s_quantiles", np.hypot(whole["vx"][v], whole["vy"][v])),
+                           ("lifetime_s_quantiles", whole["lifetime_s"][v])):
+            np.testing.assert_allclose(info[key], np.quantile(exact, INFO_QUANTILES), rtol=5e-3)
+    assert infos[0]["layout"] == ".npz" and infos[1]["layout"] == ".h5, layout 2"
+    assert is_flow_file(npz) and is_flow_file(h5) and not is_flow_file(tmp_path / "none.h5")
+    write_h5(tmp_path / "events.h5", seq.events)
+    assert not is_flow_file(tmp_path / "events.h5")
+
+
+def test_cli_info_of_a_flow_file(shared_data, tmp_path):
+    from pcaflow.apps.cli import main
+    seq = open_sequence(shared_data / SEQ)
+    _, h5 = _write_both(seq, tmp_path, chunk_events=30_000)
+    res = subprocess.run([sys.executable, "-m", "pcaflow.apps.cli", "info", str(h5)],
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    lines = {line[:15].strip(): line[16:] for line in res.stdout.splitlines()}
+    assert lines["flow file"] == ".h5, layout 2, method pca"
+    assert lines["events"] == "30,000 (one row per input event)"
+    assert lines["with flow"].endswith("%)") and lines["speed"].startswith("median ")
+    assert lines["reasons"].startswith("ok ") and "filtered refractory" in lines["reasons"]
+    res = subprocess.run([sys.executable, "-m", "pcaflow.apps.cli", "info", str(h5), "--sort"],
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode != 0 and "is a flow file" in res.stderr and "Traceback" not in res.stderr
+    assert main(["info", str(h5), "--json", "-q"]) == 0
+
+
 @pytest.mark.slow
 def test_cli_writes_h5_and_refuses_other_suffixes(shared_data, tmp_path):
     def cli(*args):

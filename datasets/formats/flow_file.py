@@ -259,3 +259,87 @@ def read_flow_file(path) -> dict[str, np.ndarray]:
         return {**scalars, **parts[0]}
     from pcaflow.datasets.formats.flow_file_h5 import DTYPES
     return {**scalars, **{k: np.empty(0, DTYPES.get(k, np.float64)) for k in names}}
+
+
+def is_flow_file(path) -> bool:
+    """True for a path ``pcaflow info`` reads as a flow file: a ``.npz`` (no event format uses
+    it), or an ``.h5`` whose root has the ``pcaflow_flow_file`` attribute (an ``.h5`` without it
+    is read as events; one h5py cannot open is left to that reader's error)."""
+    suffix = os.path.splitext(os.fspath(path))[1].lower()
+    if suffix == ".npz":
+        return True
+    if suffix != ".h5" or not os.path.isfile(path):
+        return False
+    import h5py
+    from pcaflow.datasets.formats.hdf5 import H5PY_ERRORS
+    try:
+        with h5py.File(path, "r") as f:
+            return "pcaflow_flow_file" in f.attrs
+    except (OSError, *H5PY_ERRORS):
+        return False
+
+
+#: log10 bin edges of :func:`flow_file_info`'s speed and lifetime quantiles: 0.002 dex wide, so
+#: a quantile is within 0.5 % of the exact one, in bounded memory.
+_QUANTILE_EDGES = np.linspace(-6.0, 8.0, 7001)
+#: Quantiles :func:`flow_file_info` reports.
+INFO_QUANTILES = (0.1, 0.5, 0.9)
+
+
+def _log_quantiles(hist: np.ndarray) -> list[float] | None:
+    """:data:`INFO_QUANTILES` of the values a :data:`_QUANTILE_EDGES` histogram counts (bin
+    centres), None when it is empty."""
+    total = int(hist.sum())
+    if not total:
+        return None
+    cum = np.cumsum(hist)
+    centres = 10.0 ** (0.5 * (_QUANTILE_EDGES[:-1] + _QUANTILE_EDGES[1:]))
+    return [float(centres[int(np.searchsorted(cum, q * total, side="left"))])
+            for q in INFO_QUANTILES]
+
+
+def flow_file_info(path, progress=None) -> dict:
+    """What a flow file (``.npz`` or ``.h5``) holds, in one streaming pass: method, sensor,
+    rows, time span, the rows with flow and the reasons of the others (:class:`~pcaflow.flow.
+    result.Reason`), the 10 / 50 / 90 % quantiles of the speed ``|(vx, vy)|`` (px/s) and of the
+    lifetime (s) over the rows with flow (:data:`_QUANTILE_EDGES`: within 0.5 %), and the
+    columns. ``progress(rows_done)`` is called after each chunk."""
+    from pcaflow.flow.result import Reason
+    reader, scalars = _open_columns(path)
+    rows = valid = 0
+    t_first = t_last = None
+    reasons = np.zeros(256, np.int64)
+    speed_hist = np.zeros(len(_QUANTILE_EDGES) - 1, np.int64)
+    life_hist = np.zeros_like(speed_hist)
+    try:
+        names = list(reader.names)
+        layout = (f".h5, layout {reader.layout_version}" if _suffix(path) == ".h5" else ".npz")
+        for cols in reader.chunks(READ_CHUNK_ROWS):
+            n = len(cols["t_us"])
+            if not n:
+                continue
+            if t_first is None:
+                t_first = int(cols["t_us"][0])
+            t_last = int(cols["t_us"][-1])
+            ok = cols["valid"].astype(bool)
+            valid += int(ok.sum())
+            reasons += np.bincount(cols["reason"].astype(np.int64), minlength=256)[:256]
+            speed = np.hypot(cols["vx"][ok].astype(np.float64), cols["vy"][ok].astype(np.float64))
+            life = cols["lifetime_s"][ok].astype(np.float64)
+            for values, hist in ((speed, speed_hist), (life, life_hist)):
+                values = values[np.isfinite(values) & (values > 0)]
+                hist += np.histogram(np.log10(values), _QUANTILE_EDGES)[0]
+            rows += n
+            if progress is not None:
+                progress(rows)
+    finally:
+        reader.close()
+    known = {r.value: r.name.lower() for r in Reason}
+    return {"path": os.fspath(path), "layout": layout, "method": str(scalars["method"]),
+            "sensor": f"{int(scalars['width'])}x{int(scalars['height'])}", "rows": rows,
+            "t_first_us": t_first, "t_last_us": t_last,
+            "duration_s": None if t_first is None else (t_last - t_first) * 1e-6,
+            "with_flow": valid, "with_flow_fraction": valid / rows if rows else None,
+            "reasons": {known.get(k, f"code {k}"): int(c) for k, c in enumerate(reasons) if c},
+            "speed_px_s_quantiles": _log_quantiles(speed_hist),
+            "lifetime_s_quantiles": _log_quantiles(life_hist), "columns": names}

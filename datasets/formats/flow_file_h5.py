@@ -247,7 +247,8 @@ class FlowH5Writer:
 
 class FlowH5Reader:
     """An HDF5 flow file opened for reading: ``width``, ``height``, ``method``, ``names``
-    (columns in file order), ``rows``; :meth:`chunks` streams the columns, :meth:`close`.
+    (columns in file order), ``rows``, ``layout_version``; :meth:`chunks` streams the columns,
+    :meth:`close`.
 
     Every HDF5 failure (not HDF5, missing attribute or dataset, corrupt metadata or a corrupt
     compressed chunk) is an :class:`EventFileError` naming the file and the HDF5 object."""
@@ -289,6 +290,7 @@ class FlowH5Reader:
         except (TypeError, ValueError) as err:
             raise EventFileError(self.path, f"bad flow file attributes ({relayed(err)})",
                                  position="HDF5 attributes of /") from None
+        self.layout_version = version
         if version not in READABLE_VERSIONS:
             raise EventFileError(self.path, f"flow file layout {version} is not one this pcaflow "
                                  f"reads ({', '.join(map(str, READABLE_VERSIONS))})",
