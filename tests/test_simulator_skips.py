@@ -74,6 +74,38 @@ def test_skipping_fires_exactly_the_events_of_rendering_everything(name):
     assert frac < (0.4 if name.startswith("hd") else 0.95)
 
 
+@pytest.mark.parametrize("name", ["hd-crop checkerboard", "leak"])
+def test_fire_kernel_gives_the_events_of_a_plain_sweep(name):
+    """The fire kernel sweeps the image tile by tile (each tile through a call's samples) and
+    puts the events back in sweep order: exactly the events, in the same order, of rendering
+    every pixel at every sample and firing each interval with the plain events kernel (itself
+    checked against the naive reference in test_simulator.py)."""
+    from pcaflow.datasets.sim import events as sim_events
+    opt = CASES[name]
+    (t, x, y, p), times, _ = _fire(opt, skip=False)
+    run = sim._Run(opt, 1 << 16)
+    ren = run.renderer
+    H, W = opt.height, opt.width
+    assert H > sim_render.FIRE_TILE_ROWS and W > sim_render.FIRE_TILE_BLOCKS * sim_render.FIRE_BLOCK_PX
+    L_prev, L_new = np.empty((H, W)), np.empty((H, W))
+    assert ren.render_values(*ren.pose(times[0]), L_prev)
+    ref = L_prev.copy()
+    drift = np.zeros((H, W))
+    if opt.leak_rate_hz > 0:
+        drift[:] = opt.leak_rate_hz * opt.contrast_threshold
+        ref -= sim_events.leak_reference_offsets(run.rngs["leak"], run.c_pos)
+    last_us = np.full((H, W), sim_events.NEVER_US, np.int64)
+    buf = sim._EventBuffer(1 << 16)
+    for t0, t1 in zip(times[:-1], times[1:]):
+        assert ren.render_values(*ren.pose(t1), L_new)
+        sim_events.threshold_crossings(L_prev, L_new, drift, t0, t1, ref, run.c_pos, run.c_neg,
+                                       last_us, opt.refractory_us, opt.t0_us, buf)
+        L_prev, L_new = L_new, L_prev
+    assert len(t) > 5000
+    for got, want in zip((t, x, y, p), (buf.t, buf.x, buf.y, buf.p)):
+        np.testing.assert_array_equal(got, want[:buf.n])
+
+
 def test_skips_are_kept_across_batches_and_buffer_growth(monkeypatch):
     """Batches of other lengths (skips reach to the end of the next batch) and an event buffer
     that fills mid-sample (the kernel resumes at the pixel) give the same events."""

@@ -352,6 +352,11 @@ DISPLACEMENT_GRID_STEP = 16
 # -- sparse rendering: each pixel rendered only when it can cross a threshold -----------------
 #: Pixels per block of a row whose earliest due sample is kept (:func:`_fire_kernel`).
 FIRE_BLOCK_PX = 16
+#: :func:`_fire_kernel` sweeps the image in tiles of this many rows by blocks (32 x 128 px),
+#: each tile through all the samples of a call before the next: the state of a tile's pixels
+#: (~0.4 MB) stays in the cache from sample to sample.
+FIRE_TILE_ROWS = 32
+FIRE_TILE_BLOCKS = 8
 #: Samples after a failed skip test before a pixel is tested again (:func:`_fire_kernel`).
 SKIP_RETRY_SAMPLES = 4
 #: Margin (log intensity) by which a skipped pixel must stay inside its thresholds.
@@ -475,7 +480,7 @@ def _fire_kernel(Rs, cs, ts, base, m_end, due_cap, rays, frame, bounds, group_sp
                  group_range, texture_index, texture_offset, textures, texture_shape, inv_texel,
                  pyr_lo, pyr_hi, pyr_index, level_k, dt_max, L_last, due, block_due, anchor,
                  reach, retry, level, ref, c_pos, c_neg, drift, last_us, refractory_us, t0_us,
-                 out_t, out_x, out_y, out_p, resume):
+                 out_t, out_x, out_y, out_p, out_m, resume):
     """Render and fire the samples ``resume[0] .. m_end - 1`` (global indices), pixel by pixel
     as :func:`~pcaflow.datasets.sim.events._events_kernel` would (the same events in the same
     order), but each pixel only at the samples where it is due.
@@ -497,102 +502,126 @@ def _fire_kernel(Rs, cs, ts, base, m_end, due_cap, rays, frame, bounds, group_sp
     2), ``reach`` (0: no skip), ``retry``, ``level`` (int8: the pyramid level of its last
     skip); ``ref``, ``c_pos``, ``c_neg``, ``last_us`` as for
     :func:`~pcaflow.datasets.sim.events._events_kernel`; ``drift``: the leak drift of every
-    pixel, 1/s. ``resume`` int64 (6,): the sample, row and column to start at, the number of
-    events in ``out_*``, the skips whose premise failed, the pixels rendered; updated on
+    pixel, 1/s. ``resume`` int64 (8,): the sample, row and column to start at, the number of
+    events in ``out_*``, the skips whose premise failed, the pixels rendered, the tile to start
+    at and the call's first sample (``resume[0]`` with tile 0 for a new call); updated on
     return. Returns 0 when done, 1 when ``out_*`` are full (resume from ``resume`` after
     growing them), -1 if a ray meets no surface in front of the camera.
+
+    The image is swept in tiles (:data:`FIRE_TILE_ROWS` rows by :data:`FIRE_TILE_BLOCKS`
+    blocks), each through all the call's samples before the next tile: a pixel depends only on
+    its own state and the samples, so this renders the same values, but the events come out
+    tile by tile; ``out_m`` gets each event's sample, by which the caller puts them back in the
+    order of a sweep sample by sample (:func:`~pcaflow.datasets.sim.simulator._fire_scene`).
     """
     H, W = L_last.shape
     nb = block_due.shape[1]
-    m0, y0, x0, n, fails, renders = (resume[0], resume[1], resume[2], resume[3], resume[4],
-                                      resume[5])
+    m0, y0, x0, n, fails, renders, tile0, m_begin = (resume[0], resume[1], resume[2], resume[3],
+                                                     resume[4], resume[5], resume[6], resume[7])
     cap = out_t.shape[0]
-    consts = np.empty((frame.shape[0], 3))
-    group_consts = np.empty((group_sphere.shape[0], 4))
+    n_calls = m_end - m_begin
+    consts_all = np.empty((max(n_calls, 0), frame.shape[0], 3))
+    group_all = np.empty((max(n_calls, 0), group_sphere.shape[0], 4))
+    for m in range(m_begin, m_end):
+        i = m - base
+        _surface_constants(frame, group_sphere, cs[i, 0], cs[i, 1], cs[i, 2],
+                           consts_all[m - m_begin], group_all[m - m_begin])
     skipping = pyr_index.shape[0] > 0
     t_id = texture_index[0]
     inv = inv_texel[t_id]
     rows, cols = texture_shape[t_id, 0], texture_shape[t_id, 1]
     off_a, off_b = texture_offset[0, 0], texture_offset[0, 1]
-    for m in range(m0, m_end):
-        i = m - base
-        R = Rs[i]
-        t_prev = ts[i]
-        t_new = ts[i + 1]
-        span = t_new - t_prev
-        drift_prev = drift * t_prev
-        drift_new = drift * t_new
-        _surface_constants(frame, group_sphere, cs[i, 0], cs[i, 1], cs[i, 2], consts,
-                           group_consts)
-        for y in range(y0 if m == m0 else 0, H):
-            xs = x0 if (m == m0 and y == y0) else 0
-            for blk in range(xs // FIRE_BLOCK_PX, nb):
-                if block_due[y, blk] > m:
-                    continue
-                xb = blk * FIRE_BLOCK_PX
-                xe = min(W, xb + FIRE_BLOCK_PX)
-                for x in range(max(xb, xs), xe):
-                    if due[y, x] > m:
+    tiles_x = -(-nb // FIRE_TILE_BLOCKS)
+    n_tiles = -(-H // FIRE_TILE_ROWS) * tiles_x
+    for tile in range(tile0, n_tiles):
+        ty = (tile // tiles_x) * FIRE_TILE_ROWS
+        tb = (tile % tiles_x) * FIRE_TILE_BLOCKS
+        for m in range(m0 if tile == tile0 else m_begin, m_end):
+            i = m - base
+            R = Rs[i]
+            t_prev = ts[i]
+            t_new = ts[i + 1]
+            span = t_new - t_prev
+            drift_prev = drift * t_prev
+            drift_new = drift * t_new
+            consts = consts_all[m - m_begin]
+            group_consts = group_all[m - m_begin]
+            here = tile == tile0 and m == m0
+            for y in range(y0 if here else ty, min(H, ty + FIRE_TILE_ROWS)):
+                xs = x0 if (here and y == y0) else tb * FIRE_BLOCK_PX
+                for blk in range(xs // FIRE_BLOCK_PX, min(nb, tb + FIRE_TILE_BLOCKS)):
+                    if block_due[y, blk] > m:
                         continue
-                    xn = rays[y, x, 0]
-                    yn = rays[y, x, 1]
-                    dx = R[0, 0] * xn + R[0, 1] * yn + R[0, 2]
-                    dy = R[1, 0] * xn + R[1, 1] * yn + R[1, 2]
-                    dz = R[2, 0] * xn + R[2, 1] * yn + R[2, 2]
-                    hit, _, a, b = _nearest_hit(frame, bounds, group_sphere, group_range,
-                                                consts, group_consts, dx, dy, dz)
-                    if hit < 0:
-                        resume[0], resume[1], resume[2], resume[3], resume[4], resume[5] = \
-                            m, y, x, n, fails, renders
-                        return -1
-                    value, _, _ = _texture_at(textures, texture_shape, inv_texel,
-                                              texture_index, texture_offset, hit, a, b)
-                    r = ref[y, x]
-                    rch = reach[y, x]
-                    if rch == 0.0:
-                        # rendered at the previous sample too: its crossings since then
-                        l1 = value + drift_new
-                        cp = c_pos[y, x]
-                        cn = c_neg[y, x]
-                        if l1 - r >= cp or r - l1 >= cn:
-                            if n + crossing_count_bound(l1, r, cp, cn) > cap:
-                                resume[0], resume[1], resume[2], resume[3], resume[4], \
-                                    resume[5] = m, y, x, n, fails, renders
-                                return 1
-                            n, r, last_us[y, x] = pixel_crossings(
-                                L_last[y, x] + drift_prev, l1, r, cp, cn, last_us[y, x],
-                                t_prev, span, refractory_us, t0_us, x, y, out_t, out_x, out_y,
-                                out_p, n)
-                            ref[y, x] = r
-                    L_last[y, x] = value
-                    nxt = m + 1
-                    test = skipping and m >= retry[y, x]
-                    if rch > 0.0 or test:
-                        u = (a + off_a) * inv
-                        v = (b + off_b) * inv
-                        if rch > 0.0:
-                            if abs(u - anchor[y, x, 0]) > rch or abs(v - anchor[y, x, 1]) > rch:
-                                fails += 1
-                            reach[y, x] = 0.0
-                        if test:
-                            k, half, level[y, x] = _skip_horizon(
-                                u, v, rows, cols, r, c_pos[y, x], c_neg[y, x], drift, t_new,
-                                dt_max, pyr_lo, pyr_hi, pyr_index, level_k, level[y, x])
-                            if k >= 2:
-                                reach[y, x] = half
-                                anchor[y, x, 0] = u
-                                anchor[y, x, 1] = v
-                                nxt = max(m + 1, min(m + k, due_cap))
-                            else:
-                                retry[y, x] = m + SKIP_RETRY_SAMPLES
-                    due[y, x] = nxt
-                    renders += 1
-                lo = due[y, xb]
-                for x in range(xb + 1, xe):
-                    lo = min(lo, due[y, x])
-                block_due[y, blk] = lo
+                    xb = blk * FIRE_BLOCK_PX
+                    xe = min(W, xb + FIRE_BLOCK_PX)
+                    for x in range(max(xb, xs), xe):
+                        if due[y, x] > m:
+                            continue
+                        xn = rays[y, x, 0]
+                        yn = rays[y, x, 1]
+                        dx = R[0, 0] * xn + R[0, 1] * yn + R[0, 2]
+                        dy = R[1, 0] * xn + R[1, 1] * yn + R[1, 2]
+                        dz = R[2, 0] * xn + R[2, 1] * yn + R[2, 2]
+                        hit, _, a, b = _nearest_hit(frame, bounds, group_sphere, group_range,
+                                                    consts, group_consts, dx, dy, dz)
+                        if hit < 0:
+                            resume[0], resume[1], resume[2], resume[3], resume[4], resume[5] = \
+                                m, y, x, n, fails, renders
+                            resume[6] = tile
+                            return -1
+                        value, _, _ = _texture_at(textures, texture_shape, inv_texel,
+                                                  texture_index, texture_offset, hit, a, b)
+                        r = ref[y, x]
+                        rch = reach[y, x]
+                        if rch == 0.0:
+                            # rendered at the previous sample too: its crossings since then
+                            l1 = value + drift_new
+                            cp = c_pos[y, x]
+                            cn = c_neg[y, x]
+                            if l1 - r >= cp or r - l1 >= cn:
+                                if n + crossing_count_bound(l1, r, cp, cn) > cap:
+                                    resume[0], resume[1], resume[2], resume[3], resume[4], \
+                                        resume[5] = m, y, x, n, fails, renders
+                                    resume[6] = tile
+                                    return 1
+                                n_before = n
+                                n, r, last_us[y, x] = pixel_crossings(
+                                    L_last[y, x] + drift_prev, l1, r, cp, cn, last_us[y, x],
+                                    t_prev, span, refractory_us, t0_us, x, y, out_t, out_x, out_y,
+                                    out_p, n)
+                                out_m[n_before:n] = m
+                                ref[y, x] = r
+                        L_last[y, x] = value
+                        nxt = m + 1
+                        test = skipping and m >= retry[y, x]
+                        if rch > 0.0 or test:
+                            u = (a + off_a) * inv
+                            v = (b + off_b) * inv
+                            if rch > 0.0:
+                                if (abs(u - anchor[y, x, 0]) > rch
+                                        or abs(v - anchor[y, x, 1]) > rch):
+                                    fails += 1
+                                reach[y, x] = 0.0
+                            if test:
+                                k, half, level[y, x] = _skip_horizon(
+                                    u, v, rows, cols, r, c_pos[y, x], c_neg[y, x], drift, t_new,
+                                    dt_max, pyr_lo, pyr_hi, pyr_index, level_k, level[y, x])
+                                if k >= 2:
+                                    reach[y, x] = half
+                                    anchor[y, x, 0] = u
+                                    anchor[y, x, 1] = v
+                                    nxt = max(m + 1, min(m + k, due_cap))
+                                else:
+                                    retry[y, x] = m + SKIP_RETRY_SAMPLES
+                        due[y, x] = nxt
+                        renders += 1
+                    lo = due[y, xb]
+                    for x in range(xb + 1, xe):
+                        lo = min(lo, due[y, x])
+                    block_due[y, blk] = lo
     resume[0], resume[1], resume[2], resume[3], resume[4], resume[5] = \
         m_end, 0, 0, n, fails, renders
+    resume[6], resume[7] = 0, m_end
     return 0
 
 
@@ -1081,7 +1110,7 @@ class SceneRenderer:
             state["L_last"], state["due"], state["block_due"], state["anchor"],
             state["reach"], state["retry"], state["level"], state["ref"], state["c_pos"],
             state["c_neg"], float(state["drift"]), state["last_us"], refractory_us,
-            t0_us, events.t, events.x, events.y, events.p, resume))
+            t0_us, events.t, events.x, events.y, events.p, events.m, resume))
 
     def depth_along_rays(self, t_s: float, xn: np.ndarray, yn: np.ndarray):
         """``(depth (M,) m, surface id (M,))`` of the scene along normalized rays ``(xn, yn)``

@@ -490,7 +490,8 @@ def _scene(opt: SimulatorOptions, rngs):
 
 
 class _EventBuffer:
-    """Growable output arrays for :func:`sim_events._events_kernel`."""
+    """Growable output arrays for :func:`sim_events._events_kernel` and
+    :func:`sim_render._fire_kernel` (``m``: the sample of each event, the latter's only)."""
 
     def __init__(self, capacity: int):
         self.n = 0
@@ -499,11 +500,21 @@ class _EventBuffer:
     def _alloc(self, capacity: int):
         old = getattr(self, "t", None)
         new = (np.empty(capacity, np.int64), np.empty(capacity, np.uint16),
-               np.empty(capacity, np.uint16), np.empty(capacity, np.int8))
+               np.empty(capacity, np.uint16), np.empty(capacity, np.int8),
+               np.empty(capacity, np.int64))
         if old is not None:
-            for a, b in zip(new, (self.t, self.x, self.y, self.p)):
+            for a, b in zip(new, (self.t, self.x, self.y, self.p, self.m)):
                 a[:self.n] = b[:self.n]
-        self.t, self.x, self.y, self.p = new
+        self.t, self.x, self.y, self.p, self.m = new
+
+    def sort_sweep(self, start: int, width: int, height: int) -> None:
+        """Put the events from ``start`` on in the order of a sweep sample by sample, row by
+        row, pixel by pixel (``m`` holds each event's sample); a pixel's crossings of one
+        sample keep their order (a stable sort)."""
+        key = (self.m[start:self.n] * height + self.y[start:self.n]) * width + self.x[start:self.n]
+        order = np.argsort(key, kind="stable") + start
+        for a in (self.t, self.x, self.y, self.p):
+            a[start:self.n] = a[order]
 
     def grow(self):
         self._alloc(2 * len(self.t))
@@ -654,12 +665,13 @@ def _fire_scene(opt: SimulatorOptions, renderer, c_pos, c_neg, rng_leak, progres
             both["disp"])), 1e-9)
         ts = np.r_[t_before, batch["t"]]
         due_cap = base + n + n_after - 1 if n_after else base + n - 1
-        resume = np.array([base, 0, 0, buf.n, fails, 0], np.int64)
+        resume = np.array([base, 0, 0, buf.n, fails, 0, 0, base], np.int64)
         # the kernel runs a few samples at a time, so the spill's batches stay near
         # batch_events (the writing holds one of them with its ground truth)
         for m_end in range(base + _FIRE_CALL_SAMPLES, base + n + _FIRE_CALL_SAMPLES,
                            _FIRE_CALL_SAMPLES):
             m_end = min(m_end, base + n)
+            start = buf.n
             while True:
                 status = renderer.fire(batch["R"], batch["c"], ts, base, m_end, due_cap,
                                        per_sample, opt.max_sample_interval_s, state, buf,
@@ -671,6 +683,7 @@ def _fire_scene(opt: SimulatorOptions, renderer, c_pos, c_neg, rng_leak, progres
                 if status < 0:
                     raise _no_ray(opt, float(ts[resume[0] - base + 1]))
                 break
+            buf.sort_sweep(start, W, H)
             t_done = float(ts[m_end - base])
             if buf.n >= batch_events and t_done < opt.duration_s:
                 # later samples come after t_done: their events are no earlier than this (1 us
