@@ -205,6 +205,17 @@ def _nearest_hit(frame, bounds, group_sphere, group_range, consts, group_consts,
 
 
 @njit(inline="always")
+def _hit_along(R, xn, yn, frame, bounds, group_sphere, group_range, consts, group_consts):
+    """:func:`_nearest_hit` of the ray ``R (xn, yn, 1)`` (normalized pixel ray ``xn, yn``
+    turned by the camera's rotation ``R``)."""
+    dx = R[0, 0] * xn + R[0, 1] * yn + R[0, 2]
+    dy = R[1, 0] * xn + R[1, 1] * yn + R[1, 2]
+    dz = R[2, 0] * xn + R[2, 1] * yn + R[2, 2]
+    return _nearest_hit(frame, bounds, group_sphere, group_range, consts, group_consts,
+                        dx, dy, dz)
+
+
+@njit(inline="always")
 def _texture_at(textures, texture_shape, inv_texel, texture_index, texture_offset, k, a, b):
     """Value and derivatives (per metre along ``e_a``, ``e_b``) of rectangle ``k``'s texture
     at its texture coordinates ``(a, b)``, m."""
@@ -230,13 +241,8 @@ def _render_all_kernel(R, c, rays, frame, bounds, group_sphere, group_range, tex
     _surface_constants(frame, group_sphere, c[0], c[1], c[2], consts, group_consts)
     for y in range(H):
         for x in range(W):
-            xn = rays[y, x, 0]
-            yn = rays[y, x, 1]
-            dx = R[0, 0] * xn + R[0, 1] * yn + R[0, 2]
-            dy = R[1, 0] * xn + R[1, 1] * yn + R[1, 2]
-            dz = R[2, 0] * xn + R[2, 1] * yn + R[2, 2]
-            hit, s, a, b = _nearest_hit(frame, bounds, group_sphere, group_range, consts,
-                                        group_consts, dx, dy, dz)
+            hit, s, a, b = _hit_along(R, rays[y, x, 0], rays[y, x, 1], frame, bounds,
+                                      group_sphere, group_range, consts, group_consts)
             if hit < 0:
                 return False
             value, _, _ = _texture_at(textures, texture_shape, inv_texel, texture_index,
@@ -277,13 +283,8 @@ def _grid_kernel(R, c, gx, gy, rays, lens, k, fx, fy, cx, cy, frame, bounds, gro
             if xj < 0 or yj < 0:
                 uv[2 * j] = uv[2 * j + 1] = np.nan
                 continue
-            xn = rays[yj, xj, 0]
-            yn = rays[yj, xj, 1]
-            dx = R[0, 0] * xn + R[0, 1] * yn + R[0, 2]
-            dy = R[1, 0] * xn + R[1, 1] * yn + R[1, 2]
-            dz = R[2, 0] * xn + R[2, 1] * yn + R[2, 2]
-            hj, _, aj, bj = _nearest_hit(frame, bounds, group_sphere, group_range, consts,
-                                         group_consts, dx, dy, dz)
+            hj, _, aj, bj = _hit_along(R, rays[yj, xj, 0], rays[yj, xj, 1], frame, bounds,
+                                       group_sphere, group_range, consts, group_consts)
             if j == 0:
                 if hj < 0:
                     return -1.0, 0.0
@@ -557,13 +558,9 @@ def _fire_kernel(Rs, cs, ts, base, m_end, due_cap, rays, frame, bounds, group_sp
                     for x in range(max(xb, xs), xe):
                         if due[y, x] > m:
                             continue
-                        xn = rays[y, x, 0]
-                        yn = rays[y, x, 1]
-                        dx = R[0, 0] * xn + R[0, 1] * yn + R[0, 2]
-                        dy = R[1, 0] * xn + R[1, 1] * yn + R[1, 2]
-                        dz = R[2, 0] * xn + R[2, 1] * yn + R[2, 2]
-                        hit, _, a, b = _nearest_hit(frame, bounds, group_sphere, group_range,
-                                                    consts, group_consts, dx, dy, dz)
+                        hit, _, a, b = _hit_along(R, rays[y, x, 0], rays[y, x, 1], frame,
+                                                  bounds, group_sphere, group_range, consts,
+                                                  group_consts)
                         if hit < 0:
                             resume[0], resume[1], resume[2], resume[3], resume[4], resume[5] = \
                                 m, y, x, n, fails, renders
@@ -634,11 +631,8 @@ def _depth_kernel(R, c, xn, yn, frame, bounds, group_sphere, group_range, depth_
     group_consts = np.empty((group_sphere.shape[0], 4))
     _surface_constants(frame, group_sphere, c[0], c[1], c[2], consts, group_consts)
     for m in range(xn.shape[0]):
-        dx = R[0, 0] * xn[m] + R[0, 1] * yn[m] + R[0, 2]
-        dy = R[1, 0] * xn[m] + R[1, 1] * yn[m] + R[1, 2]
-        dz = R[2, 0] * xn[m] + R[2, 1] * yn[m] + R[2, 2]
-        hit, s, _, _ = _nearest_hit(frame, bounds, group_sphere, group_range, consts,
-                                    group_consts, dx, dy, dz)
+        hit, s, _, _ = _hit_along(R, xn[m], yn[m], frame, bounds, group_sphere, group_range,
+                                  consts, group_consts)
         depth_out[m] = s if hit >= 0 else np.nan
         surface_out[m] = hit
 
