@@ -92,9 +92,12 @@ def _flow_file(args) -> int:
     if given:
         raise ConfigError(f"{' and '.join(given)} read events; {args.path} is a flow file of "
                           f"`pcaflow flow`, which holds its events as they were read")
+    from pcaflow.flow.result import Reason
     bar = Progress("reading", quiet=quiet(args))
     info = flow_file_info(args.path, progress=bar)
     bar.close()
+    names = {r.value: r.name.lower() for r in Reason}
+    info["reasons"] = {names.get(k, f"code_{k}"): n for k, n in info["reasons"].items()}
     if args.json:
         print(json.dumps(info, indent=2))
         return 0

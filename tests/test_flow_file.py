@@ -87,10 +87,8 @@ def test_flow_file_info_summarizes_both_layouts(shared_data, tmp_path):
         assert info["rows"] == len(v) and info["with_flow"] == int(v.sum())
         assert info["method"] == "pca" and info["sensor"] == "240x180"
         assert (info["t_first_us"], info["t_last_us"]) == (whole["t_us"][0], whole["t_us"][-1])
-        counts = np.bincount(whole["reason"], minlength=7)
-        assert info["reasons"] == {r: int(counts[k]) for k, r in enumerate(
-            ("ok", "filtered_refractory", "filtered_activity", "too_few_neighbours",
-             "plane_rejected", "degenerate", "no_regularization_support")) if counts[k]}
+        counts = np.bincount(whole["reason"])
+        assert info["reasons"] == {k: int(c) for k, c in enumerate(counts) if c}
         assert info["columns"] == [k for k in whole if k not in ("width", "height", "method")]
         for key, exact in (("speed_px_s_quantiles", np.hypot(whole["vx"][v], whole["vy"][v])),
                            ("lifetime_s_quantiles", whole["lifetime_s"][v])):

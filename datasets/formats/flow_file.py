@@ -300,11 +300,10 @@ def _log_quantiles(hist: np.ndarray) -> list[float] | None:
 
 def flow_file_info(path, progress=None) -> dict:
     """What a flow file (``.npz`` or ``.h5``) holds, in one streaming pass: method, sensor,
-    rows, time span, the rows with flow and the reasons of the others (:class:`~pcaflow.flow.
-    result.Reason`), the 10 / 50 / 90 % quantiles of the speed ``|(vx, vy)|`` (px/s) and of the
+    rows, time span, the rows with flow and the count of each ``reason`` code (``reasons``:
+    code -> rows; :class:`pcaflow.flow.result.Reason` names them), the 10 / 50 / 90 % quantiles of the speed ``|(vx, vy)|`` (px/s) and of the
     lifetime (s) over the rows with flow (:data:`_QUANTILE_EDGES`: within 0.5 %), and the
     columns. ``progress(rows_done)`` is called after each chunk."""
-    from pcaflow.flow.result import Reason
     reader, scalars = _open_columns(path)
     rows = valid = 0
     t_first = t_last = None
@@ -334,12 +333,11 @@ def flow_file_info(path, progress=None) -> dict:
                 progress(rows)
     finally:
         reader.close()
-    known = {r.value: r.name.lower() for r in Reason}
     return {"path": os.fspath(path), "layout": layout, "method": str(scalars["method"]),
             "sensor": f"{int(scalars['width'])}x{int(scalars['height'])}", "rows": rows,
             "t_first_us": t_first, "t_last_us": t_last,
             "duration_s": None if t_first is None else (t_last - t_first) * 1e-6,
             "with_flow": valid, "with_flow_fraction": valid / rows if rows else None,
-            "reasons": {known.get(k, f"code {k}"): int(c) for k, c in enumerate(reasons) if c},
+            "reasons": {k: int(c) for k, c in enumerate(reasons) if c},
             "speed_px_s_quantiles": _log_quantiles(speed_hist),
             "lifetime_s_quantiles": _log_quantiles(life_hist), "columns": names}
