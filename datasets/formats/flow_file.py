@@ -301,9 +301,10 @@ def _log_quantiles(hist: np.ndarray) -> list[float] | None:
 def flow_file_info(path, progress=None) -> dict:
     """What a flow file (``.npz`` or ``.h5``) holds, in one streaming pass: method, sensor,
     rows, time span, the rows with flow and the count of each ``reason`` code (``reasons``:
-    code -> rows; :class:`pcaflow.flow.result.Reason` names them), the 10 / 50 / 90 % quantiles of the speed ``|(vx, vy)|`` (px/s) and of the
-    lifetime (s) over the rows with flow (:data:`_QUANTILE_EDGES`: within 0.5 %), and the
-    columns. ``progress(rows_done)`` is called after each chunk."""
+    code -> rows; :class:`pcaflow.flow.result.Reason` names them), the 10 / 50 / 90 %
+    quantiles of the speed ``|(vx, vy)|`` (px/s) and of the lifetime (s) over the rows with
+    flow (:data:`_QUANTILE_EDGES`: within 0.5 %), and the columns. ``progress(rows_done)`` is
+    called after each chunk."""
     reader, scalars = _open_columns(path)
     rows = valid = 0
     t_first = t_last = None
