@@ -24,8 +24,8 @@ dataset that marks them and ``fill`` says what the other rows read back as (``na
 ``t_ref_us`` are packed under ``valid`` (the flow result's contract: NaN, and for
 ``t_ref_us`` the event's own time, where not valid); ``planarity`` under ``masks/planarity``
 (the rows a fit reached the planarity test). On the simulated 6-DoF checkerboard 15 % of the
-rows are valid: the compressor then gets a seventh of the flow values instead of the NaN of every
-row, which took two thirds of the write time (docs/benchmarks.md). The writer checks the
+rows are valid: the compressor then gets a seventh of the flow values instead of the NaN of
+every row, which took two thirds of the write time (docs/benchmarks.md). The writer checks the
 contract on every chunk: a value where the mask says none is an error, never dropped.
 Readers return every column dense, one row per event, so the layout is invisible to them.
 
@@ -37,8 +37,9 @@ Each dataset is chunked (:data:`CHUNK_ROWS` rows) and compressed with Blosc/lz4 
 bit shuffle (``hdf5plugin``): with the packed columns it wrote the 2.5 M-event simulated 6-DoF
 sequence in 0.6x the time of Blosc/zstd-1 with byte shuffle, 6.8 against 7.0 bytes per event
 (the seven real ECD windows: 7.4 against 7.2; docs/benchmarks.md). The writer streams chunk
-by chunk into resizable datasets (bounded memory) and writes to a temporary renamed onto the target when complete
-(:func:`pcaflow.atomic.atomic_path`, which also removes what a killed run left).
+by chunk into resizable datasets (bounded memory) and writes to a temporary renamed onto the
+target when complete (:func:`pcaflow.atomic.atomic_path`, which also removes what a killed run
+left).
 """
 
 from __future__ import annotations
