@@ -112,7 +112,7 @@ def filter_params(refractory: RefractoryOptions, activity: ActivityOptions, widt
                         _decay_table(float(a.rate_tau_us), DECAY_TABLE_US))
 
 
-@njit
+@njit(inline="always")
 def _support_time_us(rate_per_us, support, area):
     """Adaptive support time T_f (µs), eqs. (3)-(4) with k cancelled (see ActivityOptions), from
     the sensor's event rate (events/µs) scaled to the reference sensor by ``area``: linear in
@@ -129,7 +129,7 @@ def _support_time_us(rate_per_us, support, area):
         (inv_ln - support.inv_ln_lo) / (support.inv_ln_slow - support.inv_ln_lo))
 
 
-@njit
+@njit(inline="always")
 def filter_event(last_t, rate, clock, fp, x, y, pi, t):
     """Filter one event; returns ``(Reason code, rate)``, ``last_t`` updated in place.
 

@@ -124,7 +124,7 @@ def planarity_window(options: PcaFlowOptions, levels: int = 1) -> tuple[np.ndarr
             np.zeros((levels, 4), np.int64))
 
 
-@njit
+@njit(inline="always")
 def ratio_bin(ratio):
     """Bin of a planarity ratio in the planarity window (0 for ratios <= 10^RATIO_LOG_MIN)."""
     if not ratio > 0.0:
@@ -133,7 +133,7 @@ def ratio_bin(ratio):
     return min(max(b, 0), RATIO_BINS - 1)
 
 
-@njit
+@njit(inline="always")
 def planarity_limit(prm, window, lv):
     """The planarity limit of the next fit at level ``lv``: ``max(max_eigen_ratio, k x q)``,
     ``q`` the centre of the bin of the window's quantile (``k = eigen_ratio_factor``; the fixed
@@ -147,14 +147,14 @@ def planarity_limit(prm, window, lv):
     return max(floor, k * q)
 
 
-@njit
+@njit(inline="always")
 def quantile_rank(quantile, count):
     """1-based rank of the window's quantile among ``count`` ratios: ``ceil(quantile count)``,
     at least 1."""
     return max(int(math.ceil(quantile * count)), 1)
 
 
-@njit
+@njit(inline="always")
 def record_planarity(ratio, window, lv, prm):
     """Add a tested planarity ratio (NaN: none, ignored) to level ``lv``'s window, dropping the
     oldest once it holds ``ring.shape[1]``, and move its quantile bin (the bin of the
@@ -261,7 +261,7 @@ def _smallest_eigvec(a00, a01, a02, a11, a12, a22):
     return ex * inv, ey * inv, ez * inv, True, max(l3, 0.0) / l2
 
 
-@njit
+@njit(inline="always")
 def band_sums(flat, centre, wp, t, r_in, r_out, max_age_us):
     """Raw moment sums ``(n, Sx, Sy, St, Sxx, Sxy, Sxt, Syy, Syt, Stt)`` of the active events
     with ring ``r_in < max(|dx|, |dy|) <= r_out`` around flat index ``centre`` of one polarity
@@ -318,13 +318,13 @@ def band_sums(flat, centre, wp, t, r_in, r_out, max_age_us):
             -1e-6 * float(sxt), float(syy), -1e-6 * float(syt), 1e-12 * float(stt))
 
 
-@njit
+@njit(inline="always")
 def add_sums(a, b):
     return (a[0] + b[0], a[1] + b[1], a[2] + b[2], a[3] + b[3], a[4] + b[4], a[5] + b[5],
             a[6] + b[6], a[7] + b[7], a[8] + b[8], a[9] + b[9])
 
 
-@njit
+@njit(inline="always")
 def _plane(sums, scale):
     """Plane normal ``(a, b, c)`` in (px, px, s) units from raw moment sums (eqs. (6)-(7):
     centred scatter matrix, smallest eigenvector); returns ``(ok, a, b, c, ratio)`` with the
@@ -414,7 +414,7 @@ def _horizon_sums(flat, centre, wp, t, r, horizon_us):
     return _masked_sums(flat, centre, wp, t, r, horizon_us, 0.0, 0.0, 0.0, math.inf)
 
 
-@njit
+@njit(inline="always")
 def fit_plane(sums, flat, centre, wp, t, r, max_age_us, prm, max_ratio):
     """PCA plane and consensus of the ``(2 r + 1)^2`` window whose moment sums (events at most
     ``max_age_us`` old) are ``sums``; the steps of :class:`~pcaflow.flow.options.PcaFlowOptions`:
@@ -496,14 +496,14 @@ def fit_plane(sums, flat, centre, wp, t, r, max_age_us, prm, max_ratio):
     return _OK, f * a, f * b, 1.0 / speed, fit[0], float(round(-1e6 * fit[3])), tested
 
 
-@njit
+@njit(inline="always")
 def ref_time(t, lag_us):
     """Reference time ``t - lag_us`` (µs, int64) rounded to the nearest µs, ties toward the
     earlier time; ``lag_us`` >= 0 is the (weighted) mean age of the fit's points, float µs."""
     return t - np.int64(math.floor(lag_us + 0.5))
 
 
-@njit
+@njit(inline="always")
 def write_surface(flat, fire, centre, t, refresh_us):
     """Write the accepted event at flat index ``centre``, time ``t`` µs, into the surface and
     return True, unless the pixel's previous accepted event (same polarity, ``fire``) is less
@@ -527,7 +527,6 @@ def write_surface(flat, fire, centre, t, refresh_us):
 SPECIALIZED_RADIUS = 3
 
 
-@njit
 def pca_flow_kernel(t, x, y, p, state, fp, surface, fire, r, prm, window,
                     vx, vy, life, reason, t_ref, planarity):
     """Filters (§4.1) + PCA flow (§4.2) for a chunk; state arrays updated in place (``state``,
@@ -537,15 +536,31 @@ def pca_flow_kernel(t, x, y, p, state, fp, surface, fire, r, prm, window,
     Outputs per event: ``vx``, ``vy`` px/s, ``life`` s (NaN unless OK), ``reason`` uint8,
     ``t_ref`` int64 µs (centroid time of the final fit, step 6; the event's time unless OK),
     ``planarity``: the ``l_min / l_mid`` of the planarity test (NaN where no fit reached it).
+
+    Runs the compiled loop for the default radius (:data:`SPECIALIZED_RADIUS`, a constant) or
+    for any other; each is compiled on its first use only.
     """
-    # a constant argument makes numba compile _pca_flow_chunk for that literal value, so
-    # that the window loops of the default size have fixed trip counts (same arithmetic)
-    if r == SPECIALIZED_RADIUS:
-        _pca_flow_chunk(t, x, y, p, state, fp, surface, fire, SPECIALIZED_RADIUS, prm, window,
-                        vx, vy, life, reason, t_ref, planarity)
-    else:
-        _pca_flow_chunk(t, x, y, p, state, fp, surface, fire, r, prm, window,
-                        vx, vy, life, reason, t_ref, planarity)
+    kernel = _pca_kernel_default if r == SPECIALIZED_RADIUS else _pca_kernel_any
+    kernel(t, x, y, p, state, fp, surface, fire, r, prm, window, vx, vy, life, reason, t_ref,
+           planarity)
+
+
+@njit
+def _pca_kernel_default(t, x, y, p, state, fp, surface, fire, r, prm, window,
+                        vx, vy, life, reason, t_ref, planarity):
+    """:func:`pca_flow_kernel` at ``r = SPECIALIZED_RADIUS``: a constant argument makes numba
+    compile :func:`_pca_flow_chunk` for that literal value, so that the window loops of the
+    default size have fixed trip counts (same arithmetic)."""
+    _pca_flow_chunk(t, x, y, p, state, fp, surface, fire, SPECIALIZED_RADIUS, prm, window,
+                    vx, vy, life, reason, t_ref, planarity)
+
+
+@njit
+def _pca_kernel_any(t, x, y, p, state, fp, surface, fire, r, prm, window,
+                    vx, vy, life, reason, t_ref, planarity):
+    """:func:`pca_flow_kernel` for any radius ``r``."""
+    _pca_flow_chunk(t, x, y, p, state, fp, surface, fire, r, prm, window,
+                    vx, vy, life, reason, t_ref, planarity)
 
 
 @njit
@@ -559,8 +574,8 @@ def _pca_flow_chunk(t, x, y, p, state, fp, surface, fire, r, prm, window,
     fire_flat = fire.reshape(fire.size)
     max_age = np.int64(prm.max_age_us)
     refresh = np.int64(prm.surface_refresh_us)
-    # The filter/surface prologue below is repeated in the kernels of flow/regularize.py on
-    # purpose: moving it into a shared device function made pca 60 % slower (measured).
+    # filter_event, write_surface, band_sums, fit_plane, ... are inlined (inline="always"):
+    # a call to a compiled function passes every array as its fields (pca 0.87x inlined)
     last_t, rate_a, clock_a = state
     rate = rate_a[0]
     clock = clock_a[0]
