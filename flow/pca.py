@@ -407,6 +407,22 @@ def _masked_sums(flat, centre, wp, t, r, horizon_us, a, b, c, tol):
 
 
 @njit
+def _masked_count(flat, centre, wp, t, r, horizon_us, a, b, c, tol):
+    """How many events :func:`_masked_sums` sums (the same per-cell test, bit for bit): the
+    consensus alone, without the sums that only a refit on the inliers needs."""
+    n = 0
+    c6 = c * 1e-6
+    for dy in range(-r, r + 1):
+        base = centre + dy * wp
+        by = b * float(dy)
+        for dx in range(-r, r + 1):
+            fage = float(t - flat[np.uint64(base + dx)])
+            res = abs(a * float(dx) + by - c6 * fage)
+            n += 1 if (fage <= horizon_us) & (res <= tol) else 0
+    return float(n)
+
+
+@njit
 def _horizon_sums(flat, centre, wp, t, r, horizon_us):
     """Raw moment sums (as :func:`band_sums`) of the active events of the ``(2 r + 1)^2``
     window with age ``<= horizon_us`` (float µs): :func:`_masked_sums` without the plane (ages
@@ -475,14 +491,16 @@ def fit_plane(sums, flat, centre, wp, t, r, max_age_us, prm, max_ratio):
     lifetime = 1.0 / speed
     delta = max(prm.inlier_px * lifetime, prm.inlier_min_s)
     # |t_est - t| <= delta  <=>  |a dx + b dy + c dt| <= delta |c|   (plane through the event)
-    inl = _masked_sums(flat, centre, wp, t, r, horizon, a, b, c, delta * abs(c))
+    tol = delta * abs(c)
+    n_in = _masked_count(flat, centre, wp, t, r, horizon, a, b, c, tol)
     eps = min(prm.outlier_ratio, GROWN_MAX_OUTLIERS) if grown else prm.outlier_ratio
-    if inl[0] < (1.0 - eps) * max(n, 0.5 * n_pixels):
+    if n_in < (1.0 - eps) * max(n, 0.5 * n_pixels):
         return _REJECTED, nan, nan, nan, 0.0, 0.0, tested
     fit = sums
     # every event an inlier: the inliers' sums are the fit's own (exact integer sums of the
-    # same events), so the refit would return the same plane
-    if prm.refit_inliers and inl[0] < n:
+    # same events), so the refit would return the same plane; only a refit needs the sums
+    if prm.refit_inliers and n_in < n:
+        inl = _masked_sums(flat, centre, wp, t, r, horizon, a, b, c, tol)
         fit = inl
         ok, a, b, c, ratio = _plane(inl, prm.time_scale_px_s)
         ab2 = a * a + b * b

@@ -63,6 +63,33 @@ def test_repeated_smallest_eigenvalue_is_reported():
     assert ok and np.allclose(np.abs(e), [0, 1, 0], atol=1e-15)
 
 
+def test_consensus_count_is_the_masked_sums_count():
+    """The consensus pass that only counts (``_masked_count``) counts exactly the events the
+    inlier sums add (``_masked_sums``), against a plain loop over the window, on surfaces
+    with never-set cells, ties at the tolerance and events beyond the horizon."""
+    from pcaflow.flow.pca import _masked_count, _masked_sums
+    rng = np.random.default_rng(4)
+    w, r = 20, 3
+    for trial in range(200):
+        flat = rng.integers(0, 200_000, w * w).astype(np.int64)
+        flat[rng.random(w * w) < 0.2] = -(2 ** 61)            # never set
+        centre = int(rng.integers(r, w - r)) * w + int(rng.integers(r, w - r))
+        t = 200_000
+        a, b, c = rng.normal(size=3)
+        horizon = float(rng.choice([50_000.0, 150_000.0, 1e12]))
+        tol = float(rng.choice([0.0, 0.5, 2.0, np.inf]))
+        if trial % 3 == 0:      # integer plane coefficients: residuals land exactly on tol
+            a, b, c, tol = 1.0, -1.0, 0.0, 1.0
+        count = 0
+        for dy in range(-r, r + 1):
+            for dx in range(-r, r + 1):
+                fage = float(t - flat[centre + dy * w + dx])
+                res = abs(a * float(dx) + b * float(dy) - c * 1e-6 * fage)
+                count += fage <= horizon and res <= tol
+        got = _masked_count(flat, centre, w, t, r, horizon, a, b, c, tol)
+        assert got == count == _masked_sums(flat, centre, w, t, r, horizon, a, b, c, tol)[0]
+
+
 # ------------------------------------------------------------------------------- reference
 def _streams():
     a, _, _ = moving_edges(36, 28, 20, 250, spacing_px=14, duration_s=0.2, jitter_us=150, seed=1)
