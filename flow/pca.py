@@ -101,6 +101,8 @@ class PcaParams(NamedTuple):
     surface_refresh_us: float
     eigen_ratio_factor: float
     eigen_ratio_quantile: float
+    #: :func:`planarity_limit` for each quantile bin of the window (RATIO_BINS,)
+    limit_by_bin: np.ndarray
 
 
 def pca_params(options: PcaFlowOptions) -> PcaParams:
@@ -111,7 +113,19 @@ def pca_params(options: PcaFlowOptions) -> PcaParams:
                      float(o.max_speed_px_s), float(o.horizon_lifetimes),
                      float(o.min_horizon_us), float(o.max_horizon_us), float(o.max_eigen_ratio),
                      bool(o.refit_inliers), float(o.surface_refresh_us),
-                     float(o.eigen_ratio_factor), float(o.eigen_ratio_quantile))
+                     float(o.eigen_ratio_factor), float(o.eigen_ratio_quantile),
+                     limit_by_bin(float(o.max_eigen_ratio), float(o.eigen_ratio_factor)))
+
+
+@njit
+def limit_by_bin(floor, k):
+    """The adaptive planarity limit ``max(floor, k x q)`` for each quantile bin of the window,
+    ``q`` the bin's centre: the table :func:`planarity_limit` reads instead of computing a
+    power per fit."""
+    out = np.empty(RATIO_BINS)
+    for m in range(RATIO_BINS):
+        out[m] = max(floor, k * 10.0 ** ((m + 0.5) / RATIO_BINS_PER_DECADE + RATIO_LOG_MIN))
+    return out
 
 
 def planarity_window(options: PcaFlowOptions, levels: int = 1) -> tuple[np.ndarray, ...]:
@@ -139,12 +153,9 @@ def planarity_limit(prm, window, lv):
     ``q`` the centre of the bin of the window's quantile (``k = eigen_ratio_factor``; the fixed
     ``max_eigen_ratio`` while ``k = 0`` or the window is empty)."""
     meta = window[2]
-    floor = prm.max_eigen_ratio
-    k = prm.eigen_ratio_factor
-    if not k > 0.0 or meta[lv, W_COUNT] == 0:
-        return floor
-    q = 10.0 ** ((meta[lv, W_QUANTILE] + 0.5) / RATIO_BINS_PER_DECADE + RATIO_LOG_MIN)
-    return max(floor, k * q)
+    if not prm.eigen_ratio_factor > 0.0 or meta[lv, W_COUNT] == 0:
+        return prm.max_eigen_ratio
+    return prm.limit_by_bin[meta[lv, W_QUANTILE]]
 
 
 @njit(inline="always")

@@ -170,6 +170,9 @@ def test_planarity_window_holds_the_quantile_of_the_last_ratios():
             assert meta[1, W_COUNT] == len(ref.last) == hist[1].sum()
             assert meta[1, W_QUANTILE] == ref.quantile_bin()
         assert meta[0].tolist() == [0, 0, 0, 0] and not hist[0].any()       # level 0 untouched
+        # the kernel's table of limits, every bin, against the reference's formula
+        assert prm.limit_by_bin.tolist() == [
+            max(o.max_eigen_ratio, factor * 10.0 ** ((b + 0.5) / 16 - 6)) for b in range(96)]
     assert planarity_limit(pca_params(PcaFlowOptions(max_eigen_ratio=0.004,
                                                      eigen_ratio_factor=0.0)), window_state, 1) == 0.004
     for off in (PcaFlowOptions(max_eigen_ratio=1.0), PcaFlowOptions(eigen_ratio_factor=0.0)):
