@@ -84,7 +84,8 @@ _NEWTON_MAX_STEPS = 64
 
 class PcaParams(NamedTuple):
     """:class:`~pcaflow.flow.options.PcaFlowOptions` as the device functions take them
-    (validated; each field the option of the same name, ``inlier_min_s`` in seconds)."""
+    (validated; each field the option of the same name, ``inlier_min_s`` in seconds, and
+    ``limit_by_bin`` made from two of them by :func:`limit_by_bin`)."""
 
     max_age_us: float
     time_scale_px_s: float
@@ -101,7 +102,6 @@ class PcaParams(NamedTuple):
     surface_refresh_us: float
     eigen_ratio_factor: float
     eigen_ratio_quantile: float
-    #: :func:`planarity_limit` for each quantile bin of the window (RATIO_BINS,)
     limit_by_bin: np.ndarray
 
 
