@@ -18,7 +18,7 @@ SUM_FASTMATH = {"reassoc", "contract"}
 #: Device functions that a kernel calls once or more per event are compiled with
 #: ``njit(inline="always")``: numba calls a separately compiled function through a pointer,
 #: with every array argument passed as its fields (data pointer, shape, strides, ...) and the
-#: tuple results through memory, which on the PCA kernel cost 13 % of its time (0.131-0.137
+#: tuple results through memory, which on the PCA kernel cost 11-13 % of its time (0.131-0.137
 #: -> 0.117-0.119 us/event inlined, same results). The price is compile time on a first run
 #: (numba copies the callee's IR into each call site), so functions whose own work dwarfs a
 #: call (the 49-cell consensus pass, the eigen-solve) stay separate.
