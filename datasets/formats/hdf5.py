@@ -211,9 +211,13 @@ class Hdf5Source(EventSource):
             if hi > INT64_MAX:
                 raise EventFileError(self.path, f"timestamp t + t_offset = {hi} us does not fit "
                                      f"int64 microseconds", position=self.position_of(start + i_hi))
-        return EventArray(t.astype(np.int64) + np.int64(self.t_offset),
-                          cols["x"].astype(np.uint16), cols["y"].astype(np.uint16),
-                          np.where(p > 0, 1, -1).astype(np.int8), self.width, self.height)
+        # the arrays are h5py's fresh reads: converted in place of copies where they can be
+        t = t.astype(np.int64, copy=False)
+        if self.t_offset:
+            t = t + np.int64(self.t_offset)
+        return EventArray(t, cols["x"].astype(np.uint16, copy=False),
+                          cols["y"].astype(np.uint16, copy=False),
+                          np.where(p > 0, np.int8(1), np.int8(-1)), self.width, self.height)
 
     def position_of(self, event_index: int) -> str:
         return f"events[{event_index}]"

@@ -8,6 +8,7 @@ trajectory files alike). Decimal seconds are converted to microseconds exactly f
 
 from __future__ import annotations
 
+import math
 import os
 import re
 from pathlib import Path
@@ -103,7 +104,7 @@ def parse_float(path, cell: str, lineno: int, col: int, name: str) -> float:
     except ValueError:
         raise TrajectoryError(path, f"column {col} ({name}): {cell!r} is not a number",
                               position=f"line {lineno}") from None
-    if not np.isfinite(v):
+    if not math.isfinite(v):
         raise TrajectoryError(path, f"column {col} ({name}): {cell!r} is not a finite number",
                               position=f"line {lineno}")
     return v
