@@ -116,10 +116,12 @@ def _flow_pass(seq, method, options, t_from, t_begin, t_end, progress=None):
     return parts, digests.get("start"), digests.get("end"), n
 
 
-def _write_flow(path: Path, width, height, method, parts_iter) -> tuple[int, int]:
+def _write_flow(path: Path, width, height, method, parts_iter, rows: int | None) -> tuple[int, int]:
+    """Write ``(events, columns)`` parts into the flow file ``path``; ``rows``: how many rows
+    they hold, where known (the writer then places its columns in one pass)."""
     writer_cls = datasets_module("flow_file").FlowFileWriter
     n = n_valid = 0
-    with writer_cls(path, width, height, method) as w:
+    with writer_cls(path, width, height, method, rows_hint=rows) as w:
         for events, cols in parts_iter:
             w.append(events, cols)
             n += len(events)
@@ -142,7 +144,8 @@ def run_flow_task(seq_path: str, job_dir: str, method: str, overrides: dict,
     seq = open_sequence(seq_path)
     t0 = time.monotonic()
     parts, _, _, n_read = _flow_pass(seq, method, options, None, None, None, progress)
-    n, n_valid = _write_flow(job / "flow.npz", seq.events.width, seq.events.height, method, parts)
+    n, n_valid = _write_flow(job / "flow.npz", seq.events.width, seq.events.height, method, parts,
+                             sum(len(ev) for ev, _ in parts))
     _write_flow_config(job, method, seq_path, options)
     return {"events": n, "flow_valid": n_valid, "flow_coverage": n_valid / n if n else 0.0,
             "wall_s": time.monotonic() - t0}
@@ -196,7 +199,8 @@ def flow_shard(seq_path: str, job_dir: str, method: str, overrides: dict, k: int
             np.savez(f, **_stack(parts, seq.events.width, seq.events.height))
     return {"k": k, "path": str(path), "start": d_start, "end": d_end, "warmup_us": warmup_us,
             "t_from": t_from, "events_read": n_read, "wall_s": time.monotonic() - t0,
-            "width": seq.events.width, "height": seq.events.height}
+            "width": seq.events.width, "height": seq.events.height,
+            "rows": sum(len(ev) for ev, _ in parts)}
 
 
 def _stack(parts, width, height) -> dict[str, np.ndarray]:
@@ -247,7 +251,9 @@ def merge_shards(seq_path: str, job_dir: str, method: str, overrides: dict, shar
             if part is not None:
                 yield part
 
-    n, n_valid = _write_flow(Path(job_dir) / "flow.npz", w, h, method, parts())
+    rows = [s.get("rows") for s in shards]
+    n, n_valid = _write_flow(Path(job_dir) / "flow.npz", w, h, method, parts(),
+                             None if None in rows else sum(rows))
     _write_flow_config(Path(job_dir), method, seq_path, options)
     for s in shards:
         Path(s["path"]).unlink(missing_ok=True)

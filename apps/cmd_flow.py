@@ -32,7 +32,8 @@ def add_parser(sub) -> None:
     p = sub.add_parser(
         "flow", help="per-event optical flow and lifetime (flow-only mode for debugging)",
         description="Estimate per-event normal flow (px/s) and lifetime (s) with one of the "
-        "methods below and write them to an .npz with one row per input event, in input order "
+        "methods below and write them to a flow file (.npz, or .h5: compressed) with one row per "
+        "input event, in input order "
         "(t_us, x, y, p, vx, vy, lifetime_s, valid, reason; vx_n, vy_n with a calibration). "
         "Methods: " + "; ".join(f"{k}: {v}" for k, v in METHOD_HELP.items()) + ". Every "
         "parameter of a method is an option below; --config reads them from TOML (tables named "
@@ -120,7 +121,8 @@ def run(args) -> int:
         if args.rerun:
             from pcaflow.vo.rerun_bridge import FlowRecording
             rec = stack.enter_context(FlowRecording(args.rerun))
-        w = stack.enter_context(open_flow_writer(out, src.width, src.height, method))
+        hint = src.count_bound() if out.suffix.lower() == ".npz" else None
+        w = stack.enter_context(open_flow_writer(out, src.width, src.height, method, hint))
         for chunk in run_flow(src, method, options=options, camera=camera,
                               chunk_events=args.chunk_events, progress=bar):
             w.append(chunk.events, chunk.columns())

@@ -38,7 +38,8 @@ def run_demo(outdir: Path, duration_s: float = 2.0, seed: int = 0, progress_fact
     flow_path = outdir / "flow_pca.npz"
     traj_path = outdir / "trajectory.txt"
     bar = progress_factory("flow + vo") if progress_factory else None
-    with FlowFileWriter(flow_path, seq.events.width, seq.events.height, "pca") as w:
+    with FlowFileWriter(flow_path, seq.events.width, seq.events.height, "pca",
+                        rows_hint=seq.events.count_bound()) as w:
         def write_flow(chunk):
             flow = with_normalized_flow(chunk.flow, chunk.events, seq.camera)
             w.append(chunk.events, FlowChunk(chunk.events, flow, chunk.method).columns())

@@ -250,6 +250,15 @@ class EventSource:
     def count(self) -> int:
         return sum(len(c) for c in self.chunks())
 
+    def count_bound(self) -> int | None:
+        """At least as many events as a full pass yields, where the file states it without
+        decoding its events (the length of HDF5 or MATLAB arrays, the lines of an ECD text, the
+        records of a Prophesee ``.dat``), else None. Repairs (``drop_off_sensor``) and skipped
+        lines make the pass shorter, never longer. Writers use it to place their columns
+        (:class:`~pcaflow.datasets.formats.flow_file.FlowFileWriter`)."""
+        n = getattr(self, "n_events", None)
+        return n if isinstance(n, int) and n >= 0 else None
+
     # -- checking ---------------------------------------------------------------------------
     def _checked_chunks(self, check_order: bool) -> Iterator[EventArray]:
         last_t = None
@@ -310,6 +319,9 @@ class ArraySource(EventSource):
 
     def _raw_chunks(self):
         yield from _split(self._events, self._chunk)
+
+    def count_bound(self) -> int:
+        return len(self._events)
 
 
 class TimeRange(EventSource):

@@ -96,7 +96,7 @@ def _readable(path: Path) -> str:
         elif name.endswith(".npz"):
             from pcaflow.datasets.formats.flow_file import read_flow_file
             cols = read_flow_file(path)
-            if not len(next(iter(cols.values()))):
+            if not len(cols["t_us"]):
                 return "no rows"
         elif name.endswith((".h5", ".hdf5")):
             from pcaflow.datasets import open_events

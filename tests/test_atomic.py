@@ -127,7 +127,7 @@ def test_signal_during_flow_removes_temporaries(shared_data, tmp_path, sig):
                              "--out", str(out), "--chunk-events", "500"],
                             stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 60
-    while not list(tmp_path.glob(".flowcols.*")) and time.monotonic() < deadline:
+    while not list(tmp_path.glob(".*")) and time.monotonic() < deadline:
         time.sleep(0.01)
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=60)

@@ -4,10 +4,12 @@ streams in bounded memory, appears atomically, and a corrupt file is one clear e
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 import time
 import tracemalloc
+import zipfile
 
 import h5py
 import numpy as np
@@ -15,8 +17,8 @@ import pytest
 
 from pcaflow.datasets import open_sequence, read_events
 from pcaflow.datasets.events import EventArray
-from pcaflow.datasets.formats.flow_file import (iter_flow_file, open_flow_writer, read_flow_file,
-                                                read_flow_npz)
+from pcaflow.datasets.formats.flow_file import (FlowFileWriter, iter_flow_file, open_flow_writer,
+                                                read_flow_file, read_flow_npz)
 from pcaflow.datasets.formats.flow_file_h5 import FLOAT32_COLUMNS, FlowH5Writer
 from pcaflow.errors import ConfigError, EventFileError
 from pcaflow.flow.run import run_flow
@@ -179,34 +181,97 @@ def test_h5_writer_streams_in_bounded_memory(tmp_path):
 
 
 def _leftovers(folder):
-    return sorted(p.name for p in folder.iterdir() if p.name.endswith(".part"))
+    return sorted(p.name for p in folder.iterdir() if p.name.startswith("."))
 
 
-def test_h5_writer_is_atomic_and_removes_leftovers(tmp_path):
-    path = tmp_path / "f.h5"
+@pytest.mark.parametrize("name, hint", [("f.h5", None), ("f.npz", None), ("f.npz", 1000),
+                                        ("f.npz", 300)])
+def test_flow_writers_are_atomic_and_remove_leftovers(tmp_path, name, hint):
+    """An exception while writing (or a wrong column) leaves the old file and no temporary,
+    for the HDF5 writer and the ``.npz`` writer in each of its modes (columns placed by a
+    hint, spilled past it, in scratch files without one)."""
+    path = tmp_path / name
     path.write_bytes(b"old")
     with pytest.raises(RuntimeError, match="boom"):
-        with FlowH5Writer(path, 240, 180, "pca") as w:
-            w.append(*_synthetic_chunk(0, 1000))
+        with open_flow_writer(path, 240, 180, "pca", hint) as w:
+            w.append(*_synthetic_chunk(0, 500))
+            w.append(*_synthetic_chunk(1, 500))
             assert _leftovers(tmp_path)          # the temporary exists while writing
             raise RuntimeError("boom")
     assert path.read_bytes() == b"old" and _leftovers(tmp_path) == []
     # a wrong column mid-stream is an error and leaves nothing either
     with pytest.raises(ValueError, match="appear in some chunks"):
-        with FlowH5Writer(path, 240, 180, "pca") as w:
+        with open_flow_writer(path, 240, 180, "pca", hint) as w:
             ev, cols = _synthetic_chunk(0, 100)
             w.append(ev, cols)
             w.append(ev, {k: v for k, v in cols.items() if k != "t_ref_us"})
     assert path.read_bytes() == b"old" and _leftovers(tmp_path) == []
     # what a killed run left behind is removed by the next writer into the same folder
-    stale = tmp_path / ".f.h5.abcdefgh.part"
+    stale = tmp_path / f".{name}.abcdefgh.part"
     stale.write_bytes(b"partial")
     old = time.time() - 60
     os.utime(stale, (old, old))
-    with FlowH5Writer(path, 240, 180, "pca") as w:
+    with open_flow_writer(path, 240, 180, "pca", hint) as w:
         w.append(*_synthetic_chunk(0, 1000))
     assert not stale.exists() and _leftovers(tmp_path) == []
     assert len(read_flow_file(path)["t_us"]) == 1000
+
+
+def _members(path):
+    """Name, header offset, size and bytes of every member of a zip."""
+    with zipfile.ZipFile(path) as z:
+        assert z.testzip() is None                       # every CRC checks
+        return [(i.filename, i.header_offset, i.file_size, z.read(i)) for i in z.infolist()]
+
+
+@pytest.mark.parametrize("hint", [None, 3, 2507, 2500, 2400, 2499])
+def test_npz_writer_gives_one_file_however_its_columns_went(tmp_path, hint):
+    """With the exact row count, a count above it (the columns move together at the end),
+    below it (they spill to scratch files mid-stream) or none (scratch files from the start):
+    the same members at the same places, holding what ``numpy.savez`` holds; ``unzip`` and
+    ``np.load`` read it."""
+    chunks = [_synthetic_chunk(0, 1000), _synthetic_chunk(1, 0), _synthetic_chunk(2, 1500)]
+    ref_path, path = tmp_path / "ref.npz", tmp_path / "f.npz"
+    with FlowFileWriter(ref_path, 240, 180, "pca", rows_hint=2500) as w:
+        for c in chunks:
+            w.append(*c)
+    with FlowFileWriter(path, 240, 180, "pca", rows_hint=hint) as w:
+        for c in chunks:
+            w.append(*c)
+    assert _members(path) == _members(ref_path)
+    got = read_flow_npz(path)
+    cols = {"t_us": np.concatenate([ev.t for ev, _ in chunks]),
+            "x": np.concatenate([ev.x for ev, _ in chunks]),
+            "p": np.concatenate([ev.p for ev, _ in chunks])}
+    for k in _synthetic_chunk(0, 1)[1]:
+        cols[k] = np.concatenate([c[k] for _, c in chunks])
+    for k, v in cols.items():
+        assert got[k].dtype == v.dtype and np.array_equal(got[k], v, equal_nan=v.dtype.kind == "f"), k
+    assert str(got["method"]) == "pca" and int(got["width"]) == 240 and int(got["height"]) == 180
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["f.npz", "ref.npz"]
+    if shutil.which("unzip"):
+        out = subprocess.run(["unzip", "-t", str(path)], capture_output=True, text=True)
+        assert out.returncode == 0 and "No errors detected" in out.stdout, out.stdout
+
+
+def test_count_bound_of_the_sources(tmp_path):
+    """``count_bound``: the lines of an ECD text (a last line without its newline too, blank
+    lines counted), None inside a zip; the length of HDF5 events; never below the events
+    read."""
+    (tmp_path / "a").mkdir()
+    (tmp_path / "a" / "events.txt").write_text("0.1 1 2 1\n0.2 3 4 0\n\n0.3 5 6 1")
+    src = open_sequence(tmp_path / "a").events
+    assert src.count_bound() == 4 and src.count() == 3
+    (tmp_path / "b").mkdir()
+    (tmp_path / "b" / "events.txt").write_text("0.1 1 2 1\n0.2 3 4 0\n")
+    assert open_sequence(tmp_path / "b").events.count_bound() == 2
+    with zipfile.ZipFile(tmp_path / "c.zip", "w") as z:
+        z.writestr("events.txt", "0.1 1 2 1\n")
+    assert open_sequence(tmp_path / "c.zip").events.count_bound() is None
+    from pcaflow.datasets.formats.hdf5 import write_h5
+    write_h5(tmp_path / "d.h5", open_sequence(tmp_path / "a").events)
+    src = open_sequence(tmp_path / "d.h5").events
+    assert src.count_bound() == src.count() == 3
 
 
 def test_corrupt_h5_flow_file_is_one_clear_error(tmp_path):

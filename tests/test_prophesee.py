@@ -123,7 +123,7 @@ def test_evt2_sample_count_and_time(shared_data):
     assert src.metadata()["header"]["evt"] == "2.0"
 
 
-def test_ncars_dat_header_and_events(shared_data):
+def test_ncars_dat_header_and_events(shared_data, tmp_path):
     path = shared_data / "prophesee" / "ncars_sample.dat"
     header = read_header(path)
     assert header.fields["Version"] == "2"
@@ -139,6 +139,13 @@ def test_ncars_dat_header_and_events(shared_data):
     assert ev.t[0] >= 0 and ev.duration_us <= 100_000   # N-CARS samples last 100 ms
     assert ev.x.max() < 120 and ev.y.max() < 100
     assert set(np.unique(ev.p)) == {-1, 1}
+    # the flow writer's bound: one event per 8-byte record, a cut last record counted whole
+    assert src.count_bound() == 2009
+    cut = tmp_path / "cut.dat"
+    cut.write_bytes(path.read_bytes()[:-3])
+    assert open_events(cut, width=120, height=100).count_bound() == 2009
+    assert open_events(path, width=120, height=100, drop_off_sensor=True).count_bound() >= 2009
+    assert open_events(shared_data / "prophesee" / "evt3_sample.raw").count_bound() is None
 
 
 @pytest.mark.parametrize("name,encoding,size", [("evt3_sample.raw", "evt3", EVT3_SIZE),

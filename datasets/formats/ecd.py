@@ -122,6 +122,23 @@ class EcdTextSource(EventSource):
         return EventArray(t[:n].copy(), x[:n].copy(), y[:n].copy(), p[:n].copy(),
                           self.width, self.height), lines
 
+    def count_bound(self) -> int | None:
+        """The lines of a plain ``events.txt`` (one pass over its bytes; blank and comment
+        lines count too); None for a zip member, which only decompressing would count."""
+        if self._member is not None:
+            return None
+        lines = 0
+        last = b"\n"
+        buf = bytearray(self.block_bytes)
+        try:
+            with open(self.path, "rb", buffering=0) as f:
+                while n := f.readinto(buf):
+                    lines += buf.count(b"\n", 0, n)
+                    last = buf[n - 1:n]
+        except OSError as exc:
+            raise EventFileError(self.path, f"read failed ({relayed(exc)})") from exc
+        return lines + (last != b"\n")
+
     def position_of(self, event_index: int) -> str:
         # Data lines are consecutive within a block except for skipped blank/comment lines,
         # so the line is exact when the file has none of those (the ECD layout).

@@ -7,11 +7,15 @@ One row per input event, in input order: ``t_us`` (int64), ``x``, ``y`` (uint16)
 describes); for ``pca`` also ``planarity`` (float64, ``l_min / l_mid`` of its planarity
 test, NaN where no fit reached it). Scalars ``width``, ``height`` and ``method`` (string).
 
-The writer streams: columns go chunk by chunk to temporary files in a ``.flowcols.XXXXXXXX/``
-folder beside the output, and the ``.npz`` (a zip of ``.npy`` members, as ``numpy.savez``
-writes it) is assembled at the end, so memory stays bounded for any stream length; the final
-file appears atomically. The column folder is removed on every exit path Python sees; one left
-by a killed run is removed by the next writer in the same folder (:mod:`pcaflow.atomic`).
+The ``.npz`` is a zip of ``.npy`` members, one per column, as ``numpy.savez`` writes it. The
+writer streams, so memory stays bounded for any stream length: where the source states how
+many events it holds (HDF5, MATLAB, the lines of an ECD text, the records of a Prophesee
+``.dat``), each column's rows go straight to their place in the final file
+(:mod:`.zip_stored` writes the archive around them); otherwise they go chunk by chunk to files
+in a ``.flowcols.XXXXXXXX/`` folder beside the output and are copied into the ``.npz`` at the
+end. The final file appears atomically. The column folder is removed on every exit path
+Python sees; one left by a killed run is removed by the next writer in the same folder
+(:mod:`pcaflow.atomic`).
 
 ``FILE.h5`` holds the same columns in the same order, compressed, with the float64 flow
 columns rounded to float32 (:mod:`pcaflow.datasets.formats.flow_file_h5`).
@@ -22,14 +26,16 @@ whole, :func:`iter_flow_file` streams either chunk by chunk.
 from __future__ import annotations
 
 import contextlib
+import io
 import os
-import shutil
 import zipfile
+import zlib
 from collections.abc import Iterator
 
 import numpy as np
 
 from pcaflow.atomic import atomic_path, scratch_dir
+from pcaflow.datasets.formats import zip_stored
 from pcaflow.datasets.events import EventArray
 from pcaflow.errors import ConfigError, EventFileError
 
@@ -45,61 +51,151 @@ READ_CHUNK_ROWS = 1_000_000
 class FlowFileWriter:
     """Append events and their flow columns chunk by chunk; :meth:`close` writes the file.
 
-    Use as a context manager: on an exception nothing is left under ``path``.
+    ``rows_hint``: at least as many rows as will be appended, when the source states it
+    (:meth:`~pcaflow.datasets.events.EventSource.count_bound`). Each column's rows are then
+    written once, straight to their place in the final ``.npz`` (room for ``rows_hint`` rows
+    each; where fewer come, :meth:`close` moves the columns together). Without a hint, or once
+    more rows come than it said, the columns go to files of a scratch folder beside the output
+    and :meth:`close` copies them into place: a second write of every byte. Use as a context
+    manager: on an exception nothing is left under ``path``.
     """
 
-    def __init__(self, path, width: int, height: int, method: str):
+    def __init__(self, path, width: int, height: int, method: str,
+                 rows_hint: int | None = None):
         self.path = os.fspath(path)
         self.scalars = {"width": np.array(width), "height": np.array(height),
                         "method": np.array(method)}
-        self._scratch = contextlib.ExitStack()
-        self._dir = os.fspath(self._scratch.enter_context(
-            scratch_dir(os.path.dirname(os.path.abspath(self.path)), ".flowcols.")))
-        self._files: dict[str, tuple] = {}   # name -> (file, dtype)
         self.rows = 0
+        self._capacity = int(rows_hint) if rows_hint is not None and rows_hint > 0 else None
+        self._dtypes: dict[str, np.dtype] = {}
+        self._placed: dict[str, int] = {}     # name -> offset of its first row in the file
+        self._crc: dict[str, int] = {}        # name -> CRC-32 of its member so far (placed)
+        self._spilled: dict[str, object] = {}  # name -> scratch file of its rows
+        self._stack = contextlib.ExitStack()
+        try:
+            tmp = self._stack.enter_context(atomic_path(self.path))
+            self._fd = os.open(tmp, os.O_RDWR)
+            self._stack.callback(os.close, self._fd)
+        except BaseException as exc:
+            self._abort(exc)
+            raise
 
     def append(self, events: EventArray, columns: dict[str, np.ndarray]) -> None:
         cols = {"t_us": events.t, "x": events.x, "y": events.y, "p": events.p, **columns}
         for k, v in cols.items():
-            if len(v) != len(events):
-                raise ValueError(f"flow column {k} has {len(v)} rows, the chunk has {len(events)}")
-            v = np.ascontiguousarray(v)
-            if k not in self._files:
-                if self.rows:
-                    raise ValueError(f"column {k} appeared after {self.rows} rows")
-                self._files[k] = (open(os.path.join(self._dir, k), "wb"), v.dtype)
-            f, dtype = self._files[k]
-            if v.dtype != dtype:
-                raise ValueError(f"column {k} changed dtype from {dtype} to {v.dtype}")
-            f.write(v.data)   # the contiguous buffer itself: no bytes copy
+            v = cols[k] = np.ascontiguousarray(v)
+            if v.ndim != 1 or len(v) != len(events):
+                raise ValueError(f"flow column {k} has shape {v.shape}, the chunk has "
+                                 f"{len(events)} rows")
+            if k in self._dtypes and v.dtype != self._dtypes[k]:
+                raise ValueError(f"column {k} changed dtype from {self._dtypes[k]} to {v.dtype}")
+        if self._dtypes and set(cols) != set(self._dtypes):
+            raise ValueError(f"columns {sorted(set(cols) ^ set(self._dtypes))} appear in some "
+                             f"chunks only (after {self.rows} rows)")
+        try:
+            if not self._dtypes:
+                self._dtypes = {k: v.dtype for k, v in cols.items()}
+                if self._capacity is not None:
+                    headers, starts, _ = self._layout(self._capacity)
+                    self._placed = dict(zip(cols, starts))
+                    self._crc = {k: zlib.crc32(h) for k, h in zip(cols, headers)}
+            if self._placed and self.rows + len(events) > self._capacity:
+                self._spill()
+            for k, v in cols.items():
+                raw = v.view(np.uint8)
+                if self._placed:
+                    self._crc[k] = zlib.crc32(raw, self._crc[k])
+                    zip_stored.pwrite_all(self._fd, raw, self._placed[k] + self.rows * v.dtype.itemsize)
+                else:
+                    self._spill_file(k).write(raw)
+        except BaseException as exc:
+            self._abort(exc)
+            raise
         self.rows += len(events)
+
+    def _scalar_members(self) -> list[tuple[str, bytes]]:
+        out = []
+        for k, v in self.scalars.items():
+            buf = io.BytesIO()
+            np.lib.format.write_array(buf, v)
+            out.append((f"{k}.npy", buf.getvalue()))
+        return out
+
+    def _layout(self, rows: int) -> tuple[list[bytes], list[int], int]:
+        """For ``rows`` rows: the ``.npy`` header of each column, where its first row goes, and
+        where the columns end. The scalars come first, then the columns in order, each a member
+        (local header, ``.npy`` header, rows), as ``numpy.savez`` orders them."""
+        headers, starts = [], []
+        at = sum(zip_stored.local_header_bytes(name) + len(data)
+                 for name, data in self._scalar_members())
+        for k, dtype in self._dtypes.items():
+            buf = io.BytesIO()
+            np.lib.format.write_array_header_1_0(
+                buf, {"descr": np.lib.format.dtype_to_descr(dtype), "fortran_order": False,
+                      "shape": (rows,)})
+            headers.append(buf.getvalue())
+            at += zip_stored.local_header_bytes(f"{k}.npy") + len(headers[-1])
+            starts.append(at)
+            at += rows * dtype.itemsize
+        return headers, starts, at
+
+    def _spill_file(self, k: str):
+        if k not in self._spilled:
+            if not self._spilled:
+                self._dir = os.fspath(self._stack.enter_context(
+                    scratch_dir(os.path.dirname(os.path.abspath(self.path)), ".flowcols.")))
+            self._spilled[k] = self._stack.enter_context(open(os.path.join(self._dir, k), "w+b"))
+        return self._spilled[k]
+
+    def _spill(self) -> None:
+        """More rows than the hint said: the rows placed so far move to the scratch files."""
+        for k, dtype in self._dtypes.items():
+            f = self._spill_file(k)
+            f.flush()
+            _copy_range(self._fd, self._placed[k], f.fileno(), f.tell(), self.rows * dtype.itemsize)
+            f.seek(0, os.SEEK_END)
+        self._placed = {}
 
     def close(self) -> None:
         try:
             self._write()
-        finally:
-            self._cleanup()
+        except BaseException as exc:
+            self._abort(exc)
+            raise
+        self._stack.close()
 
     def _write(self) -> None:
-        for f, _ in self._files.values():
-            f.close()
-        with atomic_path(self.path) as tmp:
-            with zipfile.ZipFile(tmp, "w", zipfile.ZIP_STORED, allowZip64=True) as z:
-                for k, v in self.scalars.items():
-                    with z.open(f"{k}.npy", "w") as m:
-                        np.lib.format.write_array(m, v)
-                for k, (_, dtype) in self._files.items():
-                    with z.open(f"{k}.npy", "w", force_zip64=True) as m:
-                        np.lib.format.write_array_header_1_0(
-                            m, {"descr": np.lib.format.dtype_to_descr(dtype),
-                                "fortran_order": False, "shape": (self.rows,)})
-                        with open(os.path.join(self._dir, k), "rb") as f:
-                            shutil.copyfileobj(f, m, 1 << 20)
+        headers, starts, end = self._layout(self.rows)
+        exact = bool(self._placed) and self.rows == self._capacity
+        members = []
+        at = 0
+        for name, data in self._scalar_members():
+            members.append(zip_stored.Member(name, at, len(data), zlib.crc32(data)))
+            at += zip_stored.local_header_bytes(name)
+            zip_stored.pwrite_all(self._fd, data, at)
+            at += len(data)
+        for (k, dtype), header, start in zip(self._dtypes.items(), headers, starts):
+            size = self.rows * dtype.itemsize
+            if exact:
+                crc = self._crc[k]
+            elif self._placed:
+                # fewer rows than the hint: the columns move together (a column's new start
+                # is never after its placed one, so the forward copy is safe)
+                crc = _copy_range(self._fd, self._placed[k], self._fd, start, size,
+                                  zlib.crc32(header))
+            else:
+                f = self._spilled[k]
+                f.flush()
+                crc = _copy_range(f.fileno(), 0, self._fd, start, size, zlib.crc32(header))
+            zip_stored.pwrite_all(self._fd, header, start - len(header))
+            name = f"{k}.npy"
+            offset = start - len(header) - zip_stored.local_header_bytes(name)
+            members.append(zip_stored.Member(name, offset, len(header) + size, crc))
+        os.ftruncate(self._fd, zip_stored.write_structure(self._fd, members, end))
 
-    def _cleanup(self) -> None:
-        for f, _ in self._files.values():
-            f.close()
-        self._scratch.close()
+    def _abort(self, exc: BaseException) -> None:
+        # closes the files, then atomic_path removes the temporary (it sees the exception)
+        self._stack.__exit__(type(exc), exc, exc.__traceback__)
 
     def __enter__(self):
         return self
@@ -108,8 +204,30 @@ class FlowFileWriter:
         if exc_type is None:
             self.close()
         else:
-            self._cleanup()
+            self._stack.__exit__(exc_type, exc, tb)
         return False
+
+
+#: Bytes per read of :func:`_copy_range`.
+_COPY_BYTES = 16 << 20
+
+
+def _copy_range(src: int, src_offset: int, dst: int, dst_offset: int, size: int,
+                crc: int = 0) -> int:
+    """Copy ``size`` bytes between file descriptors (front to back: safe within one file
+    when ``dst_offset <= src_offset``; nothing is written where source and destination are
+    the same bytes) and return the CRC-32 of the bytes, continued from ``crc``."""
+    same = src == dst and src_offset == dst_offset
+    done = 0
+    while done < size:
+        block = os.pread(src, min(_COPY_BYTES, size - done), src_offset + done)
+        if not block:
+            raise OSError(f"unexpected end of file at byte {src_offset + done} of a flow column")
+        crc = zlib.crc32(block, crc)
+        if not same:
+            zip_stored.pwrite_all(dst, block, dst_offset + done)
+        done += len(block)
+    return crc
 
 
 def read_flow_npz(path) -> dict[str, np.ndarray]:
@@ -136,14 +254,14 @@ def _suffix(path) -> str:
     return suffix
 
 
-def open_flow_writer(path, width: int, height: int, method: str):
-    """The flow writer for ``path``'s suffix: :class:`FlowFileWriter` for ``.npz``,
-    :class:`~pcaflow.datasets.formats.flow_file_h5.FlowH5Writer` for ``.h5``; a ConfigError for
-    any other suffix."""
+def open_flow_writer(path, width: int, height: int, method: str, rows_hint: int | None = None):
+    """The flow writer for ``path``'s suffix: :class:`FlowFileWriter` for ``.npz`` (with
+    ``rows_hint``, see there), :class:`~pcaflow.datasets.formats.flow_file_h5.FlowH5Writer` for
+    ``.h5`` (which needs no hint); a ConfigError for any other suffix."""
     if _suffix(path) == ".h5":
         from pcaflow.datasets.formats.flow_file_h5 import FlowH5Writer
         return FlowH5Writer(path, width, height, method)
-    return FlowFileWriter(path, width, height, method)
+    return FlowFileWriter(path, width, height, method, rows_hint)
 
 
 class _NpzColumns:

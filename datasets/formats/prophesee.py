@@ -413,6 +413,11 @@ class PropheseeDatSource(_PropheseeSource):
                          drop_off_sensor=drop_off_sensor, block_bytes=block_bytes,
                          chunk_events=chunk_events)
 
+    def count_bound(self) -> int:
+        """The 8-byte records after the header, each at most one event (a cut last record
+        counted whole)."""
+        return -(-max(os.path.getsize(self.path) - self.data_offset, 0) // 8)
+
     def metadata(self) -> dict[str, Any]:
         meta = super().metadata()
         meta.update(dat_version=self.version, event_size=self.event_size,
