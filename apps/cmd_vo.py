@@ -149,6 +149,12 @@ def run(args) -> int:
         note(args, f"scene model checked: {result.scene_check}")
     if result.imu is None:
         note(args, f"IMU not fused: {result.imu_status}")
+    if cfg["vo"].gyro_prior_sigma_rad_s > 0 and (seq.imu is None or not len(seq.imu)):
+        note(args, "pcaflow: warning: vo.gyro_prior_sigma_rad_s is set but the sequence has no "
+                   "IMU: the general windows were solved without a gyro prior")
+    elif cfg["vo"].gyro_prior_sigma_rad_s > 0 and result.solver != "general":
+        note(args, f"vo.gyro_prior_sigma_rad_s applies to the general solver only; this run used "
+                   f"the {result.solver} one")
     if result.chi2_ratio > cfg["vo"].max_chi2_ratio:
         note(args, f"pcaflow: warning: the windows' relative poses disagree with each other "
                    f"{result.chi2_ratio:.1f}x more than their covariances allow (median over "

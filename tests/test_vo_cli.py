@@ -95,6 +95,26 @@ def test_vo_without_calibration_is_a_clear_error(tmp_path, sim_dir):
     assert not (tmp_path / "t.txt").exists()
 
 
+def test_vo_refuses_a_bad_depth_map_length(tmp_path, sim_dir):
+    res = pcaflow("vo", sim_dir, "--out", tmp_path / "t.txt", "--vo-depth-map-windows", "0",
+                  check=False)
+    assert res.returncode == 2 and "depth_map_windows" in res.stderr
+    assert "an integer >= 1" in res.stderr and "Traceback" not in res.stderr
+    assert not (tmp_path / "t.txt").exists()
+
+
+def test_vo_says_when_the_gyro_prior_has_no_imu(tmp_path, sim_dir):
+    import shutil
+    for name in ("events.txt", "calib.txt"):
+        shutil.copy(sim_dir / name, tmp_path / name)
+    res = pcaflow("vo", tmp_path, "--out", tmp_path / "t.txt", "--vo-solver", "general",
+                  "--vo-gyro-prior-sigma-rad-s", "0.01")
+    assert "vo.gyro_prior_sigma_rad_s is set but the sequence has no IMU" in res.stderr
+    res = pcaflow("vo", sim_dir, "--out", tmp_path / "p.txt", "--vo-solver", "planar",
+                  "--vo-gyro-prior-sigma-rad-s", "0.01")
+    assert "applies to the general solver only; this run used the planar one" in res.stderr
+
+
 @pytest.mark.parametrize("name", ["boxes_rotation", "poster_rotation", "dynamic_rotation"])
 def test_vo_rotation_on_real_windows_gives_plausible_rates(shared_data, tmp_path, name):
     out = tmp_path / "t.txt"

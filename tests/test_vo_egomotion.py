@@ -489,6 +489,69 @@ def test_general_prior_direction_is_a_candidate_not_a_bound():
     assert _angle_deg(est.translation_direction, T_DIR) < 1.5
     assert _angle_deg(est.translation_direction, free.translation_direction) < 0.1
 
+def test_general_omega_prior_weighs_as_a_measurement():
+    """The gyro-style prior on omega: exact data and an exact prior agree; a prior far tighter
+    than the events' noise fixes omega at its value, a far looser one changes nothing; the
+    covariance stays the events' own."""
+    rng = np.random.default_rng(30)
+    x, y, rho = _random_depth_points(rng, 4000)
+    d = mf.synthetic_normal_flow(rng, x, y, rho, V, OMEGA)
+    free = _run(d, _opts("general"))
+    exact = _run(d, _opts("general"), prior=MotionPrior(omega_rad_s=OMEGA, omega_sigma_rad_s=0.01))
+    assert exact.valid and np.abs(exact.omega_rad_s - OMEGA).max() < 1e-6    # measured 9e-8
+    assert _angle_deg(exact.v, T_DIR) < 1e-3
+    w = OMEGA + np.array([0.1, -0.05, 0.02])
+    tight = _run(d, _opts("general"), prior=MotionPrior(omega_rad_s=w, omega_sigma_rad_s=1e-6))
+    assert np.abs(tight.omega_rad_s - w).max() < 1e-6                       # measured 3e-8
+    loose = _run(d, _opts("general"), prior=MotionPrior(omega_rad_s=w, omega_sigma_rad_s=1e3))
+    assert np.abs(loose.omega_rad_s - free.omega_rad_s).max() < 1e-6        # measured 3e-9
+    # on noisy flow a tight prior at the events' own estimate moves nothing, and the
+    # covariance stays the events' own (the prior's information is not in it)
+    noisy = mf.synthetic_normal_flow(np.random.default_rng(31), x, y, rho, V, OMEGA, **NOISE)
+    own = _run(noisy, _opts("general"))
+    same = _run(noisy, _opts("general"),
+                prior=MotionPrior(omega_rad_s=own.omega_rad_s, omega_sigma_rad_s=1e-6))
+    assert np.abs(same.omega_rad_s - own.omega_rad_s).max() < 1e-9
+    corr = np.sqrt(np.outer(np.diag(own.covariance), np.diag(own.covariance)))
+    assert np.abs(same.covariance - own.covariance).max() < 1e-3 * corr.max()  # measured 5e-5
+    c, b = mf.normal_flow_rows(x, y, *(np.stack([d.vx_n, d.vy_n]) /
+                                      np.hypot(d.vx_n, d.vy_n)))
+    m = np.hypot(d.vx_n, d.vy_n)
+    cell = np.unique(grid_cell_keys(x, y, 0.1), return_inverse=True)[1]
+    for bad in [(np.zeros(2), 0.01), (np.zeros(3), 0.0), (np.full(3, np.nan), 0.01)]:
+        with pytest.raises(ValueError, match="omega_prior"):
+            S.solve_general(c, b, m, cell, int(cell.max()) + 1, _opts("general"),
+                            omega_prior=bad)
+
+
+def test_general_omega_prior_resolves_translation_against_rotation():
+    """A lateral translation against a rotation about the perpendicular axis: with free cell
+    depths their fields differ only in the field of view's second-order terms, so noisy flow
+    trades one for the other. A gyro-like prior (0.01 rad/s, the rate it is given off by about
+    that) halves the omega error, window by window."""
+    v_lat, om = np.array([1.0, 0.2, 0.1]), np.array([0.1, -0.6, 0.2])
+    free, held, t_free, t_held = [], [], [], []
+    for k in range(8):
+        rng = np.random.default_rng(40 + k)
+        x, y, rho = _random_depth_points(rng, 3000)
+        d = mf.synthetic_normal_flow(rng, x, y, rho, v_lat, om, magnitude_noise=0.1,
+                                     direction_noise_rad=0.05, outlier_fraction=0.1)
+        f = _run(d, _opts("general"))
+        p = _run(d, _opts("general"), prior=MotionPrior(omega_rad_s=om + rng.normal(0, 0.01, 3),
+                                                        omega_sigma_rad_s=0.01))
+        assert f.valid and p.valid
+        free.append(np.linalg.norm(f.omega_rad_s - om))
+        held.append(np.linalg.norm(p.omega_rad_s - om))
+        t_free.append(_angle_deg(f.v, v_lat))
+        t_held.append(_angle_deg(p.v, v_lat))
+    free, held = np.array(free), np.array(held)
+    # measured: free 0.013-0.040 rad/s (mean 0.027), with the prior 0.004-0.020 (mean 0.012);
+    # translation direction free 0.2-5.4 deg, with the prior 0.3-3.8
+    assert np.all(held < free)
+    assert held.mean() < 0.6 * free.mean()
+    assert np.mean(t_held) < np.mean(t_free)
+
+
 @pytest.mark.slow
 def test_general_covariance_monte_carlo():
     rng = np.random.default_rng(14)
@@ -628,6 +691,30 @@ def test_bad_options_raise_config_error(bad):
                         EgoMotionOptions(**bad))
 
 
+def test_depth_scale_tracker_map_holds_the_last_windows():
+    """The map that carries the scale holds the inlier points of the last ``map_windows`` valid
+    windows, moved to the newest window's middle; 1 keeps the last window's only."""
+    for map_windows in (1, 3):
+        rng = np.random.default_rng(15)
+        tracker = DepthScaleTracker(map_windows=map_windows)
+        own = []
+        for k, (d, _, _) in enumerate(_box_sequence(rng, 6, 0.04)):
+            est = tracker.update(d.xn, d.yn, d.vx_n, d.vy_n, d.t_us)
+            assert est.valid, est.detail
+            rho = est.cells.inverse_depth
+            own.append(len(tracker._map_points(d.xn, d.yn, est, rho)))
+            X, age, t_map = tracker._map
+            assert t_map == est.t_mid_us
+            assert age.max() == min(k, map_windows - 1)
+            counts = np.bincount(age, minlength=map_windows)
+            # the newest window's points all; older ones as far as they stay in front
+            assert counts[0] == own[-1]
+            for a in range(1, min(k, map_windows - 1) + 1):
+                assert 0.9 * own[-1 - a] <= counts[a] <= own[-1 - a]
+            # each point at its own image ray: in front of the camera, finite
+            assert np.all(np.isfinite(X)) and np.all(X[:, 2] > 0)
+
+
 def test_bad_arrays_and_tracker_arguments():
     with pytest.raises(ValueError, match="one length"):
         estimate_window(np.zeros(3), np.zeros(4), np.ones(3), np.ones(3), np.zeros(3))
@@ -638,6 +725,9 @@ def test_bad_arrays_and_tracker_arguments():
         PlanarTracker(distance=-1.0)
     with pytest.raises(ConfigError):
         DepthScaleTracker(initial_speed=0.0)
+    for bad in (0, 2.5, True):
+        with pytest.raises(ConfigError, match="map_windows"):
+            DepthScaleTracker(map_windows=bad)
 
 
 def test_caller_cell_ids_are_used():

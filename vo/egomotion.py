@@ -186,10 +186,16 @@ class EgoMotionOptions:
 @dataclasses.dataclass(frozen=True)
 class MotionPrior:
     """What is known before a window: a translation direction (unit, camera frame) to search
-    around, and/or a plane normal (camera frame) that orders the planar candidates."""
+    around, and/or a plane normal (camera frame) that orders the planar candidates, and/or an
+    angular velocity ``omega_rad_s`` (camera frame, e.g. the gyro's mean rate over the window)
+    with standard deviation ``omega_sigma_rad_s`` per axis, which the general solver adds to
+    its cost as a quadratic prior (``solve_general``'s ``omega_prior``; the other solvers do not
+    use it)."""
 
     translation_direction: np.ndarray | None = None
     plane_normal: np.ndarray | None = None
+    omega_rad_s: np.ndarray | None = None
+    omega_sigma_rad_s: float | None = None
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -373,7 +379,10 @@ def estimate_window(xn, yn, vx_n, vy_n, t_us, options: EgoMotionOptions | None =
     if opts.omega_rate:     # omega at the estimate's t_mid_us
         t0, t1 = _bounds(t)
         tau = (t[idx].astype(float) - 0.5 * (t0 + t1)) * 1e-6
-    fit = S.solve_general(c, b, m, inv, len(ukeys), opts, prior_t, tau)
+    omega_prior = None
+    if prior is not None and prior.omega_rad_s is not None:
+        omega_prior = (np.asarray(prior.omega_rad_s, float), float(prior.omega_sigma_rad_s))
+    fit = S.solve_general(c, b, m, inv, len(ukeys), opts, prior_t, tau, omega_prior)
     cx = np.bincount(inv, weights=x, minlength=len(ukeys)) / counts
     cy = np.bincount(inv, weights=y, minlength=len(ukeys)) / counts
     depths = CellDepths(ukeys, cx, cy, counts, fit.sigma_cells, fit.active)
@@ -749,13 +758,17 @@ class DepthScaleTracker:
 
     The general solver gives per window a unit translation direction ``t`` and per depth cell
     ``sigma_j = rho_j |v|`` (1/s). The tracker keeps an inverse-depth map: one 3-D point per
-    inlier event of the last window in a cell with positive depth, at the event's image position
-    with its cell's ``rho_j = sigma_j / speed``, in the camera frame at that window's middle
-    (points at every event, not one per cell centroid: a new cell then averages the old map
-    over its own area, whereas cell centroids, moved away from the focus of expansion, sample
-    each new cell off-centre and bias the speed by ~1 % per window on slanted walls). For a new
-    window it moves the map to the new window middle with the last twist (constant velocity),
-    projects it into the new window's cells (grid of ``cell_size_n``), and takes the speed
+    inlier event of each of the last ``map_windows`` valid windows in a cell with positive
+    depth, at the event's image position with its cell's ``rho_j = sigma_j / speed``, in the
+    camera frame at the last window's middle (points at every event, not one per cell centroid:
+    a new cell then averages the old map over its own area, whereas cell centroids, moved away
+    from the focus of expansion, sample each new cell off-centre and bias the speed by ~1 % per
+    window on slanted walls). The points of several windows make the scale a reference to all
+    of them rather than a chain of one window to the next, whose few-event windows (under
+    ~1,500 events) step the scale by up to 30-40 % (docs/algorithms.md, "Scale across
+    windows"). For a new window it moves the map to the new window middle with the last twist
+    (constant velocity), projects it into the new window's cells (grid of ``cell_size_n``),
+    averaging the inverse depth of the points that fall in a cell, and takes the speed
     ``|v| = median_j(sigma_j / rho_pred_j)`` over cells present in both (at least
     ``min_common_cells``; otherwise the last speed is kept and ``detail`` says so). The first
     window has ``|v| = initial_speed`` (1 by default: the run is then off from truth by one
@@ -765,14 +778,19 @@ class DepthScaleTracker:
     """
 
     def __init__(self, options: EgoMotionOptions | None = None, *, initial_speed: float = 1.0,
-                 min_common_cells: int = 5):
+                 min_common_cells: int = 5, map_windows: int = 10):
         self.options = dataclasses.replace(options or EgoMotionOptions(), solver="general")
         self.options.validate()
         if not (isinstance(initial_speed, (int, float)) and 0 < initial_speed < math.inf):
             raise ConfigError(f"initial speed {initial_speed!r} is invalid: expected a number > 0")
+        if not (isinstance(map_windows, int) and not isinstance(map_windows, bool)
+                and map_windows >= 1):
+            raise ConfigError(f"map_windows {map_windows!r} is invalid: expected an integer >= 1")
         self._speed = float(initial_speed)
         self.min_common_cells = int(min_common_cells)
-        self._map = None     # (X (J, 3) points in the camera frame, t_us)
+        self.map_windows = map_windows
+        # (X (P, 3) points in the camera frame at t_us, age (P,) in valid windows, t_us)
+        self._map = None
         self._twist = None   # (omega, v) of the last window, scaled units
         self.speed = None    #: speed of the last valid window, scale units / s
 
@@ -787,32 +805,46 @@ class DepthScaleTracker:
         xbar = np.stack([x[ok], y[ok], np.ones(int(ok.sum()))], axis=1)
         return xbar / rho[j[ok]][:, None]
 
-    def _predicted_inverse_depth(self, t_mid: float):
-        X, t_map = self._map
+    def _moved_map(self, t_mid: float) -> tuple[np.ndarray, np.ndarray]:
+        """The map's points moved to ``t_mid`` with the last twist, those in front of the
+        camera, and their ages."""
+        X, age, t_map = self._map
         omega, v = self._twist
         R, t = se3_exp(omega, v, (t_mid - t_map) * 1e-6)
         Xn = (X - t) @ R                       # R^T (X - t) row by row
         front = Xn[:, 2] > 1e-9
-        Xn = Xn[front]
+        return Xn[front], age[front]
+
+    def _predicted_inverse_depth(self, Xn: np.ndarray):
+        """Cell keys and the mean inverse depth of the points ``Xn`` in each."""
         keys = grid_cell_keys(Xn[:, 0] / Xn[:, 2], Xn[:, 1] / Xn[:, 2], self.options.cell_size_n)
         ukeys, inv = np.unique(keys, return_inverse=True)
         rho = np.bincount(inv, weights=1.0 / Xn[:, 2]) / np.bincount(inv)
         return ukeys, rho
 
-    def update(self, xn, yn, vx_n, vy_n, t_us, *, normal_speed=None) -> EgoMotionEstimate:
+    def update(self, xn, yn, vx_n, vy_n, t_us, *, normal_speed=None,
+               omega_prior: MotionPrior | None = None) -> EgoMotionEstimate:
         """Estimate one window (see :func:`estimate_window`, solver ``"general"``) and return it
-        with ``v`` and the cell inverse depths in the tracker's scale (``v_units == "scaled"``)."""
+        with ``v`` and the cell inverse depths in the tracker's scale (``v_units == "scaled"``).
+        ``omega_prior``: a :class:`MotionPrior` whose ``omega_rad_s`` and ``omega_sigma_rad_s``
+        the window's solve takes (e.g. the gyro's), or None."""
         prior = None
         if self._twist is not None and np.linalg.norm(self._twist[1]) > 0:
             prior = MotionPrior(translation_direction=self._twist[1])
+        if omega_prior is not None and omega_prior.omega_rad_s is not None:
+            prior = dataclasses.replace(prior or MotionPrior(),
+                                        omega_rad_s=omega_prior.omega_rad_s,
+                                        omega_sigma_rad_s=omega_prior.omega_sigma_rad_s)
         est = estimate_window(xn, yn, vx_n, vy_n, t_us, self.options, normal_speed=normal_speed,
                               prior=prior)
         if not est.valid:
             return est
         cells, t_dir = est.cells, est.translation_direction
         speed, var_speed, detail = self._speed, 0.0, est.detail
+        moved = None
         if self._map is not None:
-            pkeys, prho = self._predicted_inverse_depth(est.t_mid_us)
+            moved = self._moved_map(est.t_mid_us)
+            pkeys, prho = self._predicted_inverse_depth(moved[0])
             common, i_new, i_pred = np.intersect1d(cells.key[cells.active], pkeys,
                                                    return_indices=True)
             sig = cells.inverse_depth[cells.active][i_new]
@@ -830,7 +862,13 @@ class DepthScaleTracker:
         self.speed = speed
         v = speed * t_dir
         rho = np.where(cells.active, cells.inverse_depth / speed, 0.0)
-        self._map = (self._map_points(xn, yn, est, rho), est.t_mid_us)
+        X = self._map_points(xn, yn, est, rho)
+        age = np.zeros(len(X), np.int64)
+        if moved is not None:
+            keep = moved[1] + 1 < self.map_windows
+            X = np.concatenate([moved[0][keep], X])
+            age = np.concatenate([moved[1][keep] + 1, age])
+        self._map = (X, age, est.t_mid_us)
         self._twist = (est.omega_rad_s.copy(), v.copy())
         cov = est.covariance.copy()
         cov[3:, :] *= speed

@@ -606,9 +606,11 @@ class CellProblem:
     evaluation costs O(cells), not O(events), and many ``t`` are evaluated at once.
     Positivity: cells whose ``sigma_j`` comes out negative are clamped to 0 and omega re-solved
     (active set, a few rounds), which makes ``-t`` (all depths negative) as bad as no translation.
+    ``prior``: ``(omega0 (3,), lam)`` adds ``lam |omega - omega0|^2`` to the cost (omega's
+    first three components: not its rate).
     """
 
-    def __init__(self, c, b, m, w, cell, n_cells):
+    def __init__(self, c, b, m, w, cell, n_cells, prior=None):
         self.n_cells = n_cells
         c, b = np.ascontiguousarray(c, float), np.ascontiguousarray(b, float)
         m, w = np.ascontiguousarray(m, float), np.ascontiguousarray(w, float)
@@ -617,6 +619,11 @@ class CellProblem:
         self.Bbb = b.T @ (w[:, None] * b)
         self.Bbm = b.T @ (w * m)
         self.mm = float(w @ (m * m))
+        if prior is not None:   # + lam |omega - omega0|^2 on the first three columns
+            omega0, lam = prior
+            self.Bbb[:3, :3] += lam * np.eye(3)
+            self.Bbm[:3] += lam * omega0
+            self.mm += lam * float(omega0 @ omega0)
         self.eps = 1e-10 * np.trace(self.Ccc, axis1=1, axis2=2) + 1e-300
         self.ridge = 1e-12 * np.trace(self.Bbb) * np.eye(b.shape[1])
 
@@ -906,7 +913,8 @@ def general_covariance(c, b, cell, n_cells, t, sigma_cells, active, r, w, dpsi):
     return (cov + cov.T) / 2.0, E, cond
 
 
-def solve_general(c, b, m, cell, n_cells, opts, prior_t=None, tau=None) -> GeneralFit:
+def solve_general(c, b, m, cell, n_cells, opts, prior_t=None, tau=None,
+                  omega_prior=None) -> GeneralFit:
     """General scene, unknown depth: IRLS around a variable-projection search over the sphere.
 
     Each IRLS round: per-cell statistics with the current weights, coarse search over
@@ -919,6 +927,14 @@ def solve_general(c, b, m, cell, n_cells, opts, prior_t=None, tau=None) -> Gener
     ``tau`` (n,): the events' times from the window's middle (s); given, the rotational rows
     ``b`` gain ``tau b`` for the angular velocity's rate (``omega + alpha tau``), which the
     covariance marginalizes; ``GeneralFit.omega`` is the value at the middle.
+
+    ``omega_prior``: ``(omega0 (3,) rad/s, sigma rad/s)``, e.g. the gyro's mean rate over the
+    window: the cost gains ``(s / sigma)^2 |omega - omega0|^2`` with ``s`` the robust residual
+    scale (of the last round; first of ``m - b omega0``), i.e. the prior weighs as a
+    measurement of omega with standard deviation ``sigma`` against events of residual scale
+    ``s``. It breaks the general model's near-ambiguity between a lateral translation and a
+    rotation (docs/algorithms.md). ``cov`` and the F-test stay those of the events alone (a
+    visual-inertial fusion then does not count the gyro twice through the covariance).
     """
     n = len(m)
     if tau is not None:
@@ -934,21 +950,33 @@ def solve_general(c, b, m, cell, n_cells, opts, prior_t=None, tau=None) -> Gener
     w = np.ones(n)
     t = None
     rounds = opts.general_irls_rounds if loss != "none" else 1
+    prior = None
+    if omega_prior is not None:
+        omega0, prior_sigma = np.asarray(omega_prior[0], float), float(omega_prior[1])
+        if not (omega0.shape == (3,) and np.all(np.isfinite(omega0)) and prior_sigma > 0):
+            raise ValueError(f"omega_prior must be ((3,) finite rad/s, sigma > 0), got "
+                             f"{omega_prior!r}")
+        scale = robust_scale(m - b[:, :3] @ omega0, floor)
     for it in range(rounds):
-        problem = CellProblem(c, b, m, w, cell, n_cells)
+        if omega_prior is not None:
+            prior = (omega0, (scale / prior_sigma) ** 2)
+        problem = CellProblem(c, b, m, w, cell, n_cells, prior)
         if t is None or it < 2:
             t_new = search_direction(problem, dirs, spacing, 3, opts.refine_levels)
         else:   # the weights have settled: refine locally
             t_new = refine_direction(problem, t, spacing / 4.0, opts.refine_levels)
         _, omega, sig, act = problem.evaluate(t_new[None])
         r, _ = _event_residuals(c, b, m, cell, t_new, omega[0], sig[0])
+        scale = robust_scale(r, floor)
         if loss != "none":
-            w, _ = robust_weights(r / robust_scale(r, floor), loss, k)
+            w, _ = robust_weights(r / scale, loss, k)
         done = t is not None and float(np.linalg.norm(t_new - t)) < 1e-7
         t = t_new
         if done:
             break
-    problem = CellProblem(c, b, m, w, cell, n_cells)
+    if omega_prior is not None:
+        prior = (omega0, (scale / prior_sigma) ** 2)
+    problem = CellProblem(c, b, m, w, cell, n_cells, prior)
     cost, omega, sig, act = problem.evaluate(t[None])
     omega, sig, act = omega[0], sig[0], act[0]
     r, _ = _event_residuals(c, b, m, cell, t, omega, sig)

@@ -27,7 +27,8 @@ from pcaflow.flow.estimator import METHODS, normalized_normal_flow
 from pcaflow.flow.run import check_camera
 from pcaflow.flow.result import Reason
 from pcaflow.vo.egomotion import (DepthScaleTracker, EgoMotionEstimate, EgoMotionOptions,
-                                  PlanarTracker, estimate_window, grid_cell_keys, relative_pose)
+                                  MotionPrior, PlanarTracker, estimate_window, grid_cell_keys,
+                                  relative_pose)
 from pcaflow.vo.fusion import RelativePoseMeasurement
 from pcaflow.vo.motion_field import se3_exp
 
@@ -59,8 +60,8 @@ class VoOptions:
     general model's dense cells), 1.08-2.36 on the simulator's boxes scene; fewer than three
     probe windows with enough events keep ``planar``. The choice is right about the scene but
     not yet about the result: on the boxes scene (seeds 0-5) the general solver
-    (``--vo-solver general``) gives visual ATE 3.15 % / rotation 2.60 deg on average (planar
-    5.39 % / 3.85 deg), but its windows disagree 10-22x beyond their covariances (planar 0.6x),
+    (``--vo-solver general``) gives visual ATE 3.17 % / rotation 2.57 deg on average (planar
+    5.39 % / 3.81 deg), but its windows disagree 10-22x beyond their covariances (planar 0.6x),
     as they do on planes (18-55x on checkerboard seeds 0-2, where it gives 3.9-6.2 % /
     2.6-5.0 deg against the planar 0.5-0.7 % / 0.5-0.7 deg), so
     :func:`pcaflow.vo.pipeline.run_vo` checks a
@@ -141,6 +142,16 @@ class VoOptions:
     fitted with the tracked plane. 0: each window's own 8-parameter fit, no tracked plane.
     Measured on the 6-DoF simulation: ``docs/algorithms.md``, "Tracked plane normal" and "The
     plane, once known, everywhere".
+    ``depth_map_windows``: general solver, the tracker's ``map_windows``: the inverse-depth map
+    that carries the scale holds the points of this many valid windows (1: the last window's
+    only). Measured on the boxes scene: ``docs/algorithms.md``, "Scale across windows".
+    ``gyro_prior_sigma_rad_s``, ``gyro_bias_rad_s``: general solver, where the sequence has an
+    IMU: each window's (and long baseline's and bridge's) angular velocity is held to the
+    gyroscope's mean rate over its events' time span, minus ``gyro_bias_rad_s``, by a prior of
+    this standard deviation (:class:`~pcaflow.vo.egomotion.MotionPrior`); 0 (the default)
+    turns it off. Off by default because the gyro's bias enters each window through it and the
+    VO does not estimate that bias before the windows: give a known bias (an IMU calibration,
+    a static start). Measured in ``docs/algorithms.md`` ("Scene model per recording").
     """
 
     flow_method: str = "pca"
@@ -170,6 +181,9 @@ class VoOptions:
     max_chi2_ratio: float = 5.0
     check_imu_axes: bool = True
     min_rate_share: float = 0.1
+    depth_map_windows: int = 10
+    gyro_prior_sigma_rad_s: float = 0.0
+    gyro_bias_rad_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def validate(self) -> "VoOptions":
         def bad(name, expected):
@@ -202,6 +216,15 @@ class VoOptions:
             bad("flow_delay_lifetimes", "a number in [0, 10)")
         if not (isinstance(self.max_flow_delay_us, int) and self.max_flow_delay_us >= 0):
             bad("max_flow_delay_us", "an integer >= 0")
+        if not (isinstance(self.depth_map_windows, int) and self.depth_map_windows >= 1):
+            bad("depth_map_windows", "an integer >= 1")
+        if not (isinstance(self.gyro_prior_sigma_rad_s, (int, float))
+                and 0 <= self.gyro_prior_sigma_rad_s < math.inf):
+            bad("gyro_prior_sigma_rad_s", "a number >= 0 (rad/s; 0: off)")
+        if not (isinstance(self.gyro_bias_rad_s, tuple) and len(self.gyro_bias_rad_s) == 3
+                and all(isinstance(b, (int, float)) and math.isfinite(b)
+                        for b in self.gyro_bias_rad_s)):
+            bad("gyro_bias_rad_s", "three finite numbers (rad/s)")
         if not (isinstance(self.bridge_windows, int) and 1 <= self.bridge_windows <= 8):
             bad("bridge_windows", "an integer in [1, 8]")
         if not (isinstance(self.plane_normal_gain, (int, float)) and 0 <= self.plane_normal_gain < 1):
@@ -362,9 +385,13 @@ class VoFrontend:
     """
 
     def __init__(self, camera, vo: VoOptions, ego: EgoMotionOptions,
-                 on_window: Callable[[int, int, EgoMotionEstimate], None] | None = None):
+                 on_window: Callable[[int, int, EgoMotionEstimate], None] | None = None,
+                 imu=None):
         self.camera = camera
         self.vo = vo
+        #: the gyro prior of the general solver (``vo.gyro_prior_sigma_rad_s``), or None
+        self.gyro = (GyroPrior(imu, vo.gyro_prior_sigma_rad_s, vo.gyro_bias_rad_s)
+                     if imu is not None and len(imu) and vo.gyro_prior_sigma_rad_s > 0 else None)
         self.on_window = on_window
         self.ego = ego
         #: ``auto``: ``(chosen solver, median planar / general residual ratio, probe windows)``
@@ -405,7 +432,8 @@ class VoFrontend:
             self.tracker = PlanarTracker(ego, distance=vo.initial_scale,
                                          normal_gain=vo.plane_normal_gain)
         elif solver == "general":
-            self.tracker = DepthScaleTracker(ego, initial_speed=vo.initial_scale)
+            self.tracker = DepthScaleTracker(ego, initial_speed=vo.initial_scale,
+                                             map_windows=vo.depth_map_windows)
         else:
             self.tracker = None
         self.ego_solver = dataclasses.replace(ego, solver=solver)
@@ -584,7 +612,10 @@ class VoFrontend:
         data = _planar_events(data, vo.max_eigen_ratio, vo.min_planar_events)
         sub = _subsample(data, vo.max_events_per_window)
         if tracker is not None:
-            est = tracker.update(sub[1], sub[2], sub[3], sub[4], sub[0].astype(np.int64))
+            t_sub = sub[0].astype(np.int64)
+            gyro = ({"omega_prior": _gyro_at(self.gyro, t_sub)} if vo.solver == "general"
+                    else {})
+            est = tracker.update(sub[1], sub[2], sub[3], sub[4], t_sub, **gyro)
             if vo.solver == "planar" and est.valid:
                 self._planar_taken[tracker.n_updates - 1] = (len(self.measurements),
                                                              len(self.records))
@@ -612,7 +643,8 @@ class VoFrontend:
             # a bridge assumes one twist), the k -> k+1 stand-in below keeps the graph
             # connected either way
             bridge = (None if share is not None else
-                      _bridge(data, self.history, vo, self.ego_solver, tracker, dt))
+                      _bridge(data, self.history, vo, self.ego_solver, tracker, dt,
+                              self.gyro))
             if bridge is not None:
                 self.bridged += 1
                 model = "bridge"
@@ -664,7 +696,8 @@ class VoFrontend:
             # is not known yet, so the long baselines wait for a resolved tracker)
             if len(self.history) < b or not est.valid or vo.solver == "rotation" or est.ambiguous:
                 continue
-            span = _span_pose(list(self.history)[-b:], tracker, vo, self.ego_solver, dt)
+            span = _span_pose(list(self.history)[-b:], tracker, vo, self.ego_solver, dt,
+                              self.gyro)
             if span is not None:
                 _, R, tr, cov = span
                 self.measurements.append(RelativePoseMeasurement(j + 1 - b, j + 1, R, tr, cov))
@@ -735,7 +768,7 @@ def _window_length(n_flow: int, span_us: int, vo: VoOptions, whole: bool = False
 
 
 def _bridge(data, history: deque, vo: VoOptions, ego_solver: EgoMotionOptions, tracker,
-            dt: float):
+            dt: float, gyro=None):
     """A failed window ``j`` estimated together with the windows before it.
 
     The events of windows ``j+1-b .. j`` (``history`` holds the windows before ``j``), for
@@ -746,7 +779,7 @@ def _bridge(data, history: deque, vo: VoOptions, ego_solver: EgoMotionOptions, t
     scale, as ``(b, R, t, cov)``, and the twist ``(omega rad/s, v units/s)``; None when no span
     works (or the solver has no scale to carry: rotation-only)."""
     for b, parts in _merged_windows(data, history, vo):
-        span = _span_pose(parts, tracker, vo, ego_solver, dt)
+        span = _span_pose(parts, tracker, vo, ego_solver, dt, gyro)
         if span is not None:
             est, R, tr, cov = span
             return b, R, tr, cov, (est.omega_rad_s.copy(), est.v.copy())
@@ -782,24 +815,63 @@ def _joined_events(parts, vo: VoOptions) -> tuple:
     return sub[1], sub[2], sub[3], sub[4], sub[0].astype(np.int64)
 
 
-def _span_pose(parts, tracker, vo: VoOptions, ego_solver, dt: float):
+def _span_pose(parts, tracker, vo: VoOptions, ego_solver, dt: float, gyro=None):
     """One estimate over the consecutive windows ``parts`` (each ``(t, xn, yn, vxn, vyn)``):
     with the planar tracker's plane when it is known (:meth:`PlanarTracker.span_estimate`),
     else the solver's own fit with its translation scaled like the tracker's. Returns
     ``(estimate, R, t, cov)`` of the ``len(parts)``-window relative pose, or None when there is
-    no valid estimate (or no scale to carry: rotation-only)."""
+    no valid estimate (or no scale to carry: rotation-only). ``gyro``: the general solver's
+    :class:`GyroPrior` or None."""
     args = _joined_events(parts, vo)
     est = tracker.span_estimate(*args) if vo.solver == "planar" else None
     if est is None:
         scale = _tracker_scale(tracker, vo.solver)
         if scale is None:
             return None
-        est = estimate_window(*args, ego_solver)
+        prior = _gyro_at(gyro, args[4]) if vo.solver == "general" else None
+        est = estimate_window(*args, ego_solver, prior=prior)
         if not est.valid:
             return None
         est = dataclasses.replace(est, v=est.v * scale, covariance=_scale_cov(est.covariance, scale))
     R, tr, cov = relative_pose(est, len(parts) * dt)
     return est, R, tr, _graph_cov(cov)
+
+
+class GyroPrior:
+    """The gyroscope's mean rate over a time span as a prior on a window's angular velocity
+    (``VoOptions.gyro_prior_sigma_rad_s``): the IMU samples are in the camera frame, as the
+    readers give them; ``bias`` (rad/s) is subtracted."""
+
+    def __init__(self, imu, sigma_rad_s: float, bias_rad_s=(0.0, 0.0, 0.0)):
+        self.t_us = np.asarray(imu.t_us, np.int64)
+        self.gyro = np.asarray(imu.gyro_rad_s, float)
+        self.sigma = float(sigma_rad_s)
+        self.bias = np.asarray(bias_rad_s, float)
+        # running sums: the mean over any span in O(log n)
+        self._cum = np.concatenate([np.zeros((1, 3)), np.cumsum(self.gyro, axis=0)])
+
+    def rate(self, t0_us: int, t1_us: int) -> np.ndarray | None:
+        """Mean gyro rate minus the bias over the samples in ``[t0_us, t1_us]`` (rad/s); with
+        no sample inside, the rate interpolated at the span's middle; None outside the IMU's
+        time range."""
+        if t1_us < self.t_us[0] or t0_us > self.t_us[-1]:
+            return None
+        a = int(np.searchsorted(self.t_us, t0_us, "left"))
+        b = int(np.searchsorted(self.t_us, t1_us, "right"))
+        if b > a:
+            g = (self._cum[b] - self._cum[a]) / (b - a)
+        else:
+            tm = 0.5 * (t0_us + t1_us)
+            g = np.array([np.interp(tm, self.t_us, self.gyro[:, i]) for i in range(3)])
+        return g - self.bias
+
+
+def _gyro_at(gyro: GyroPrior | None, t_us: np.ndarray) -> MotionPrior | None:
+    """The gyro prior over the events' time span, or None (no gyro, no events, no samples)."""
+    if gyro is None or t_us.size == 0:
+        return None
+    g = gyro.rate(int(t_us.min()), int(t_us.max()))
+    return None if g is None else MotionPrior(omega_rad_s=g, omega_sigma_rad_s=gyro.sigma)
 
 
 def _graph_cov(cov: np.ndarray) -> np.ndarray:

@@ -166,7 +166,7 @@ def check_scene_model(seq: Sequence, config: dict, result: VoResult,
 def _vo_pass(seq: Sequence, vo: VoOptions, ego: EgoMotionOptions, flow_options: dict,
              progress, on_window, on_flow, chunking: dict) -> VoResult:
     """One pass of :func:`run_vo`: the flow through the front-end, then the fusion."""
-    front = VoFrontend(seq.camera, vo, ego, on_window=on_window)
+    front = VoFrontend(seq.camera, vo, ego, on_window=on_window, imu=seq.imu)
     # pixel flow: the front-end takes each estimate into normalized coordinates itself
     for chunk in run_flow(seq.events, vo.flow_method, options=flow_options, progress=progress,
                           **chunking):

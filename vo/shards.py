@@ -181,7 +181,7 @@ def plan_vo_shards(seq: Sequence, config: dict | None, shard_us: int, last_us: i
         raise ConfigError(f"warm-up must be >= 0, got {warmup_us} us")
     if seq.camera is None:
         raise CalibrationError(seq.path, NO_CALIBRATION)
-    front = VoFrontend(seq.camera, vo, ego)
+    front = VoFrontend(seq.camera, vo, ego, imu=seq.imu)
     for chunk in run_flow(seq.events, vo.flow_method, options=flow_options):
         front.add(chunk)
         if front.window_us is not None:      # the probe has fixed the grid and the solver
@@ -270,7 +270,7 @@ def run_vo_shard(seq: Sequence, config: dict | None, plan: VoShardPlan, k: int,
     src = TimeRange(seq.events, t_read, t_end)
     own_a = None if span.own_start == 0 else t0 + span.own_start * w
     own_b = None if span.own_end is None else t0 + span.own_end * w
-    front = VoFrontend(seq.camera, vo, ego)
+    front = VoFrontend(seq.camera, vo, ego, imu=seq.imu)
     n_own = 0
     if span.first > 0:
         front.add(_grid_anchor(t_grid, src.width, src.height, vo, vo.flow_method))
