@@ -507,7 +507,14 @@ class PlanarTracker:
     half a second later). A window with one physical candidate only (the other fails the
     positive-depth test) gives both hypotheses the same state: they are merged at once, the
     better score surviving (6-DoF seeds 3 and 5: before this, two identical hypotheses lived to
-    the end, and the tracked normal and long baselines never started). :meth:`finish` settles the hypotheses still open at the end of a run
+    the end, and the tracked normal and long baselines never started). A first window with one
+    physical candidate (the other fails the positive-depth test) starts one hypothesis, whose
+    branch no score has tested: the first later window with both candidates starts the other
+    one as a rival at the same score (no given ``normal``). A weak first window can leave the
+    false branch alone: a slow simulated sequence (DAVIS240C preset, ``--speed-scale 0.2``, seed
+    8) began on 220 events whose only candidate was the false one, and the run stayed on it for
+    0.6 s, at omega errors of 0.1-0.15 rad/s (visual ATE 17.6 %, rotation 6.0 deg; with the
+    rival 1.3 %, 2.5 deg). :meth:`finish` settles the hypotheses still open at the end of a run
     in favour of the better score.
 
     Tracked normal (``normal_gain`` > 0, once resolved): the window's own normal is noisy
@@ -544,6 +551,9 @@ class PlanarTracker:
             raise ConfigError(f"normal_gain {normal_gain!r} is invalid: expected a number in [0, 1)")
         self.normal_gain = float(normal_gain)
         self._hyps: list[_PlaneHypothesis] = []
+        #: the hypothesis was started by a window with one physical candidate and has not met
+        #: a window with two since
+        self._unchallenged = False
         #: while ambiguous: (update index, key of the hypothesis returned, key -> estimate)
         self._pending: list[tuple[int, int, dict[int, EgoMotionEstimate]]] = []
         self._revisions: dict[int, EgoMotionEstimate] = {}
@@ -612,6 +622,8 @@ class PlanarTracker:
                                            c.v_over_d * self._d0, t_mid, key=k)
                           for k, c in enumerate(cands)]
             chosen = {id(h): c for h, c in zip(self._hyps, cands)}
+            # one physical candidate (and no given normal): the other branch is untested
+            self._unchallenged = len(cands) == 1 and self._normal0 is None
         else:
             chosen = {}
             for h in self._hyps:
@@ -620,6 +632,17 @@ class PlanarTracker:
                 var = np.trace(c.normal_covariance) / 2.0 + self.normal_noise_rad ** 2
                 h.score += min(ang * ang / var, self.max_step_chi2)
                 chosen[id(h)] = c
+            if self._unchallenged and len(cands) == 2:
+                # the first window with both branches physical: the one not taken becomes a
+                # rival at the same score, carrying the plane distance (the scale) on
+                h = self._hyps[0]
+                other = cands[1] if chosen[id(h)] is cands[0] else cands[0]
+                rival = _PlaneHypothesis(other.normal.copy(), h.distance, h.rel_var_distance,
+                                         other.omega_rad_s, other.v_over_d * h.distance,
+                                         t_mid, score=h.score, key=h.key + 1)
+                self._hyps.append(rival)
+                chosen[id(rival)] = other
+                self._unchallenged = False
         fused_var = {}
         if len(self._hyps) == 1 and self.normal_gain > 0.0 and not created:
             h = self._hyps[0]
