@@ -508,13 +508,18 @@ class PlanarTracker:
     positive-depth test) gives both hypotheses the same state: they are merged at once, the
     better score surviving (6-DoF seeds 3 and 5: before this, two identical hypotheses lived to
     the end, and the tracked normal and long baselines never started). A first window with one
-    physical candidate (the other fails the positive-depth test) starts one hypothesis, whose
-    branch no score has tested: the first later window with both candidates starts the other
-    one as a rival at the same score (no given ``normal``). A weak first window can leave the
-    false branch alone: a slow simulated sequence (DAVIS240C preset, ``--speed-scale 0.2``, seed
-    8) began on 220 events whose only candidate was the false one, and the run stayed on it for
-    0.6 s, at omega errors of 0.1-0.15 rad/s (visual ATE 17.6 %, rotation 6.0 deg; with the
-    rival 1.3 %, 2.5 deg). :meth:`finish` settles the hypotheses still open at the end of a run
+    physical candidate (the other fails the positive-depth test) starts one hypothesis. Where
+    that candidate's normal is uncertain by more than ``tentative_sigma_rad`` (10 deg; standard
+    deviation per tangent axis), the test cannot have told the branches apart, and the first
+    later window with both candidates starts the other one as a rival at the same score (no
+    given ``normal``). A slow simulated sequence (DAVIS240C preset, ``--speed-scale 0.2``, seed
+    8) began on 220 events whose only candidate was the false one, its normal uncertain by 44
+    deg, and the run stayed on it for 0.6 s at omega errors of 0.1-0.15 rad/s (visual ATE
+    17.6 %, rotation 6.0 deg; with the rival 1.3 %, 2.5 deg). Where the founding normal is
+    well known (0.75 deg on the 6-DoF checkerboard, 3.1 deg on the DAVIS346 preset), a rival
+    costs more than it can find: while two hypotheses live the normal is not tracked and the
+    long baselines wait, and on the checkerboard the false one lived 18 windows (ATE 0.8 -> 3.2
+    %). :meth:`finish` settles the hypotheses still open at the end of a run
     in favour of the better score.
 
     Tracked normal (``normal_gain`` > 0, once resolved): the window's own normal is noisy
@@ -534,7 +539,8 @@ class PlanarTracker:
 
     def __init__(self, options: EgoMotionOptions | None = None, *, distance: float = 1.0,
                  normal=None, resolve_chi2: float = 9.0, normal_noise_rad: float = 0.005,
-                 max_step_chi2: float = 4.0, normal_gain: float = 0.0):
+                 max_step_chi2: float = 4.0, normal_gain: float = 0.0,
+                 tentative_sigma_rad: float = math.radians(10.0)):
         self.options = dataclasses.replace(options or EgoMotionOptions(), solver="planar")
         self.options.validate()
         if not (isinstance(distance, (int, float)) and 0 < distance < math.inf):
@@ -550,6 +556,10 @@ class PlanarTracker:
         if not (isinstance(normal_gain, (int, float)) and 0.0 <= normal_gain < 1.0):
             raise ConfigError(f"normal_gain {normal_gain!r} is invalid: expected a number in [0, 1)")
         self.normal_gain = float(normal_gain)
+        if not (isinstance(tentative_sigma_rad, (int, float)) and tentative_sigma_rad > 0):
+            raise ConfigError(f"tentative_sigma_rad {tentative_sigma_rad!r} is invalid: expected "
+                              f"a number > 0")
+        self.tentative_sigma_rad = float(tentative_sigma_rad)
         self._hyps: list[_PlaneHypothesis] = []
         #: the hypothesis was started by a window with one physical candidate and has not met
         #: a window with two since
@@ -622,8 +632,10 @@ class PlanarTracker:
                                            c.v_over_d * self._d0, t_mid, key=k)
                           for k, c in enumerate(cands)]
             chosen = {id(h): c for h, c in zip(self._hyps, cands)}
-            # one physical candidate (and no given normal): the other branch is untested
-            self._unchallenged = len(cands) == 1 and self._normal0 is None
+            # one physical candidate (and no given normal) whose normal is too uncertain for
+            # the positive-depth test to have told the branches apart
+            self._unchallenged = (len(cands) == 1 and self._normal0 is None
+                                  and self._normal_var(cands[0]) > self.tentative_sigma_rad ** 2)
         else:
             chosen = {}
             for h in self._hyps:
