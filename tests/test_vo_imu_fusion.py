@@ -265,22 +265,3 @@ def test_halves_with_different_scales_are_not_observable():
              if m.i >= half or m.j <= half]
     with pytest.raises(TrajectoryError, match="scale is not observable.*half of the keyframes"):
         fuse_with_imu(t, mixed, imu)
-
-
-def test_chain_variance_routes_around_placeholder_stand_ins():
-    """The observability check's noise is that of the least noisy chain of measurements: a
-    window whose k -> k+1 measurement is a stand-in with a placeholder covariance, bridged by a
-    k-1 -> k+1 measurement, adds the bridge's variance, not the placeholder's."""
-    from pcaflow.vo.fusion import RelativePoseMeasurement
-    from pcaflow.vo.imu_fusion import _chain_variance
-
-    def m(i, j, var_t):
-        return RelativePoseMeasurement(i, j, np.eye(3), np.zeros(3),
-                                       np.diag([1e-6] * 3 + [var_t] * 3))
-    chain = [m(k, k + 1, 1e-4) for k in range(5)]
-    assert _chain_variance(chain, 6) == pytest.approx(5 * 3e-4)
-    stand_in = [m(k, k + 1, 1e-2 if k == 2 else 1e-4) for k in range(5)]
-    assert _chain_variance(stand_in, 6) == pytest.approx(4 * 3e-4 + 3e-2)
-    bridged = stand_in + [m(1, 3, 2e-4)]
-    assert _chain_variance(bridged, 6) == pytest.approx(3 * 3e-4 + 6e-4)
-    assert _chain_variance(chain[:2] + chain[3:], 6) == np.inf     # no chain to the last

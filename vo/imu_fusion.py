@@ -75,8 +75,8 @@ class ImuFusionOptions:
     apart (at least 4), so that visual displacement noise does not bias the scale to zero.
     Observability (see :func:`_check_observable`; independent of the scale's marginal, which
     stays small when the scale is not observable): ``min_translation_snr`` 1.0, the largest
-    visual displacement from keyframe 0 over the random-walk standard deviation of the
-    measurements' translations along the least noisy chain of them; ``max_half_scale_ratio`` 1.5, largest ratio of the closed-form scales of the
+    visual displacement from keyframe 0 over the random-walk standard deviation of the k -> k+1
+    translations; ``max_half_scale_ratio`` 1.5, largest ratio of the closed-form scales of the
     first and second half of the keyframes (measured on the simulator: 1.09-1.22 and SNR
     2.1-6.0 on 6-DoF and translation, 1.8-2.3 and SNR 0.22-0.37 on the rotation preset).
     """
@@ -287,30 +287,16 @@ def _linear_init(pims, R_w_b, c, d, G: float, scale: float | None, path):
     return v, g, s
 
 
-def _chain_variance(measurements, n: int) -> float:
-    """The smallest ``sum tr Cov(t)`` (translation block) over the chains of measurements
-    ``i -> j`` (``i < j``) from keyframe 0 to keyframe ``n - 1`` (inf without one)."""
-    best = np.full(n, np.inf)
-    best[0] = 0.0
-    for m in sorted(measurements, key=lambda m: m.j):
-        if m.i < m.j < n:
-            best[m.j] = min(best[m.j], best[m.i] + float(np.trace(m.covariance[3:, 3:])))
-    return float(best[-1])
-
-
 def _check_observable(imu, t_us, sub, params, bias0, R_w_b, c, d, measurements,
                       o: ImuFusionOptions, path) -> None:
     """Raise "the visual scale is not observable" unless (a) the visual translation stands out
-    of its noise: ``max_k |c_k - c_0| / sqrt(V) >= min_translation_snr`` (visual units), ``V``
-    the translation variance of the chain of measurements from the first keyframe to the last
-    whose ``sum tr Cov(t)`` is smallest (the covariances of a chain add as a random walk; the
-    chain of k -> k+1 measurements is one, and a bridge over a window whose own measurement is
-    a stand-in with its placeholder covariance is the other way through), and (b) the
-    closed-form scales of the first and the second half of the initialisation keyframes ``sub``
-    (indices into ``t_us``) agree within ``max_half_scale_ratio`` (skipped with fewer than 4
-    keyframes per half)."""
+    of its noise: ``max_k |c_k - c_0| / sqrt(sum_k tr Cov(t_k,k+1)) >= min_translation_snr``
+    (visual units; the k -> k+1 measurements' translation covariances add as a random walk), and
+    (b) the closed-form scales of the first and the second half of the initialisation keyframes
+    ``sub`` (indices into ``t_us``) agree within ``max_half_scale_ratio`` (skipped with fewer
+    than 4 keyframes per half)."""
     disp = float(np.max(np.linalg.norm(c - c[0], axis=1)))
-    var = _chain_variance(measurements, len(t_us))
+    var = sum(float(np.trace(m.covariance[3:, 3:])) for m in measurements if m.j == m.i + 1)
     snr = disp / np.sqrt(var) if var > 0 else np.inf
     if not snr >= o.min_translation_snr:
         raise TrajectoryError(path, f"the visual scale is not observable: the visual translation "
