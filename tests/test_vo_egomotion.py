@@ -723,6 +723,8 @@ def test_bad_arrays_and_tracker_arguments():
                         cell_id=np.zeros(2))
     with pytest.raises(ConfigError):
         PlanarTracker(distance=-1.0)
+    with pytest.raises(ConfigError, match="tentative_sigma_rad"):
+        PlanarTracker(tentative_sigma_rad=0.0)
     with pytest.raises(ConfigError):
         DepthScaleTracker(initial_speed=0.0)
     for bad in (0, 2.5, True):
@@ -934,6 +936,70 @@ def test_planar_tracker_merges_hypotheses_that_take_the_same_single_candidate(mo
     assert _angle_deg(est.plane_normal, N1) < 2.0
     revised = tracker.take_revisions()
     assert set(revised) <= {0}                 # only the first window can change branch
+
+
+def test_planar_tracker_first_window_with_one_candidate_meets_a_rival(monkeypatch):
+    """A first window with one physical candidate only, and that one's normal too uncertain to
+    trust the positive-depth test (a weak window: on a slow simulated sequence its 220 events
+    left the false branch alone, its normal uncertain by 44 deg), starts one hypothesis; the
+    next window, if it has both candidates, starts the other branch as a rival at the same
+    score, so the scores still choose, and the windows given to the false branch are revised.
+    A later window does not: there a rival would meet a tracked normal (on a held-out
+    simulation the branches crossed). Here the bound is lowered to make this strong first
+    window count as weak; with the default (10 deg) its normal is known well enough and no
+    rival starts."""
+    from pcaflow.vo import egomotion as E
+    omega, v = np.array([0.4, -0.9, 0.3]), np.array([0.3, 0.05, 1.0])
+    windows = list(_plane_sequence(np.random.default_rng(10), 10, 0.05, omega, v))
+    real = E.estimate_window
+    N0 = windows[0][1]
+
+    def false_only(*a, **kw):       # as if the true candidate had failed the positive-depth test
+        est = real(*a, **kw)
+        far = max(est.plane_candidates, key=lambda c: _angle_deg(c.normal, N0))
+        return dataclasses.replace(est, plane_candidates=(far,), ambiguous=False)
+
+    d0, d1 = windows[0][0], windows[1][0]
+    default = PlanarTracker()
+    monkeypatch.setattr(E, "estimate_window", false_only)
+    default.update(d0.xn, d0.yn, d0.vx_n, d0.vy_n, d0.t_us)
+    monkeypatch.setattr(E, "estimate_window", real)
+    default.update(d1.xn, d1.yn, d1.vx_n, d1.vy_n, d1.t_us)
+    assert default.resolved
+    tracker = PlanarTracker(tentative_sigma_rad=1e-6)
+    monkeypatch.setattr(E, "estimate_window", false_only)
+    first = tracker.update(d0.xn, d0.yn, d0.vx_n, d0.vy_n, d0.t_us)
+    monkeypatch.setattr(E, "estimate_window", real)
+    assert tracker.resolved and np.linalg.norm(first.omega_rad_s - omega) > 0.1
+    returned, revised = {0: first}, {}
+    for d, _, _ in windows[1:]:
+        u = tracker.n_updates
+        returned[u] = tracker.update(d.xn, d.yn, d.vx_n, d.vy_n, d.t_us)
+        if u == 1:
+            assert not tracker.resolved and returned[u].ambiguous    # the rival lives
+        revised.update(tracker.take_revisions())
+    revised.update(tracker.finish())
+    assert revised and 0 not in revised
+    final = {u: revised.get(u, e) for u, e in returned.items()}
+    for u in range(1, len(windows)):
+        assert np.linalg.norm(final[u].omega_rad_s - omega) < 0.02, u
+        assert _angle_deg(final[u].plane_normal, windows[u][1]) < 2.0, u
+    # the window after the founding has one candidate as well: no rival later
+    late = PlanarTracker(tentative_sigma_rad=1e-6)
+    monkeypatch.setattr(E, "estimate_window", false_only)
+    late.update(d0.xn, d0.yn, d0.vx_n, d0.vy_n, d0.t_us)
+    late.update(d1.xn, d1.yn, d1.vx_n, d1.vy_n, d1.t_us)
+    monkeypatch.setattr(E, "estimate_window", real)
+    for d, _, _ in windows[2:5]:
+        late.update(d.xn, d.yn, d.vx_n, d.vy_n, d.t_us)
+        assert late.resolved
+    # a tracker given the normal has no other branch to test
+    known = PlanarTracker(normal=N0, tentative_sigma_rad=1e-6)
+    monkeypatch.setattr(E, "estimate_window", false_only)
+    known.update(d0.xn, d0.yn, d0.vx_n, d0.vy_n, d0.t_us)
+    monkeypatch.setattr(E, "estimate_window", real)
+    known.update(d1.xn, d1.yn, d1.vx_n, d1.vy_n, d1.t_us)
+    assert known.resolved
 
 
 def test_planar_tracker_normal_gain_follows_the_normals_uncertainty():

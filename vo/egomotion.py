@@ -507,8 +507,22 @@ class PlanarTracker:
     half a second later). A window with one physical candidate only (the other fails the
     positive-depth test) gives both hypotheses the same state: they are merged at once, the
     better score surviving (6-DoF seeds 3 and 5: before this, two identical hypotheses lived to
-    the end, and the tracked normal and long baselines never started). :meth:`finish` settles the hypotheses still open at the end of a run
-    in favour of the better score.
+    the end, and the tracked normal and long baselines never started). A first window with one
+    physical candidate (the other fails the positive-depth test) starts one hypothesis. Where
+    that candidate's normal is uncertain by more than ``tentative_sigma_rad`` (10 deg; standard
+    deviation per tangent axis), the test cannot have told the branches apart, and the next
+    window, if it has both candidates, starts the other one as a rival at the same score (no
+    given ``normal``). A slow simulated sequence (DAVIS240C preset, ``--speed-scale 0.2``, seed
+    8) began on 220 events whose only candidate was the false one, its normal uncertain by 44
+    deg, and the run stayed on it for 0.6 s at omega errors of 0.1-0.15 rad/s (visual ATE
+    17.6 % after Sim(3), rotation 6.0 deg; with the rival 1.31 %, 1.14 deg anchored). Where the
+    founding normal is well known (0.75 deg on the 6-DoF checkerboard, 3.1 deg on the DAVIS346
+    preset), a rival costs more than it can find: while two hypotheses live the normal is not
+    tracked and the long baselines wait, and on the checkerboard the false one lived 18
+    windows (ATE 0.8 -> 3.2 %). A later window starts no rival: one that starts once the
+    normal is tracked can cross it (held-out DAVIS240C-preset 6-DoF seed 9, founded correctly
+    at 12 deg: a rival nine windows later took the run from 0.52 to 4.32 %). :meth:`finish`
+    settles the hypotheses still open at the end of a run in favour of the better score.
 
     Tracked normal (``normal_gain`` > 0, once resolved): the window's own normal is noisy
     (6-DoF simulation: median 6.8 deg off the true one), so the tracker keeps
@@ -527,7 +541,8 @@ class PlanarTracker:
 
     def __init__(self, options: EgoMotionOptions | None = None, *, distance: float = 1.0,
                  normal=None, resolve_chi2: float = 9.0, normal_noise_rad: float = 0.005,
-                 max_step_chi2: float = 4.0, normal_gain: float = 0.0):
+                 max_step_chi2: float = 4.0, normal_gain: float = 0.0,
+                 tentative_sigma_rad: float = math.radians(10.0)):
         self.options = dataclasses.replace(options or EgoMotionOptions(), solver="planar")
         self.options.validate()
         if not (isinstance(distance, (int, float)) and 0 < distance < math.inf):
@@ -543,7 +558,14 @@ class PlanarTracker:
         if not (isinstance(normal_gain, (int, float)) and 0.0 <= normal_gain < 1.0):
             raise ConfigError(f"normal_gain {normal_gain!r} is invalid: expected a number in [0, 1)")
         self.normal_gain = float(normal_gain)
+        if not (isinstance(tentative_sigma_rad, (int, float)) and tentative_sigma_rad > 0):
+            raise ConfigError(f"tentative_sigma_rad {tentative_sigma_rad!r} is invalid: expected "
+                              f"a number > 0")
+        self.tentative_sigma_rad = float(tentative_sigma_rad)
         self._hyps: list[_PlaneHypothesis] = []
+        #: the hypothesis was started by a window with one physical candidate and has not met
+        #: a window with two since
+        self._unchallenged = False
         #: while ambiguous: (update index, key of the hypothesis returned, key -> estimate)
         self._pending: list[tuple[int, int, dict[int, EgoMotionEstimate]]] = []
         self._revisions: dict[int, EgoMotionEstimate] = {}
@@ -612,6 +634,10 @@ class PlanarTracker:
                                            c.v_over_d * self._d0, t_mid, key=k)
                           for k, c in enumerate(cands)]
             chosen = {id(h): c for h, c in zip(self._hyps, cands)}
+            # one physical candidate (and no given normal) whose normal is too uncertain for
+            # the positive-depth test to have told the branches apart
+            self._unchallenged = (len(cands) == 1 and self._normal0 is None
+                                  and self._normal_var(cands[0]) > self.tentative_sigma_rad ** 2)
         else:
             chosen = {}
             for h in self._hyps:
@@ -620,6 +646,18 @@ class PlanarTracker:
                 var = np.trace(c.normal_covariance) / 2.0 + self.normal_noise_rad ** 2
                 h.score += min(ang * ang / var, self.max_step_chi2)
                 chosen[id(h)] = c
+            if self._unchallenged and len(cands) == 2:
+                # the first window with both branches physical: the one not taken becomes a
+                # rival at the same score, carrying the plane distance (the scale) on
+                h = self._hyps[0]
+                other = cands[1] if chosen[id(h)] is cands[0] else cands[0]
+                rival = _PlaneHypothesis(other.normal.copy(), h.distance, h.rel_var_distance,
+                                         other.omega_rad_s, other.v_over_d * h.distance,
+                                         t_mid, score=h.score, key=h.key + 1)
+                self._hyps.append(rival)
+                chosen[id(rival)] = other
+            # only the window right after the founding one may start the rival
+            self._unchallenged = False
         fused_var = {}
         if len(self._hyps) == 1 and self.normal_gain > 0.0 and not created:
             h = self._hyps[0]
