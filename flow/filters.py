@@ -9,7 +9,8 @@ size, not the stream):
             Both filters read this one buffer; it is written whether or not the event then
             passes the activity filter (a buffer of fully accepted events only could never accept
             a first event: no neighbour would ever be active).
-``rate``    float64 ``(1,)``: exponentially smoothed event rate over the sensor, events per µs.
+``rate``    float64 ``(2,)``: exponentially smoothed event rate over the sensor, events per µs,
+            and its value before the events of the latest timestamp.
 ``clock``   int64 ``(1,)``: time (µs) of the previous input event, for the rate update.
 
 Refractory filter: an event is dropped (``FILTERED_REFRACTORY``) if the same pixel has, in
@@ -21,9 +22,10 @@ one closely: we follow the text.)
 Activity filter, eqs. (3)-(4): ``f_e`` = smoothed event rate (every input event counts,
 whatever the filters decide) in events/s, expressed for a 240 x 180 reference sensor
 (``f_e = rate * 43200 / (width * height)``, so that the defaults carry over to other
-resolutions), ``T_f`` from :class:`~pcaflow.flow.options.ActivityOptions`; the
-event is kept if at least ``min_neighbours`` of its 8 same-polarity neighbours have
-``0 <= t - last_t <= T_f``; otherwise ``FILTERED_ACTIVITY``.
+resolutions), ``T_f`` from :class:`~pcaflow.flow.options.ActivityOptions`, of the rate
+before the event's timestamp (``rate`` holds it as its second entry: every event of one
+timestamp gets the same ``T_f``); the event is kept if at least ``min_neighbours`` of its 8
+same-polarity neighbours have ``0 <= t - last_t <= T_f``; otherwise ``FILTERED_ACTIVITY``.
 """
 
 from __future__ import annotations
@@ -130,33 +132,39 @@ def _support_time_us(rate_per_us, support, area):
 
 
 @njit(inline="always")
-def filter_event(last_t, rate, clock, fp, x, y, pi, t):
-    """Filter one event; returns ``(Reason code, rate)``, ``last_t`` updated in place.
+def filter_event(last_t, rates, clock, fp, x, y, pi, t):
+    """Filter one event; returns ``(Reason code, rates)``, ``last_t`` updated in place.
 
-    ``last_t``, ``rate``, ``clock``: the filter state (:attr:`EventFilter.state`), the rate
-    (events/µs) and the previous input event's time (µs) as scalars: a chunk kernel keeps them
-    in local variables and stores them back once (through the state arrays each event's rate
-    update waited on a store and a load: the filter ran 1.8x slower); the caller sets its
-    ``clock`` to ``t`` after the call. ``fp``: :class:`FilterParams`; ``x``, ``y``: pixel;
-    ``pi``: polarity plane (0 for +1, 1 for -1); ``t``: µs.
+    ``last_t``, ``rates``, ``clock``: the filter state (:attr:`EventFilter.state`): the rate
+    (events/µs) and the rate before the events of the current timestamp, as a pair, and the
+    previous input event's time (µs), as scalars: a chunk kernel keeps them in local variables
+    and stores them back once (through the state arrays each event's rate update waited on a
+    store and a load: the filter ran 1.8x slower); the caller sets its ``clock`` to ``t`` after
+    the call. ``fp``: :class:`FilterParams`; ``x``, ``y``: pixel; ``pi``: polarity plane (0 for
+    +1, 1 for -1); ``t``: µs.
+
+    The support time comes from the rate before ``t``'s events (:class:`EventFilter`), so every
+    event of one timestamp gets the same one.
     """
+    rate, before = rates
     dt_clock = t - clock
     if dt_clock > 0:
         if dt_clock < DECAY_TABLE_US:
             rate = rate * fp.decay[dt_clock]
         else:
             rate = rate * math.exp(-dt_clock / fp.rate_tau_us)
+        before = rate
     rate += 1.0 / fp.rate_tau_us
     xp = x + 1
     yp = y + 1
     if fp.refractory_on:
         if (t - last_t[pi, yp, xp] < fp.same_polarity_us
                 or t - last_t[1 - pi, yp, xp] < fp.opposite_polarity_us):
-            return _REFRACTORY, rate
+            return _REFRACTORY, (rate, before)
     last_t[pi, yp, xp] = t
     if not fp.activity_on:
-        return _OK, rate
-    t_f = _support_time_us(rate, fp.support, fp.area)
+        return _OK, (rate, before)
+    t_f = _support_time_us(before, fp.support, fp.area)
     count = 0
     for dy in range(-1, 2):
         row = yp + dy
@@ -166,22 +174,22 @@ def filter_event(last_t, rate, clock, fp, x, y, pi, t):
             if float(t - last_t[pi, row, xp + dx]) <= t_f:
                 count += 1
     if count >= fp.min_neighbours:
-        return _OK, rate
-    return _ACTIVITY, rate
+        return _OK, (rate, before)
+    return _ACTIVITY, (rate, before)
 
 
 @njit
 def _filter_kernel(t, x, y, p, state, fp, out):
     """Filter a chunk: ``out[i]`` = Reason of event i; state arrays updated in place."""
     last_t, rate_a, clock_a = state
-    rate = rate_a[0]
+    rates = (rate_a[0], rate_a[1])
     clock = clock_a[0]
     for i in range(t.shape[0]):
         pi = 0 if p[i] > 0 else 1
-        out[i], rate = filter_event(last_t, rate, clock, fp, np.int64(x[i]), np.int64(y[i]), pi,
-                                    t[i])
+        out[i], rates = filter_event(last_t, rates, clock, fp, np.int64(x[i]), np.int64(y[i]),
+                                     pi, t[i])
         clock = t[i]
-    rate_a[0] = rate
+    rate_a[0], rate_a[1] = rates
     clock_a[0] = clock
 
 
@@ -301,7 +309,7 @@ class EventFilter:
     def reset(self) -> None:
         """Forget the stream: every pixel "never fired", rate 0."""
         self.last_t = np.full((2, self.height + 2, self.width + 2), NEVER, dtype=np.int64)
-        self.rate = np.zeros(1, dtype=np.float64)
+        self.rate = np.zeros(2, dtype=np.float64)     # the rate; the rate before the last t
         self.clock = np.full(1, NEVER, dtype=np.int64)
         self.n_seen = 0
 

@@ -65,6 +65,11 @@ class ActivityOptions:
     flow, 0 % with T_f capped at 80 ms). At the rates of the real recordings (30 k to several M
     events/s) nothing changes. A pixel's background activity of 0.1 / 0.5 Hz leaves a noise
     event with 3 of 8 neighbours in 560 ms with probability 0.8 % / 32 %.
+
+    The events of one timestamp all get the support time of the rate before it (the rate is
+    updated by each of them, but for the next timestamp): a group of events sent at once (a
+    coarse clock, a readout burst, an edge parallel to the pixel grid) would otherwise shorten
+    ``T_f`` for its later members, in whatever order the camera sent them (docs/algorithms.md).
     """
 
     enabled: bool = True

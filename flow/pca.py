@@ -606,14 +606,14 @@ def _pca_flow_chunk(t, x, y, p, state, fp, surface, fire, r, prm, window,
     # filter_event, write_surface, band_sums, fit_plane, ... are inlined (inline="always"):
     # a call to a compiled function passes every array as its fields (pca 0.87x inlined)
     last_t, rate_a, clock_a = state
-    rate = rate_a[0]
+    rates = (rate_a[0], rate_a[1])
     clock = clock_a[0]
     for i in range(t.shape[0]):
         pi = 0 if p[i] > 0 else 1
         xi = np.int64(x[i])
         yi = np.int64(y[i])
         ti = t[i]
-        code, rate = filter_event(last_t, rate, clock, fp, xi, yi, pi, ti)
+        code, rates = filter_event(last_t, rates, clock, fp, xi, yi, pi, ti)
         clock = ti
         if code != _OK:
             reason[i] = code
@@ -642,5 +642,5 @@ def _pca_flow_chunk(t, x, y, p, state, fp, surface, fire, r, prm, window,
         vy[i] = fy
         life[i] = lt
         t_ref[i] = ref_time(ti, age_sum / nf) if code == _OK else ti
-    rate_a[0] = rate
+    rate_a[0], rate_a[1] = rates
     clock_a[0] = clock

@@ -33,11 +33,13 @@ class NaiveFilter:
         self.ref, self.act = refractory, activity
         self.last = {}          # (polarity, x, y) -> time of the last refractory-passed event
         self.rate = 0.0         # events per µs
+        self.before = 0.0       # the rate before the events of the latest timestamp
         self.clock = None
 
-    def support_time_us(self):
+    def support_time_us(self, rate=None):
         a = self.act
-        f_e = self.rate * 1e6 * (240 * 180) / (self.w * self.h)   # reference-sensor rate
+        rate = self.rate if rate is None else rate
+        f_e = rate * 1e6 * (240 * 180) / (self.w * self.h)   # reference-sensor rate
         k = 1.0
         alpha_min = k / math.log(a.rate_high_hz)
         alpha_max = k / math.log(a.rate_low_hz)
@@ -50,8 +52,13 @@ class NaiveFilter:
 
     def __call__(self, x, y, p, t):
         tau = self.act.rate_tau_us
-        if self.clock is not None and t > self.clock:
-            self.rate *= math.exp(-(t - self.clock) / tau)
+        if self.clock is None or t > self.clock:
+            # a new timestamp: its events' support time is that of the rate before them
+            if self.clock is not None:
+                self.rate *= math.exp(-(t - self.clock) / tau)
+            else:
+                self.rate = 0.0
+            self.before = self.rate
         self.rate += 1.0 / tau
         self.clock = t
         if self.ref.enabled:
@@ -64,7 +71,7 @@ class NaiveFilter:
         self.last[(p, x, y)] = t
         if not self.act.enabled:
             return OK
-        t_f = self.support_time_us()
+        t_f = self.support_time_us(self.before)
         support = 0
         for nx in (x - 1, x, x + 1):
             for ny in (y - 1, y, y + 1):

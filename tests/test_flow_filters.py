@@ -113,6 +113,30 @@ def test_event_rate_estimate_matches_a_poisson_stream():
     assert f.rate_hz == pytest.approx(rate_hz, rel=0.08)
 
 
+def test_events_of_one_timestamp_share_the_support_time_of_the_rate_before_it():
+    """A slow edge parallel to the pixel grid: a column fires at one timestamp, 150 ms after
+    the column behind it. The group's own events raise the rate estimate (180 events in 10 ms:
+    18 k/s on this sensor, T_f ~ 180 ms, then 36 k/s, ~70 ms for a second such column), but
+    every event of the timestamp gets the support time of the rate before it, so the whole
+    column sees the column behind it, not only its first events."""
+    f = EventFilter(240, 180, RefractoryOptions(), ActivityOptions())
+    ys = np.arange(180)
+    cols = []
+    for k, x in enumerate((10, 11, 12)):        # two columns in step per timestamp
+        t = np.full(360, 1_000_000 + 150_000 * k)
+        cols.append(EventArray.from_arrays(t, np.r_[np.full(180, x), np.full(180, x + 100)],
+                                           np.r_[ys, ys], np.ones(360), 240, 180))
+    f.apply(cols[0])
+    for ev in cols[1:]:
+        before = f.rate[0] * math.exp(-150_000 / f.activity.rate_tau_us)
+        got = f.apply(ev)
+        assert f.rate[1] == pytest.approx(before, rel=1e-12)
+        # 3 neighbours behind (2 at the sensor's top and bottom rows), 150 ms old
+        assert np.mean(got == Reason.OK) > 0.98
+        # the estimate itself counts every event of the group
+        assert f.rate[0] > 360 / f.activity.rate_tau_us
+
+
 # ------------------------------------------------------------------------------- reference
 def _test_stream(seed=0):
     edges, _, _ = moving_edges(40, 30, 25, 300, spacing_px=12, duration_s=0.25, jitter_us=200,
