@@ -94,7 +94,7 @@ def ecd_mocap_rows(data: Path, log=print) -> list[dict]:
 def gyro_rows(data: Path, log=print) -> list[dict]:
     """Default VO (visual only) and the rotation solver on the AEDAT 2.0 recording, per-window
     angular velocity against the mean gyro rate over the window (bias not removed: the
-    recording has no static period)."""
+    recording has no static period), and with a constant offset between the two fitted out."""
     import dataclasses
 
     from pcaflow.datasets.registry import open_sequence
@@ -114,6 +114,11 @@ def gyro_rows(data: Path, log=print) -> list[dict]:
         est, ref = np.array(est).reshape(-1, 3), np.array(ref).reshape(-1, 3)
         err = np.linalg.norm(est - ref, axis=1)
         rel = err / np.linalg.norm(ref, axis=1)
+        # as generous as a Sim(3) alignment of a trajectory: a constant offset between the two
+        # fitted out (the median difference), the error relative to the gyro less that offset
+        offset = np.median(ref - est, axis=0) if len(est) else np.full(3, np.nan)
+        ref_b = ref - offset
+        rel_b = np.linalg.norm(est - ref_b, axis=1) / np.linalg.norm(ref_b, axis=1)
         corr = [float(np.corrcoef(est[:, i], ref[:, i])[0, 1]) if len(est) > 2 else math.nan
                 for i in range(3)]
         reasons = _count(w.reason for w in res.windows)
@@ -123,6 +128,8 @@ def gyro_rows(data: Path, log=print) -> list[dict]:
                      if len(res.keyframes_us) > 1 else math.nan,
                      "median_err": float(np.median(err)) if len(err) else math.nan,
                      "median_rel_pct": 100 * float(np.median(rel)) if len(rel) else math.nan,
+                     "offset": offset,
+                     "median_rel_offset_pct": 100 * float(np.median(rel_b)) if len(rel_b) else math.nan,
                      "corr": corr, "gyro_median": np.median(ref, axis=0) if len(ref) else np.full(3, np.nan),
                      "est_median": np.median(est, axis=0) if len(est) else np.full(3, np.nan),
                      "reasons": reasons, "models": models})
@@ -289,11 +296,16 @@ def run_real_eval(out_md: Path, data: Path, log=print, progress=None) -> None:
           f"`{AEDAT2_IMU}`: 2.07 s of a camera moving past boxes, 78 k events/s, gyro in the "
           "camera frame (docs/formats.md). Per window, the estimated angular velocity against the "
           "mean gyro rate over the window; the gyro bias is not removed (the recording has no "
-          "static period; the x axis reads a constant 3.5 °/s). Visual only. Target (issue): "
+          "static period; the x axis reads a constant 3.5 °/s), except in the column that fits "
+          "out a constant offset between the estimate and the gyro (their median difference: "
+          "as generous as a Sim(3) alignment of a trajectory, it takes up the bias and any "
+          "constant error of the estimate alike). Visual only. Target (issue): "
           "≥ 90 % of windows estimated, median error ≤ 10 % of |ω_gyro|.", "",
           "| solver | windows valid | window (ms) | median ω (rad/s, x y z) | median gyro (rad/s) | "
-          "median \\|ω − ω_gyro\\| (rad/s) | median error (% of \\|ω_gyro\\|) | correlation x / y / z | "
-          "full model not OK (reason) | model per window |", "|---|---|---|---|---|---|---|---|---|---|"]
+          "median \\|ω − ω_gyro\\| (rad/s) | median error (% of \\|ω_gyro\\|) | "
+          "offset fitted out (rad/s, x y z): median error (% of \\|ω_gyro − offset\\|) | "
+          "correlation x / y / z | full model not OK (reason) | model per window |",
+          "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in gyro:
         name = f"{r['solver']} (default)" if r["default"] else r["solver"]
         e, g, c = r["est_median"], r["gyro_median"], r["corr"]
@@ -301,6 +313,8 @@ def run_real_eval(out_md: Path, data: Path, log=print, progress=None) -> None:
         L.append(f"| {name} | {r['valid']} / {r['windows']} | {r['window_ms']:.0f} | "
                  f"{e[0]:.3f} {e[1]:.3f} {e[2]:.3f} | {g[0]:.3f} {g[1]:.3f} {g[2]:.3f} | "
                  f"{r['median_err']:.3f} | {r['median_rel_pct']:.0f} | "
+                 f"{r['offset'][0]:.3f} {r['offset'][1]:.3f} {r['offset'][2]:.3f}: "
+                 f"{r['median_rel_offset_pct']:.0f} | "
                  f"{c[0]:.2f} / {c[1]:.2f} / {c[2]:.2f} | {failed} | "
                  + ", ".join(f"{k} {v}" for k, v in sorted(r["models"].items())) + " |")
     L += ["", "Reading the table: the recording is a translation past boxes whose edges are "
@@ -314,7 +328,10 @@ def run_real_eval(out_md: Path, data: Path, log=print, progress=None) -> None:
           "(its median ω_y has the wrong sign). The target cannot be judged on this recording "
           "as it is: the gyro's x axis alone, 0.061 rad/s of bias on a camera that does not tilt, "
           "is 58 % of the median |ω_gyro|, and the recording has no static period to measure "
-          "it; a perfect estimate would score about 60 % here.", "",
+          "it; a perfect estimate would score about 60 % here. With a constant offset fitted "
+          "out, what is left of the gyro is the camera's small turning, so the relative error "
+          "grows for an estimate that does not follow it: the rotation-only model's x offset "
+          "comes out near the gyro's bias, the planar model's y offset is its wrong-signed ω_y.", "",
           "## Flow of every method against the mocap's motion field", "",
           f"The ECD window is a hand-held rotation, and the hand translates too: the mocap gives "
           f"ω = ({omega[0]:.3f}, {omega[1]:.3f}, {omega[2]:.3f}) rad/s and v = ({v[0]:.3f}, "
