@@ -2,11 +2,69 @@
 
 from __future__ import annotations
 
+import hashlib
+import os
+
 import numba
 
 #: Options for every ``@numba.njit`` kernel. ``cache`` keeps compiled kernels between runs;
 #: ``fastmath`` stays off so that kernels and their pure-Python references agree to rounding.
 JIT_OPTIONS = dict(cache=True, nogil=True, fastmath=False, error_model="numpy")
+
+#: The package's root folder (the repository in an editable install).
+ROOT = os.path.dirname(os.path.abspath(__file__))
+
+#: Folders of ROOT that hold no kernels.
+_NOT_KERNELS = {"tests", "docs", "examples", "build", "dist", "out", "demo_out", "__pycache__"}
+
+
+def kernel_modules(root: str = ROOT) -> list[str]:
+    """The Python files under ``root`` that compile kernels (they import ``pcaflow._jit``),
+    and this one, sorted."""
+    found = [os.path.join(root, "_jit.py")]
+    for folder, dirs, files in os.walk(root):
+        dirs[:] = sorted(d for d in dirs if not d.startswith(".") and d not in _NOT_KERNELS
+                         and not d.endswith(".egg-info"))
+        for name in files:
+            path = os.path.join(folder, name)
+            if name.endswith(".py") and path != found[0]:
+                with open(path, "rb") as f:
+                    if b"pcaflow._jit" in f.read(8192):
+                        found.append(path)
+    return sorted(found)
+
+
+def kernel_stamp(root: str = ROOT) -> str:
+    """Digest of the kernel modules' names, modification times and sizes (16 hex digits).
+
+    numba's cache checks only the file of the function it compiled, but a kernel's machine code
+    also holds the functions it inlines or calls from other modules (``filter_event`` of
+    flow/filters.py in every PCA kernel, for one): after a change there (a ``git pull``, a
+    branch switch, an edit) the cache would go on loading the old code. So the cache lives in
+    a folder named by this stamp (:data:`CACHE_DIR`): any change to a kernel module starts a
+    fresh one, and every kernel compiles again once (measured: about 2 ms to compute)."""
+    h = hashlib.sha256()
+    for path in kernel_modules(root):
+        st = os.stat(path)
+        h.update(f"{os.path.relpath(path, root)}\0{st.st_mtime_ns}\0{st.st_size}\0".encode())
+    return h.hexdigest()[:16]
+
+
+def _cache_dir(stamp: str) -> str:
+    """``numba-<stamp>`` in ``NUMBA_CACHE_DIR`` where the user set it, else in the package's
+    ``__pycache__`` where it is writable, else in ``~/.cache/pcaflow``."""
+    base = os.environ.get("NUMBA_CACHE_DIR", "")
+    if not base:
+        base = os.path.join(ROOT, "__pycache__")
+        if not os.access(ROOT, os.W_OK) or (os.path.isdir(base) and not os.access(base, os.W_OK)):
+            base = os.path.join(os.path.expanduser("~"), ".cache", "pcaflow")
+    return os.path.join(base, f"numba-{stamp}")
+
+
+#: Where the compiled kernels are cached (set before any kernel is decorated, which is when
+#: numba chooses a kernel's cache folder).
+CACHE_DIR = _cache_dir(kernel_stamp())
+numba.config.CACHE_DIR = CACHE_DIR
 
 
 #: ``fastmath`` flags of :func:`njit_sum`: reassociation (and fused multiply-add), which lets
