@@ -14,17 +14,13 @@ JIT_OPTIONS = dict(cache=True, nogil=True, fastmath=False, error_model="numpy")
 #: The package's root folder (the repository in an editable install).
 ROOT = os.path.dirname(os.path.abspath(__file__))
 
-#: Folders of ROOT that hold no kernels.
-_NOT_KERNELS = {"tests", "docs", "examples", "build", "dist", "out", "demo_out", "__pycache__"}
-
-
 def kernel_modules(root: str = ROOT) -> list[str]:
-    """The Python files under ``root`` that compile kernels (they import ``pcaflow._jit``),
-    and this one, sorted."""
+    """The Python files of the package at ``root`` and its subpackages (folders with an
+    ``__init__.py``: not the tests, the docs, a virtual environment or data kept beside the
+    code) that compile kernels (they import ``pcaflow._jit``), and this one, sorted."""
     found = [os.path.join(root, "_jit.py")]
     for folder, dirs, files in os.walk(root):
-        dirs[:] = sorted(d for d in dirs if not d.startswith(".") and d not in _NOT_KERNELS
-                         and not d.endswith(".egg-info"))
+        dirs[:] = sorted(d for d in dirs if os.path.isfile(os.path.join(folder, d, "__init__.py")))
         for name in files:
             path = os.path.join(folder, name)
             if name.endswith(".py") and path != found[0]:
@@ -42,7 +38,7 @@ def kernel_stamp(root: str = ROOT) -> str:
     flow/filters.py in every PCA kernel, for one): after a change there (a ``git pull``, a
     branch switch, an edit) the cache would go on loading the old code. So the cache lives in
     a folder named by this stamp (:data:`CACHE_DIR`): any change to a kernel module starts a
-    fresh one, and every kernel compiles again once (measured: about 2 ms to compute)."""
+    fresh one, and every kernel compiles again once (measured: 2-3 ms to compute)."""
     h = hashlib.sha256()
     for path in kernel_modules(root):
         st = os.stat(path)

@@ -27,9 +27,10 @@ def test_the_kernel_modules_are_those_that_import_the_jit_settings():
 def test_the_stamp_changes_with_any_kernel_module_and_only_then(tmp_path):
     root = str(tmp_path)
     _write(os.path.join(root, "_jit.py"), "import numba\n")
+    _write(os.path.join(root, "flow", "__init__.py"), "")
     _write(os.path.join(root, "flow", "a.py"), "from pcaflow._jit import njit\n")
     _write(os.path.join(root, "flow", "b.py"), "import math\n")
-    _write(os.path.join(root, "tests", "c.py"), "from pcaflow._jit import njit\n")
+    _write(os.path.join(root, "tests", "c.py"), "from pcaflow._jit import njit\n")  # not a package
     first = _jit.kernel_stamp(root)
     assert first == _jit.kernel_stamp(root) and len(first) == 16
     for name, changes in (("flow/b.py", False), ("tests/c.py", False), ("flow/a.py", True),
