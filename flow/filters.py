@@ -9,9 +9,10 @@ size, not the stream):
             Both filters read this one buffer; it is written whether or not the event then
             passes the activity filter (a buffer of fully accepted events only could never accept
             a first event: no neighbour would ever be active).
-``rate``    float64 ``(2,)``: exponentially smoothed event rate over the sensor, events per µs,
-            and its value before the events of the latest timestamp.
-``clock``   int64 ``(1,)``: time (µs) of the previous input event, for the rate update.
+``rate``    float64 ``(3,)``: exponentially smoothed event rate over the sensor, events per µs,
+            and its samples in the current and the previous bin of ``rate_sample_us``.
+``clock``   int64 ``(2,)``: time (µs) of the previous input event, for the rate update, and the
+            end of the bin of the current sample (µs, a multiple of ``rate_sample_us``).
 
 Refractory filter: an event is dropped (``FILTERED_REFRACTORY``) if the same pixel has, in
 ``last_t``, an event of the same polarity less than ``same_polarity_us`` earlier, or one of the
@@ -22,9 +23,10 @@ one closely: we follow the text.)
 Activity filter, eqs. (3)-(4): ``f_e`` = smoothed event rate (every input event counts,
 whatever the filters decide) in events/s, expressed for a 240 x 180 reference sensor
 (``f_e = rate * 43200 / (width * height)``, so that the defaults carry over to other
-resolutions), ``T_f`` from :class:`~pcaflow.flow.options.ActivityOptions`, of the rate
-before the event's timestamp (``rate`` holds it as its second entry: every event of one
-timestamp gets the same ``T_f``); the event is kept if at least ``min_neighbours`` of its 8
+resolutions), ``T_f`` from :class:`~pcaflow.flow.options.ActivityOptions`, of a sample of
+the rate: the rate just before the first event of each bin of ``rate_sample_us`` (1 ms), the
+lower of the current bin's sample and the previous one's, so that a burst does not shorten
+``T_f`` for its own later members; the event is kept if at least ``min_neighbours`` of its 8
 same-polarity neighbours have ``0 <= t - last_t <= T_f``; otherwise ``FILTERED_ACTIVITY``.
 """
 
@@ -69,8 +71,8 @@ class FilterParams(NamedTuple):
     """The filters' options as :func:`filter_event` takes them (validated): refractory period
     on, its same- and opposite-polarity dead times (µs); activity filter on, the neighbours it
     needs, its support time (:class:`SupportTime`), the time constant of the rate estimate
-    (µs), ``area`` = REFERENCE_PIXELS / pixels and the rate's decay table
-    (:func:`_decay_table`)."""
+    (µs), ``area`` = REFERENCE_PIXELS / pixels, the rate's decay table
+    (:func:`_decay_table`) and the bins of its samples (µs)."""
 
     refractory_on: bool
     same_polarity_us: np.int64
@@ -81,6 +83,7 @@ class FilterParams(NamedTuple):
     rate_tau_us: float
     area: float
     decay: np.ndarray
+    rate_sample_us: np.int64
 
 
 #: Gaps between consecutive events (µs) whose rate decay ``exp(-dt / tau)`` the filter reads
@@ -111,7 +114,8 @@ def filter_params(refractory: RefractoryOptions, activity: ActivityOptions, widt
                         np.int64(refractory.opposite_polarity_us), bool(a.enabled),
                         np.int64(a.min_neighbours), support, float(a.rate_tau_us),
                         REFERENCE_PIXELS / float(width * height),
-                        _decay_table(float(a.rate_tau_us), DECAY_TABLE_US))
+                        _decay_table(float(a.rate_tau_us), DECAY_TABLE_US),
+                        np.int64(a.rate_sample_us))
 
 
 @njit(inline="always")
@@ -135,36 +139,39 @@ def _support_time_us(rate_per_us, support, area):
 def filter_event(last_t, rates, clock, fp, x, y, pi, t):
     """Filter one event; returns ``(Reason code, rates)``, ``last_t`` updated in place.
 
-    ``last_t``, ``rates``, ``clock``: the filter state (:attr:`EventFilter.state`): the rate
-    (events/µs) and the rate before the events of the current timestamp, as a pair, and the
-    previous input event's time (µs), as scalars: a chunk kernel keeps them in local variables
-    and stores them back once (through the state arrays each event's rate update waited on a
-    store and a load: the filter ran 1.8x slower); the caller sets its ``clock`` to ``t`` after
-    the call. ``fp``: :class:`FilterParams`; ``x``, ``y``: pixel; ``pi``: polarity plane (0 for
-    +1, 1 for -1); ``t``: µs.
+    ``last_t``, ``rates``, ``clock``: the filter state (:attr:`EventFilter.state`): ``rates``
+    = (rate in events/µs, its sample in the current bin, in the previous bin, the end of the
+    current bin in µs), and the previous input event's time (µs), as scalars: a chunk kernel keeps them in
+    local variables and stores them back once (through the state arrays each event's rate
+    update waited on a store and a load: the filter ran 1.8x slower); the caller sets its
+    ``clock`` to ``t`` after the call. ``fp``: :class:`FilterParams`; ``x``, ``y``: pixel;
+    ``pi``: polarity plane (0 for +1, 1 for -1); ``t``: µs.
 
-    The support time comes from the rate before ``t``'s events (:class:`EventFilter`), so every
-    event of one timestamp gets the same one.
+    The support time comes from the lower of the two samples (module docstring).
     """
-    rate, before = rates
+    rate, sample, previous, bin_end = rates
     dt_clock = t - clock
     if dt_clock > 0:
         if dt_clock < DECAY_TABLE_US:
             rate = rate * fp.decay[dt_clock]
         else:
             rate = rate * math.exp(-dt_clock / fp.rate_tau_us)
-        before = rate
+    if t >= bin_end:            # the first event of a bin: the rate just before it
+        previous = sample
+        sample = rate
+        # a division once per bin, not per event (events are sorted)
+        bin_end = (t // fp.rate_sample_us + 1) * fp.rate_sample_us
     rate += 1.0 / fp.rate_tau_us
     xp = x + 1
     yp = y + 1
     if fp.refractory_on:
         if (t - last_t[pi, yp, xp] < fp.same_polarity_us
                 or t - last_t[1 - pi, yp, xp] < fp.opposite_polarity_us):
-            return _REFRACTORY, (rate, before)
+            return _REFRACTORY, (rate, sample, previous, bin_end)
     last_t[pi, yp, xp] = t
     if not fp.activity_on:
-        return _OK, (rate, before)
-    t_f = _support_time_us(before, fp.support, fp.area)
+        return _OK, (rate, sample, previous, bin_end)
+    t_f = _support_time_us(min(sample, previous), fp.support, fp.area)
     count = 0
     for dy in range(-1, 2):
         row = yp + dy
@@ -174,22 +181,22 @@ def filter_event(last_t, rates, clock, fp, x, y, pi, t):
             if float(t - last_t[pi, row, xp + dx]) <= t_f:
                 count += 1
     if count >= fp.min_neighbours:
-        return _OK, (rate, before)
-    return _ACTIVITY, (rate, before)
+        return _OK, (rate, sample, previous, bin_end)
+    return _ACTIVITY, (rate, sample, previous, bin_end)
 
 
 @njit
 def _filter_kernel(t, x, y, p, state, fp, out):
     """Filter a chunk: ``out[i]`` = Reason of event i; state arrays updated in place."""
     last_t, rate_a, clock_a = state
-    rates = (rate_a[0], rate_a[1])
+    rates = (rate_a[0], rate_a[1], rate_a[2], clock_a[1])
     clock = clock_a[0]
     for i in range(t.shape[0]):
         pi = 0 if p[i] > 0 else 1
         out[i], rates = filter_event(last_t, rates, clock, fp, np.int64(x[i]), np.int64(y[i]),
                                      pi, t[i])
         clock = t[i]
-    rate_a[0], rate_a[1] = rates
+    rate_a[0], rate_a[1], rate_a[2], clock_a[1] = rates
     clock_a[0] = clock
 
 
@@ -309,8 +316,8 @@ class EventFilter:
     def reset(self) -> None:
         """Forget the stream: every pixel "never fired", rate 0."""
         self.last_t = np.full((2, self.height + 2, self.width + 2), NEVER, dtype=np.int64)
-        self.rate = np.zeros(2, dtype=np.float64)     # the rate; the rate before the last t
-        self.clock = np.full(1, NEVER, dtype=np.int64)
+        self.rate = np.zeros(3, dtype=np.float64)     # the rate and its two samples
+        self.clock = np.full(2, NEVER, dtype=np.int64)  # the last event's time, the bin's end
         self.n_seen = 0
 
     @property

@@ -66,10 +66,13 @@ class ActivityOptions:
     events/s) nothing changes. A pixel's background activity of 0.1 / 0.5 Hz leaves a noise
     event with 3 of 8 neighbours in 560 ms with probability 0.8 % / 32 %.
 
-    The events of one timestamp all get the support time of the rate before it (the rate is
-    updated by each of them, but for the next timestamp): a group of events sent at once (a
-    coarse clock, a readout burst, an edge parallel to the pixel grid) would otherwise shorten
-    ``T_f`` for its later members, in whatever order the camera sent them (docs/algorithms.md).
+    ``T_f`` comes from a sample of the rate, not from the rate each event leaves behind: the
+    rate just before the first event of each ``rate_sample_us`` of time (bins aligned to t =
+    0), the lower of the current bin's sample and the previous one's. A burst shorter than
+    that (events sharing a coarse clock's tick, a readout burst, the column of an edge parallel
+    to the pixel grid firing within its pixels' latency jitter) would otherwise raise the rate
+    within itself and shorten ``T_f`` for its own later members, in whatever order the camera
+    sent them (docs/algorithms.md).
     """
 
     enabled: bool = True
@@ -81,6 +84,7 @@ class ActivityOptions:
     rate_tau_us: int = 10_000         #: µs, time constant of the event-rate smoothing
     t_slow_us: int = 1_000_000        #: µs, support time at very low event rates
     rate_slow_hz: float = 1.0e3       #: f_e (events/s, 240x180 sensor) at which T_f = t_slow_us
+    rate_sample_us: int = 1_000       #: µs, bins of time at whose first event the rate is sampled
 
     def longest_support_us(self) -> int:
         """The longest support time T_f (µs) the filter may use (at the lowest rates)."""
@@ -102,6 +106,8 @@ class ActivityOptions:
                  "activity.rate_tau_us", self.rate_tau_us, "an integer number of microseconds > 0")
         _require(isinstance(self.t_slow_us, int) and self.t_slow_us >= self.t_max_us,
                  "activity.t_slow_us", self.t_slow_us, f"an integer >= t_max_us={self.t_max_us}")
+        _require(isinstance(self.rate_sample_us, int) and self.rate_sample_us >= 1,
+                 "activity.rate_sample_us", self.rate_sample_us, "an integer number of microseconds >= 1")
         _require(math.isfinite(self.rate_slow_hz) and 1.0 < self.rate_slow_hz < self.rate_low_hz,
                  "activity.rate_slow_hz", self.rate_slow_hz,
                  f"a rate in (1, rate_low_hz={self.rate_low_hz}) events/s")

@@ -606,7 +606,7 @@ def _pca_flow_chunk(t, x, y, p, state, fp, surface, fire, r, prm, window,
     # filter_event, write_surface, band_sums, fit_plane, ... are inlined (inline="always"):
     # a call to a compiled function passes every array as its fields (pca 0.87x inlined)
     last_t, rate_a, clock_a = state
-    rates = (rate_a[0], rate_a[1])
+    rates = (rate_a[0], rate_a[1], rate_a[2], clock_a[1])
     clock = clock_a[0]
     for i in range(t.shape[0]):
         pi = 0 if p[i] > 0 else 1
@@ -642,5 +642,5 @@ def _pca_flow_chunk(t, x, y, p, state, fp, surface, fire, r, prm, window,
         vy[i] = fy
         life[i] = lt
         t_ref[i] = ref_time(ti, age_sum / nf) if code == _OK else ti
-    rate_a[0], rate_a[1] = rates
+    rate_a[0], rate_a[1], rate_a[2], clock_a[1] = rates
     clock_a[0] = clock

@@ -103,7 +103,7 @@ def weighted_flow_kernel(t, x, y, p, state, fp, surface, fire, r, prm, window, s
     max_age = np.int64(prm.max_age_us)
     refresh = np.int64(prm.surface_refresh_us)
     last_t, rate_a, clock_a = state
-    rates = (rate_a[0], rate_a[1])
+    rates = (rate_a[0], rate_a[1], rate_a[2], clock_a[1])
     clock = clock_a[0]
     for i in range(t.shape[0]):
         pi = 0 if p[i] > 0 else 1
@@ -178,7 +178,7 @@ def weighted_flow_kernel(t, x, y, p, state, fp, surface, fire, r, prm, window, s
         vy[i] = fy
         life[i] = lt
         t_ref[i] = ref_time(ti, slag) if code == _OK else ti
-    rate_a[0], rate_a[1] = rates
+    rate_a[0], rate_a[1], rate_a[2], clock_a[1] = rates
     clock_a[0] = clock
 
 
@@ -201,7 +201,7 @@ def levels_flow_kernel(t, x, y, p, state, fp, surface, fire, sizes, base, min_va
     refresh = np.int64(prm.surface_refresh_us)
     n_levels = sizes.shape[0]
     last_t, rate_a, clock_a = state
-    rates = (rate_a[0], rate_a[1])
+    rates = (rate_a[0], rate_a[1], rate_a[2], clock_a[1])
     clock = clock_a[0]
     for i in range(t.shape[0]):
         pi = 0 if p[i] > 0 else 1
@@ -261,5 +261,5 @@ def levels_flow_kernel(t, x, y, p, state, fp, surface, fire, sizes, base, min_va
         vy[i] = fy
         life[i] = lt
         t_ref[i] = ref_time(ti, slag / n_ok) if code == _OK else ti
-    rate_a[0], rate_a[1] = rates
+    rate_a[0], rate_a[1], rate_a[2], clock_a[1] = rates
     clock_a[0] = clock

@@ -33,7 +33,7 @@ class NaiveFilter:
         self.ref, self.act = refractory, activity
         self.last = {}          # (polarity, x, y) -> time of the last refractory-passed event
         self.rate = 0.0         # events per µs
-        self.before = 0.0       # the rate before the events of the latest timestamp
+        self.samples = {}       # bin of rate_sample_us -> the rate just before its first event
         self.clock = None
 
     def support_time_us(self, rate=None):
@@ -52,13 +52,15 @@ class NaiveFilter:
 
     def __call__(self, x, y, p, t):
         tau = self.act.rate_tau_us
-        if self.clock is None or t > self.clock:
-            # a new timestamp: its events' support time is that of the rate before them
-            if self.clock is not None:
-                self.rate *= math.exp(-(t - self.clock) / tau)
-            else:
-                self.rate = 0.0
-            self.before = self.rate
+        if self.clock is not None and t > self.clock:
+            self.rate *= math.exp(-(t - self.clock) / tau)
+        b = t // self.act.rate_sample_us
+        if b not in self.samples:
+            self.samples[b] = self.rate
+        # the sample of this bin and of the bin sampled before it (0 before the first)
+        earlier = [k for k in self.samples if k < b]
+        previous = self.samples[max(earlier)] if earlier else 0.0
+        sampled = min(self.samples[b], previous)
         self.rate += 1.0 / tau
         self.clock = t
         if self.ref.enabled:
@@ -71,7 +73,7 @@ class NaiveFilter:
         self.last[(p, x, y)] = t
         if not self.act.enabled:
             return OK
-        t_f = self.support_time_us(self.before)
+        t_f = self.support_time_us(sampled)
         support = 0
         for nx in (x - 1, x, x + 1):
             for ny in (y - 1, y, y + 1):

@@ -113,28 +113,31 @@ def test_event_rate_estimate_matches_a_poisson_stream():
     assert f.rate_hz == pytest.approx(rate_hz, rel=0.08)
 
 
-def test_events_of_one_timestamp_share_the_support_time_of_the_rate_before_it():
-    """A slow edge parallel to the pixel grid: a column fires at one timestamp, 150 ms after
-    the column behind it. The group's own events raise the rate estimate (180 events in 10 ms:
-    18 k/s on this sensor, T_f ~ 180 ms, then 36 k/s, ~70 ms for a second such column), but
-    every event of the timestamp gets the support time of the rate before it, so the whole
-    column sees the column behind it, not only its first events."""
+@pytest.mark.parametrize("spread_us", [0, 600])
+def test_a_burst_gets_the_support_time_of_the_rate_sampled_before_it(spread_us):
+    """A slow edge parallel to the pixel grid: a column fires at once (one timestamp, or within
+    600 µs of latency jitter), 150 ms after the column behind it. The burst's own events raise
+    the rate estimate (180 events in 10 ms: 18 k/s on this sensor, T_f ~ 180 ms, then 36 k/s,
+    ~70 ms for a second such column), but the support time comes from the rate sampled at the
+    first event of the 1 ms bin (or the bin before), so the whole column sees the column
+    behind it, not only its first events."""
     f = EventFilter(240, 180, RefractoryOptions(), ActivityOptions())
     ys = np.arange(180)
+    rng = np.random.default_rng(5)
     cols = []
-    for k, x in enumerate((10, 11, 12)):        # two columns in step per timestamp
-        t = np.full(360, 1_000_000 + 150_000 * k)
+    for k, x in enumerate((10, 11, 12)):        # two columns in step
+        t = np.sort(1_000_000 + 150_000 * k + rng.integers(0, spread_us + 1, 360))
         cols.append(EventArray.from_arrays(t, np.r_[np.full(180, x), np.full(180, x + 100)],
                                            np.r_[ys, ys], np.ones(360), 240, 180))
     f.apply(cols[0])
     for ev in cols[1:]:
-        before = f.rate[0] * math.exp(-150_000 / f.activity.rate_tau_us)
+        before = f.rate[0] * math.exp(-(int(ev.t[0]) - f.t_last) / f.activity.rate_tau_us)
         got = f.apply(ev)
-        assert f.rate[1] == pytest.approx(before, rel=1e-12)
+        assert min(f.rate[1], f.rate[2]) <= before * (1 + 1e-12)
         # 3 neighbours behind (2 at the sensor's top and bottom rows), 150 ms old
         assert np.mean(got == Reason.OK) > 0.98
-        # the estimate itself counts every event of the group
-        assert f.rate[0] > 360 / f.activity.rate_tau_us
+        # the estimate itself counts every event of the burst
+        assert f.rate[0] > 0.9 * 360 / f.activity.rate_tau_us
 
 
 # ------------------------------------------------------------------------------- reference
@@ -298,6 +301,7 @@ def test_block_scan_finds_the_first_bad_event_of_the_plain_scan():
     (None, ActivityOptions(t_min_us=10, t_max_us=5)),
     (None, ActivityOptions(rate_low_hz=1e6, rate_high_hz=1e5)),
     (None, ActivityOptions(rate_tau_us=0)),
+    (None, ActivityOptions(rate_sample_us=0)),
 ])
 def test_bad_options_raise_config_error(refractory, activity):
     with pytest.raises(ConfigError, match="option"):

@@ -585,6 +585,7 @@ def _on_clock(ev: EventArray, tick_us: int) -> EventArray:
     ("edge 5 px/s, 1 ms clock", 0.6, 0.01),        # measured 0.81, 0.000
     ("bar <= 10 px/s, 100 ms clock", 0.5, 0.09),   # measured 0.72, 0.062
     ("edges 5 px/s along x, in step", 0.6, 0.01),  # measured 0.86, 0.000
+    ("edges 5 px/s along x, 200 us jitter", 0.6, 0.01),  # measured 0.74, 0.000
 ])
 def test_slow_scenes_get_flow_with_the_defaults(scene, min_coverage, max_median_error):
     """jAER-benchmark-like slow scenes (one event per pixel per passage, a coarse clock): with
@@ -597,8 +598,11 @@ def test_slow_scenes_get_flow_with_the_defaults(scene, min_coverage, max_median_
         ev, vx, vy = moving_edges(240, 180, 30, 5, spacing_px=60, duration_s=6.0, seed=2)
         ev = _on_clock(ev, 1_000)
     elif scene.startswith("edges 5"):
-        # four vertical edges: each column of each edge fires at one timestamp (720 events)
-        ev, vx, vy = moving_edges(240, 180, 0, 5, spacing_px=60, duration_s=6.0, seed=2)
+        # four vertical edges: each column of each edge fires at once (720 events), at one
+        # timestamp or within the pixels' latency jitter
+        jitter = 200 if scene.endswith("jitter") else 0
+        ev, vx, vy = moving_edges(240, 180, 0, 5, spacing_px=60, duration_s=6.0, seed=2,
+                                  jitter_us=jitter)
     else:
         ev, vx, vy = rotating_bar(240, 180, 10 / 80.0, duration_s=8.0, seed=3)
         ev = _on_clock(ev, 100_000)
