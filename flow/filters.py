@@ -141,10 +141,10 @@ def filter_event(last_t, rates, clock, fp, x, y, pi, t):
 
     ``last_t``, ``rates``, ``clock``: the filter state (:attr:`EventFilter.state`): ``rates``
     = (rate in events/µs, its sample in the current bin, in the previous bin, the end of the
-    current bin in µs), and the previous input event's time (µs), as scalars: a chunk kernel keeps them in
-    local variables and stores them back once (through the state arrays each event's rate
-    update waited on a store and a load: the filter ran 1.8x slower); the caller sets its
-    ``clock`` to ``t`` after the call. ``fp``: :class:`FilterParams`; ``x``, ``y``: pixel;
+    current bin in µs), and the previous input event's time (µs), as scalars: a chunk kernel
+    keeps them in local variables and stores them back once (through the state arrays each
+    event's rate update waited on a store and a load: the filter ran 1.8x slower); the caller
+    sets its ``clock`` to ``t`` after the call. ``fp``: :class:`FilterParams`; ``x``, ``y``: pixel;
     ``pi``: polarity plane (0 for +1, 1 for -1); ``t``: µs.
 
     The support time comes from the lower of the two samples (module docstring).

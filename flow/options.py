@@ -107,7 +107,8 @@ class ActivityOptions:
         _require(isinstance(self.t_slow_us, int) and self.t_slow_us >= self.t_max_us,
                  "activity.t_slow_us", self.t_slow_us, f"an integer >= t_max_us={self.t_max_us}")
         _require(isinstance(self.rate_sample_us, int) and self.rate_sample_us >= 1,
-                 "activity.rate_sample_us", self.rate_sample_us, "an integer number of microseconds >= 1")
+                 "activity.rate_sample_us", self.rate_sample_us,
+                 "an integer number of microseconds >= 1")
         _require(math.isfinite(self.rate_slow_hz) and 1.0 < self.rate_slow_hz < self.rate_low_hz,
                  "activity.rate_slow_hz", self.rate_slow_hz,
                  f"a rate in (1, rate_low_hz={self.rate_low_hz}) events/s")
